@@ -1,0 +1,114 @@
+"""Rigid-transform and camera geometry: pure functions over float64 arrays (metres, radians).
+
+Relative pose convention (Any6D): T_A->Q = T_Q_obj @ inv(T_A_obj), mapping anchor-camera points of the
+object to query-camera points.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3)
+    return T
+
+
+def inv_T(T: np.ndarray) -> np.ndarray:
+    """Inverse of one (4x4) or many (Nx4x4) rigid transforms."""
+    T = np.asarray(T, dtype=np.float64)
+    R = T[..., :3, :3]
+    t = T[..., :3, 3]
+    out = np.zeros_like(T)
+    Rt = np.swapaxes(R, -1, -2)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, t)
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def relative_pose(T_anchor_obj: np.ndarray, T_query_obj: np.ndarray) -> np.ndarray:
+    """T_A->Q = T_Q_obj @ inv(T_A_obj)."""
+    return T_query_obj @ inv_T(T_anchor_obj)
+
+
+def transform_points(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    return pts @ T[:3, :3].T + T[:3, 3]
+
+
+def rotvec_to_mat(rv: np.ndarray) -> np.ndarray:
+    return Rotation.from_rotvec(np.asarray(rv, dtype=np.float64)).as_matrix()
+
+
+def mat_to_rotvec(R: np.ndarray) -> np.ndarray:
+    return Rotation.from_matrix(R).as_rotvec()
+
+
+def mat_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
+    return Rotation.from_matrix(R).as_quat()  # scipy is xyzw
+
+
+def quat_xyzw_to_mat(q: np.ndarray) -> np.ndarray:
+    return Rotation.from_quat(np.asarray(q, dtype=np.float64)).as_matrix()
+
+
+def rotation_error_deg(R1: np.ndarray, R2: np.ndarray) -> float:
+    c = (np.trace(R1.T @ R2) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def orthonormalize(R: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(R)
+    D = np.eye(3)
+    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
+    return U @ D @ Vt
+
+
+def project(pts_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Nx3 camera points -> Nx2 pixel coordinates."""
+    z = np.where(np.abs(pts_cam[:, 2]) < 1e-9, 1e-9, pts_cam[:, 2])
+    u = K[0, 0] * pts_cam[:, 0] / z + K[0, 2]
+    v = K[1, 1] * pts_cam[:, 1] / z + K[1, 2]
+    return np.stack([u, v], axis=1)
+
+
+def backproject(depth: np.ndarray, K: np.ndarray, x0: int = 0, y0: int = 0) -> np.ndarray:
+    """HxW depth (metres) -> HxWx3 camera-frame points; (x0, y0) is the crop's offset in the image."""
+    h, w = depth.shape
+    u = np.arange(w, dtype=np.float32) + x0
+    v = np.arange(h, dtype=np.float32) + y0
+    uu, vv = np.meshgrid(u, v)
+    z = depth.astype(np.float32)
+    x = (uu - K[0, 2]) / K[0, 0] * z
+    y = (vv - K[1, 2]) / K[1, 1] * z
+    return np.stack([x, y, z], axis=-1)
+
+
+def random_rotation(rng: np.random.Generator, max_angle_rad: float | None = None) -> np.ndarray:
+    """Uniform random rotation, or a random axis with an angle uniform in [0, max_angle]."""
+    if max_angle_rad is None:
+        return Rotation.random(random_state=rng).as_matrix()
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    return rotvec_to_mat(axis * rng.uniform(0, max_angle_rad))
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, -1.0, 0.0])) -> np.ndarray:
+    """Rotation R_cam_world whose camera z axis points from eye to target (OpenCV frame)."""
+    z = np.asarray(target, float) - np.asarray(eye, float)
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up) if abs(np.dot(z, up)) < 0.99 * np.linalg.norm(up) else np.cross(z, [1.0, 0, 0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return np.stack([x, y, z], axis=0)
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    """Rotation vector and translation (6,) of a relative transform (a first-order twist)."""
+    return np.concatenate([mat_to_rotvec(T[:3, :3]), T[:3, 3]])
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    return make_T(rotvec_to_mat(xi[:3]), xi[3:])

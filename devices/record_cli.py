@@ -1,0 +1,163 @@
+"""`any6d record`: copy any source (a live OAK, a BOP scene, a recording) into a native recording.
+
+The first SIGINT or SIGTERM stops after the frame in hand, leaving a complete recording; a second
+SIGINT aborts at once (the recording still reads up to its last complete frame).
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from devices.base import SourceError, open_source
+from devices.recorder import Recorder
+
+log = logging.getLogger(__name__)
+
+PROGRESS_EVERY_S = 5.0
+
+
+def _positive_int(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if n <= 0:
+        raise argparse.ArgumentTypeError(f"must be positive, got {n}")
+    return n
+
+
+def _positive_float(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not x > 0 or x == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text}")
+    return x
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--source", required=True,
+                        help='"oak", "oak:CONFIG.yaml", "replay:PATH" (native, BOP scene or YCBInEOAT) or a path')
+    parser.add_argument("--out", required=True, type=Path, help="new recording directory")
+    limit = parser.add_mutually_exclusive_group()
+    limit.add_argument("--frames", type=_positive_int, help="stop after N frames")
+    limit.add_argument("--seconds", type=_positive_float, help="stop after S seconds")
+    parser.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
+    parser.add_argument("--realtime", action="store_true", help="pace a replay source at its recorded rate")
+
+
+@dataclass
+class RecordResult:
+    frames: int
+    seconds: float
+    stopped_by: str  # "end", "frames", "seconds", a signal name, or "error"
+
+
+class _StopRequest:
+    """Turns the first SIGINT/SIGTERM into a flag; a second SIGINT raises KeyboardInterrupt."""
+
+    def __init__(self) -> None:
+        self.signal_name: str | None = None
+        self._previous: dict[int, object] = {}
+
+    def __enter__(self) -> "_StopRequest":
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum, _frame) -> None:
+        name = signal.Signals(signum).name
+        if self.signal_name is not None and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.signal_name = name
+        log.warning("%s: stopping after the current frame (SIGINT again aborts)", name)
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+def record_source(source, out_dir: Path, *, max_frames: int | None = None, max_seconds: float | None = None,
+                  overwrite: bool = False) -> RecordResult:
+    """Write `source`'s frames to `out_dir` until it ends, a limit is hit or a stop signal arrives."""
+    t0 = time.monotonic()
+    last_report = t0
+    rec: Recorder | None = None
+    stopped_by = "end"
+    try:
+        with _StopRequest() as stop:
+            for frame in source:
+                if rec is None:
+                    info = source.describe() if hasattr(source, "describe") else {}
+                    rec = Recorder(out_dir, frame.intrinsics, info, overwrite=overwrite)
+                rec.write(frame)
+                now = time.monotonic()
+                if stop.signal_name:
+                    stopped_by = stop.signal_name
+                    break
+                if max_frames is not None and rec.frames_written >= max_frames:
+                    stopped_by = "frames"
+                    break
+                if max_seconds is not None and now - t0 >= max_seconds:
+                    stopped_by = "seconds"
+                    break
+                if now - last_report >= PROGRESS_EVERY_S:
+                    last_report = now
+                    log.info("recorded %d frames (%.1f fps, %d dropped by the source)", rec.frames_written,
+                             rec.frames_written / (now - t0), getattr(source, "dropped", 0))
+            else:
+                if stop.signal_name:
+                    stopped_by = stop.signal_name
+    finally:
+        if rec is not None:
+            rec.close()
+    if rec is None:
+        raise SourceError(f"the source produced no frames; nothing recorded to {out_dir}")
+    return RecordResult(rec.frames_written, time.monotonic() - t0, stopped_by)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        source = open_source(args.source, realtime=args.realtime)
+    except SourceError as e:
+        log.error("cannot open %s: %s", args.source, e)
+        return 1
+    except KeyboardInterrupt:
+        log.error("interrupted while opening %s; nothing recorded", args.source)
+        return 130
+    written_before_error = 0
+    try:
+        with source:
+            result = record_source(source, args.out, max_frames=args.frames, max_seconds=args.seconds,
+                                   overwrite=args.overwrite)
+    except SourceError as e:
+        written_before_error = _frames_on_disk(args.out)
+        if written_before_error:
+            log.error("%s; the recording in %s is readable up to frame %d", e, args.out, written_before_error - 1)
+        else:
+            log.error("%s", e)
+        return 1
+    except KeyboardInterrupt:
+        log.error("aborted; %s is readable up to its last complete frame (%d frames)", args.out,
+                  _frames_on_disk(args.out))
+        return 130
+    dropped = getattr(source, "dropped", 0)
+    log.info("recorded %d frames in %.1f s (%.1f fps) to %s; stopped by %s; %d frames dropped by the source",
+             result.frames, result.seconds, result.frames / max(result.seconds, 1e-9), args.out,
+             result.stopped_by, dropped)
+    return 0
+
+
+def _frames_on_disk(out_dir: Path) -> int:
+    csv = Path(out_dir) / "frames.csv"
+    if not csv.is_file():
+        return 0
+    lines = [ln for ln in csv.read_text().splitlines()[1:] if ln.strip()]
+    return len(lines)

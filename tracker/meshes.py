@@ -109,3 +109,16 @@ def textured_ycb(name: str, seed: int = 0, subdivide: int = 0) -> trimesh.Trimes
     for _ in range(subdivide):
         m = m.subdivide()
     return apply_texture(m, random_texture(np.random.default_rng(seed)))
+
+
+# Real meshes that training never sees: benchmarks of the refiner, registration and tracker use them.
+HELDOUT_YCB = ("002_master_chef_can", "003_cracker_box", "004_sugar_box", "005_tomato_soup_can",
+               "006_mustard_bottle", "007_tuna_fish_can", "010_potted_meat_can", "011_banana", "019_pitcher_base",
+               "021_bleach_cleanser", "025_mug", "035_power_drill", "036_wood_block", "061_foam_brick")
+# Procedural seeds at or above this value are reserved for evaluation.
+HELDOUT_SEED0 = 10_000
+
+
+def training_ycb() -> list[str]:
+    from tracker.object_model import ycb_names
+    return [n for n in ycb_names() if n not in HELDOUT_YCB]

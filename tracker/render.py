@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
+from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Sequence
@@ -109,7 +110,8 @@ def window_K(K: np.ndarray, window: Sequence[float], size: tuple[int, int]) -> n
 class Renderer:
     """Renders meshes at batches of poses; caches per-mesh data; spreads a batch over threads."""
 
-    def __init__(self, backend: str = "auto", threads: int | None = None, shade: bool = True):
+    def __init__(self, backend: str = "auto", threads: int | None = None, shade: bool = True,
+                 cache_size: int = 128):
         if backend == "auto":
             backend = "embree" if HAVE_EMBREE else "raster"
         if backend == "embree" and not HAVE_EMBREE:
@@ -119,7 +121,8 @@ class Renderer:
         self.backend = backend
         self.threads = max(1, threads or min(os.cpu_count() or 1, 8))
         self.shade = shade
-        self._cache: dict[int, tuple[trimesh.Trimesh, _MeshData]] = {}
+        self.cache_size = cache_size
+        self._cache: OrderedDict[int, tuple[trimesh.Trimesh, _MeshData]] = OrderedDict()
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
 
     def close(self) -> None:
@@ -130,9 +133,11 @@ class Renderer:
     def _data(self, mesh: trimesh.Trimesh) -> _MeshData:
         key = id(mesh)
         hit = self._cache.get(key)
-        if hit is None or hit[0] is not mesh:
-            if len(self._cache) > 16:
-                self._cache.clear()
+        if hit is not None and hit[0] is mesh:
+            self._cache.move_to_end(key)
+        else:
+            while len(self._cache) >= self.cache_size:
+                self._cache.popitem(last=False)
             md = _mesh_data(mesh)
             if self.backend == "embree":
                 md.scene = _ers.EmbreeScene()

@@ -238,16 +238,21 @@ def composite(layers: list[Layer]) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
 
 
 def sensor_depth(depth: np.ndarray, normals: np.ndarray, intr: Intrinsics, rng: np.random.Generator,
-                 sigma_k: float = 0.0025, baseline: float = 0.075, subpixel: float = 0.125) -> np.ndarray:
-    """Stereo-like depth: N(0, (k z^2)^2) noise, edge and grazing holes, speckle, disparity quantisation."""
+                 sigma_k: float = 0.0025, baseline: float = 0.075, subpixel: float = 0.125,
+                 sensor_fx: float | None = None) -> np.ndarray:
+    """Stereo-like depth: N(0, (k z^2)^2) noise, edge and grazing holes, speckle, disparity quantisation.
+
+    sensor_fx is the real camera's focal length when `depth` is a resampled crop (quantisation is in
+    the sensor's disparity pixels, not the crop's)."""
+    fq = sensor_fx or intr.fx
     import cv2
     z = depth.copy()
     valid = z > 0
     z[valid] += rng.normal(size=valid.sum()).astype(np.float32) * sigma_k * z[valid] ** 2
     disp = np.zeros_like(z)
-    disp[valid] = intr.fx * baseline / z[valid]
+    disp[valid] = fq * baseline / z[valid]
     disp = np.round(disp / subpixel) * subpixel
-    z = np.where(disp > 0, intr.fx * baseline / np.maximum(disp, 1e-6), 0).astype(np.float32)
+    z = np.where(disp > 0, fq * baseline / np.maximum(disp, 1e-6), 0).astype(np.float32)
     # holes where depth jumps (occlusion shadows in stereo) and where surfaces are seen edge-on
     dz = np.maximum(np.abs(cv2.Sobel(depth, cv2.CV_32F, 1, 0, ksize=3)), np.abs(cv2.Sobel(depth, cv2.CV_32F, 0, 1, ksize=3)))
     edges = cv2.dilate((dz > 0.04).astype(np.uint8), np.ones((3, 3), np.uint8), iterations=int(rng.integers(1, 3))) > 0

@@ -83,14 +83,20 @@ def add_batch(T_est: np.ndarray, T_gt: np.ndarray, pts: np.ndarray) -> np.ndarra
     return out
 
 
-def adds_batch(T_est: np.ndarray, T_gt: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """ADD-S for N pose pairs with one KD-tree; rows of T_est holding NaN give inf."""
+def adds_batch(T_est: np.ndarray, T_gt: np.ndarray, pts: np.ndarray, workers: int = 1,
+               chunk: int = 256) -> np.ndarray:
+    """ADD-S for N pose pairs with one KD-tree and batched queries; rows of T_est holding NaN give inf."""
     T_est, T_gt = _as_T(T_est), _as_T(T_gt)
     tree = cKDTree(pts)
     out = np.full(len(T_est), np.inf)
-    for i in range(len(T_est)):
-        if np.all(np.isfinite(T_est[i])):
-            out[i] = adds(T_est[i], T_gt[i], pts, tree)
+    ok = np.flatnonzero(np.all(np.isfinite(T_est.reshape(len(T_est), -1)), axis=1))
+    for s in range(0, len(ok), chunk):
+        idx = ok[s:s + chunk]
+        Te, Tg = T_est[idx], T_gt[idx]
+        p_gt = np.einsum("nij,pj->npi", Tg[:, :3, :3], pts) + Tg[:, None, :3, 3]
+        q = np.einsum("npi,nij->npj", p_gt - Te[:, None, :3, 3], Te[:, :3, :3])
+        d, _ = tree.query(q.reshape(-1, 3), k=1, workers=workers)
+        out[idx] = d.reshape(len(idx), -1).mean(axis=1)
     return out
 
 

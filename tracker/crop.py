@@ -1,0 +1,62 @@
+"""Square crops centred on a pose hypothesis, and the refiner's normalised input tensors.
+
+The window is centred on the projected object centre and spans `scale` x diameter at the object's
+depth, resampled to S x S. Rendered and observed crops use the same window, so their pixels align.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from tracker.render import window_K
+
+CROP_SCALE = 1.4
+XYZ_CLIP = 2.0  # observed points farther than this many radii from the hypothesis centre are zeroed
+
+
+def crop_windows(T: np.ndarray, K: np.ndarray, diameter: float, scale: float = CROP_SCALE) -> np.ndarray:
+    """N x 4 image-space windows (x0, y0, side, side) for poses N x 4 x 4."""
+    c = T[:, :3, 3]
+    z = np.maximum(c[:, 2], 1e-3)
+    u = K[0, 0] * c[:, 0] / z + K[0, 2]
+    v = K[1, 1] * c[:, 1] / z + K[1, 2]
+    side = np.maximum(scale * diameter * K[0, 0] / z, 4.0)
+    return np.stack([u - side / 2, v - side / 2, side, side], axis=1)
+
+
+def crop_observed(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, windows: np.ndarray, S: int):
+    """Observed crops: rgb N,S,S,3 uint8, xyz N,S,S,3 float32 (camera frame), valid N,S,S bool."""
+    n = len(windows)
+    rgb_c = np.zeros((n, S, S, 3), np.uint8)
+    dep_c = np.zeros((n, S, S), np.float32)
+    for i, (x0, y0, w, h) in enumerate(windows):
+        a = w / S
+        M = np.array([[a, 0.0, x0 - 0.5 + 0.5 * a], [0.0, h / S, y0 - 0.5 + 0.5 * h / S]])
+        rgb_c[i] = cv2.warpAffine(rgb, M, (S, S), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                  borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        dep_c[i] = cv2.warpAffine(depth, M, (S, S), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                                  borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    Ks = np.stack([window_K(K, w, (S, S)) for w in windows])
+    xyz = depth_to_xyz(dep_c, Ks)
+    return rgb_c, xyz, dep_c > 0, Ks
+
+
+def depth_to_xyz(depth: np.ndarray, Ks: np.ndarray) -> np.ndarray:
+    """N,H,W depth and N,3,3 intrinsics -> N,H,W,3 camera-frame points."""
+    n, h, w = depth.shape
+    u = np.arange(w, dtype=np.float32)[None, None, :]
+    v = np.arange(h, dtype=np.float32)[None, :, None]
+    fx, fy = Ks[:, 0, 0, None, None].astype(np.float32), Ks[:, 1, 1, None, None].astype(np.float32)
+    cx, cy = Ks[:, 0, 2, None, None].astype(np.float32), Ks[:, 1, 2, None, None].astype(np.float32)
+    x = (u - cx) / fx * depth
+    y = (v - cy) / fy * depth
+    return np.stack([x, y, depth], axis=-1)
+
+
+def make_input(rgb: np.ndarray, xyz: np.ndarray, valid: np.ndarray, t_hyp: np.ndarray, radius: float) -> np.ndarray:
+    """N,6,S,S float32: RGB/255 and (XYZ - t_hyp)/radius, zeroed where invalid or implausibly far."""
+    d = (xyz - t_hyp[:, None, None, :].astype(np.float32)) / np.float32(radius)
+    ok = valid & (np.max(np.abs(d), axis=-1) < XYZ_CLIP)
+    d = np.where(ok[..., None], d, 0.0)
+    out = np.concatenate([rgb.astype(np.float32) * np.float32(1 / 255.0), d.astype(np.float32)], axis=-1)
+    return np.ascontiguousarray(out.transpose(0, 3, 1, 2))

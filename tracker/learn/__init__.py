@@ -1,0 +1,1 @@
+"""Training the ONNX refiner (needs the `train` extra: torch, onnx). Imports the runtime, never the reverse."""

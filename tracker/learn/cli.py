@@ -1,0 +1,82 @@
+"""`any6d train refiner --config config/train_refiner.yaml`: shards -> training -> ONNX -> model card."""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import platform
+import time
+from dataclasses import asdict, fields
+from pathlib import Path
+
+import yaml
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("what", choices=["refiner"])
+    p.add_argument("--config", default="config/train_refiner.yaml")
+    p.add_argument("--samples", type=int, help="override data.samples")
+    p.add_argument("--minutes", type=float, help="override train.max_minutes")
+    p.add_argument("--out", help="override out.model (the card goes beside it)")
+
+
+def _build(cls, d: dict | None):
+    names = {f.name for f in fields(cls)}
+    unknown = set(d or {}) - names
+    if unknown:
+        raise SystemExit(f"train config: unknown keys for {cls.__name__}: {sorted(unknown)}")
+    return cls(**(d or {}))
+
+
+def run(args) -> int:
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise SystemExit("training needs the train extra: pip install 'any6d[train]' (torch, onnx)")
+    from tracker.learn.card import write_card
+    from tracker.learn.synth import SynthConfig, build_shards
+    from tracker.learn.train import NetConfig, RefinerNet, ShardData, TrainConfig, export_onnx, macs, train
+
+    cfg = yaml.safe_load(Path(args.config).read_text())
+    data_cfg = cfg.get("data", {})
+    synth = _build(SynthConfig, cfg.get("synth"))
+    net_cfg = _build(NetConfig, cfg.get("net"))
+    tr = dict(cfg.get("train", {}))
+    if args.minutes is not None:
+        tr["max_minutes"] = args.minutes
+    tcfg = _build(TrainConfig, tr)
+    samples = args.samples or int(data_cfg.get("samples", 48000))
+    out = Path(args.out or cfg.get("out", {}).get("model", "models/refiner.onnx"))
+    if net_cfg.S != synth.S:
+        raise SystemExit("train config: net.S and synth.S differ")
+    t0 = time.time()
+    paths = build_shards(data_cfg.get("dir", ".cache/refiner_data"), samples, int(data_cfg.get("shard_size", 1000)),
+                         int(data_cfg.get("seed", 0)), synth, int(data_cfg.get("workers", 0)) or None)
+    synth_min = (time.time() - t0) / 60
+    data = ShardData(paths)
+    net = RefinerNet(net_cfg)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    curve_path = out.with_suffix(".curve.json")
+    import torch
+
+    def describe(curve, minutes, steps):
+        return {"net": asdict(net_cfg), "synth": asdict(synth), "train": asdict(tcfg), "samples": len(data),
+                "synth_minutes": synth_min, "train_minutes": minutes, "steps": steps, "curve": curve,
+                "gmac": macs(net) / 1e9, "params": int(sum(p.numel() for p in net.parameters())),
+                "machine": {"cpus": os.cpu_count(), "arch": platform.machine(), "torch": torch.__version__,
+                            "device": "cpu"}}
+
+    def checkpoint(net_, curve):  # every epoch is a usable model, so an interrupted run still ships one
+        export_onnx(net_, out)
+        write_card(out.with_name("MODEL_CARD.md"), describe(curve, curve[-1]["minutes"], curve[-1]["step"]))
+
+    result = train(net, data, tcfg, curve_path, on_epoch=checkpoint)
+    export_onnx(net, out)
+    info = describe(result["curve"], result["minutes"], result["steps"])
+    out.with_suffix(".train.json").write_text(json.dumps(info, indent=1))
+    write_card(out.with_name("MODEL_CARD.md"), info)
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) and its card")
+    return 0

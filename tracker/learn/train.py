@@ -1,0 +1,238 @@
+"""The refiner network, its training loop on cached shards, and ONNX export.
+
+Early fusion: rendered and observed crops (6 channels each) are stacked and encoded by a small
+residual CNN; a flattened 4x4 feature map keeps the spatial layout the translation needs. Heads are
+bounded with tanh: rotation in radians, translation in object radii.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+log = logging.getLogger(__name__)
+
+INPUTS = ("rendered", "observed")
+OUTPUTS = ("rotation", "translation")
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    S: int = 64
+    C: int = 6
+    width: int = 32
+    rot_max: float = 0.7     # rad
+    trans_max: float = 0.7   # radii
+
+
+class _Res(nn.Module):
+    def __init__(self, c: int):
+        super().__init__()
+        self.c1 = nn.Conv2d(c, c, 3, padding=1, bias=False)
+        self.b1 = nn.BatchNorm2d(c)
+        self.c2 = nn.Conv2d(c, c, 3, padding=1, bias=False)
+        self.b2 = nn.BatchNorm2d(c)
+
+    def forward(self, x):
+        y = F.relu(self.b1(self.c1(x)))
+        return F.relu(x + self.b2(self.c2(y)))
+
+
+def _down(cin: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride=2, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU())
+
+
+class RefinerNet(nn.Module):
+    def __init__(self, cfg: NetConfig = NetConfig()):
+        super().__init__()
+        self.cfg = cfg
+        w = cfg.width
+        chans = [w, 2 * w, 4 * w, 8 * w]
+        layers: list[nn.Module] = [_down(2 * cfg.C, chans[0]), _Res(chans[0])]
+        for a, b in zip(chans, chans[1:]):
+            layers += [_down(a, b), _Res(b)]
+        self.encoder = nn.Sequential(*layers)
+        side = cfg.S // 16
+        self.fc = nn.Sequential(nn.Flatten(), nn.Linear(chans[-1] * side * side, 256), nn.ReLU())
+        self.rot = nn.Linear(256, 3)
+        self.trans = nn.Linear(256, 3)
+
+    def forward(self, rendered, observed):
+        h = self.fc(self.encoder(torch.cat([rendered, observed], dim=1)))
+        return torch.tanh(self.rot(h)) * self.cfg.rot_max, torch.tanh(self.trans(h)) * self.cfg.trans_max
+
+
+def macs(net: RefinerNet) -> int:
+    """Multiply-accumulates of one forward pass at batch 1 (convolutions and linear layers)."""
+    total = 0
+    hooks = []
+
+    def conv_hook(m, i, o):
+        nonlocal total
+        total += o.numel() * (m.in_channels // m.groups) * m.kernel_size[0] * m.kernel_size[1]
+
+    def lin_hook(m, i, o):
+        nonlocal total
+        total += m.in_features * m.out_features
+
+    for m in net.modules():
+        if isinstance(m, nn.Conv2d):
+            hooks.append(m.register_forward_hook(conv_hook))
+        elif isinstance(m, nn.Linear):
+            hooks.append(m.register_forward_hook(lin_hook))
+    S, C = net.cfg.S, net.cfg.C
+    was = net.training
+    net.eval()
+    with torch.no_grad():
+        net(torch.zeros(1, C, S, S), torch.zeros(1, C, S, S))
+    net.train(was)
+    for h in hooks:
+        h.remove()
+    return total
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    epochs: int = 8
+    batch: int = 128
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    max_minutes: float = 60.0
+    threads: int = 0
+    rot_weight: float = 1.0
+    trans_weight: float = 1.0
+    val_fraction: float = 0.03
+    seed: int = 0
+
+
+class ShardData:
+    """All shards loaded into memory as float16; batches are cast to float32 on the fly."""
+
+    def __init__(self, paths: list[Path]):
+        parts = [np.load(p) for p in paths]
+        self.rendered = np.concatenate([p["rendered"] for p in parts])
+        self.observed = np.concatenate([p["observed"] for p in parts])
+        self.rot = np.concatenate([p["rot"] for p in parts])
+        self.trans = np.concatenate([p["trans"] for p in parts])
+
+    def __len__(self) -> int:
+        return len(self.rot)
+
+    def batch(self, idx: np.ndarray):
+        f = lambda a: torch.from_numpy(a[np.sort(idx)].astype(np.float32))
+        return f(self.rendered), f(self.observed), f(self.rot), f(self.trans)
+
+
+def loss_fn(pred_r, pred_t, rot, trans, cfg: TrainConfig):
+    lr = F.smooth_l1_loss(pred_r, rot, beta=0.02, reduction="mean")
+    lt = F.smooth_l1_loss(pred_t, trans, beta=0.02, reduction="mean")
+    return cfg.rot_weight * lr + cfg.trans_weight * lt, lr, lt
+
+
+def train(net: RefinerNet, data: ShardData, cfg: TrainConfig, log_path: Path | None = None,
+          on_epoch=None) -> dict:
+    """Train in place; returns the learning curve and timing. Stops at epochs or max_minutes.
+
+    on_epoch(net, curve) runs after every epoch (the CLI exports a checkpoint there)."""
+    torch.manual_seed(cfg.seed)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    rng = np.random.default_rng(cfg.seed)
+    n = len(data)
+    perm = rng.permutation(n)
+    n_val = max(1, int(n * cfg.val_fraction)) if n > 20 else 1
+    val_idx, tr_idx = perm[:n_val], perm[n_val:]
+    steps_per_epoch = max(1, len(tr_idx) // cfg.batch)
+    total_steps = steps_per_epoch * cfg.epochs
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    curve, t0, step = [], time.time(), 0
+    stop = False
+    for epoch in range(cfg.epochs):
+        net.train()
+        order = rng.permutation(tr_idx)
+        run_l, run_n = 0.0, 0
+        for b in range(steps_per_epoch):
+            r, o, rot, tr = data.batch(order[b * cfg.batch:(b + 1) * cfg.batch])
+            # progress is whichever budget runs out first, so a time-limited run still anneals fully
+            progress = max(step / max(total_steps, 1), (time.time() - t0) / 60 / cfg.max_minutes)
+            for g in opt.param_groups:
+                g["lr"] = _lr(cfg.lr, progress)
+            pr, pt = net(r, o)
+            loss, _, _ = loss_fn(pr, pt, rot, tr, cfg)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+            run_l += float(loss) * len(rot)
+            run_n += len(rot)
+            if (time.time() - t0) / 60 > cfg.max_minutes:
+                stop = True
+                break
+        val = evaluate(net, data, val_idx)
+        row = {"epoch": epoch + 1, "step": step, "minutes": (time.time() - t0) / 60,
+               "train_loss": run_l / max(run_n, 1), **val}
+        curve.append(row)
+        log.info("epoch %d step %d: train %.4f val rot %.2f deg trans %.3f r (%.1f min)", epoch + 1, step,
+                 row["train_loss"], val["val_rot_deg_median"], val["val_trans_r_median"], row["minutes"])
+        if log_path:
+            log_path.write_text(json.dumps(curve, indent=1))
+        if on_epoch is not None:
+            on_epoch(net, curve)
+            net.train()
+        if stop:
+            break
+    return {"curve": curve, "steps": step, "minutes": (time.time() - t0) / 60, "samples": n,
+            "train_samples": int(len(tr_idx))}
+
+
+def _lr(peak: float, progress: float, warmup: float = 0.03) -> float:
+    if progress < warmup:
+        return peak * (0.1 + 0.9 * progress / warmup)
+    return peak * 0.5 * (1 + math.cos(math.pi * min(1.0, (progress - warmup) / (1 - warmup)))) + 1e-6
+
+
+def evaluate(net: RefinerNet, data: ShardData, idx: np.ndarray) -> dict:
+    """Median residual after one network step on held-back pairs, versus the initial error."""
+    net.eval()
+    errs_r, errs_t, init_r = [], [], []
+    with torch.no_grad():
+        for b in range(0, len(idx), 256):
+            r, o, rot, tr = data.batch(idx[b:b + 256])
+            pr, pt = net(r, o)
+            errs_r.append(torch.linalg.norm(pr - rot, dim=1).numpy())
+            errs_t.append(torch.linalg.norm(pt - tr, dim=1).numpy())
+            init_r.append(torch.linalg.norm(rot, dim=1).numpy())
+    net.train()
+    er, et = np.concatenate(errs_r), np.concatenate(errs_t)
+    return {"val_rot_deg_median": float(np.degrees(np.median(er))), "val_trans_r_median": float(np.median(et)),
+            "val_init_rot_deg_median": float(np.degrees(np.median(np.concatenate(init_r))))}
+
+
+def export_onnx(net: RefinerNet, path: Path, opset: int = 18) -> Path:
+    """Single-file ONNX with a dynamic batch dimension."""
+    net = net.eval()
+    S, C = net.cfg.S, net.cfg.C
+    dummy = (torch.zeros(1, C, S, S), torch.zeros(1, C, S, S))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.onnx")
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(net, dummy, str(tmp), dynamo=False, opset_version=opset, input_names=list(INPUTS),
+                          output_names=list(OUTPUTS), dynamic_axes={k: {0: "N"} for k in INPUTS + OUTPUTS},
+                          do_constant_folding=True)
+    import onnx
+    m = onnx.load(str(tmp))
+    onnx.checker.check_model(m)
+    onnx.save_model(m, str(path), save_as_external_data=False)
+    tmp.unlink(missing_ok=True)
+    return path

@@ -1,0 +1,94 @@
+"""Absolute render-and-compare confidence in [0, 1] for a pose, comparable across frames.
+
+Inside the crop the rendered object is compared with the observation pixel by pixel:
+- depth: a pixel is consistent when |d_obs - d_ren| < tau, occluded when the observation is in front,
+  contradicting when we see *behind* where the surface should be (the pose is wrong there);
+- visibility: enough consistent pixels, relative to the rendered silhouette;
+- normals: observed normals (from depth gradients) agree with rendered ones;
+- colour: zero-mean normalised cross-correlation of intensity over consistent pixels (light-invariant).
+confidence = depth_ratio * visibility * (0.5 + 0.25 * normal + 0.25 * colour).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from tracker.crop import crop_observed, crop_windows
+from tracker.render import Renderer, default_renderer
+
+
+@dataclass(frozen=True)
+class ScoreConfig:
+    S: int = 64
+    crop_scale: float = 1.3
+    tau_frac: float = 0.03      # depth tolerance as a fraction of the diameter
+    tau_min_m: float = 0.006
+    full_visibility: float = 0.35  # consistent fraction of the silhouette that earns full visibility
+
+
+@dataclass(frozen=True)
+class Score:
+    confidence: float
+    depth_ratio: float
+    visibility: float
+    normal: float
+    colour: float
+    rendered_px: int
+    consistent_px: int
+
+
+def score_poses(model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np.ndarray,
+                cfg: ScoreConfig = ScoreConfig(), renderer: Renderer | None = None) -> list[Score]:
+    """Scores for poses N x 4 x 4 (or one 4 x 4) against one frame."""
+    renderer = renderer or default_renderer()
+    T = np.asarray(T, dtype=np.float64)
+    if T.ndim == 2:
+        T = T[None]
+    S = cfg.S
+    win = crop_windows(T, K, model.diameter, cfg.crop_scale)
+    ren = renderer.render(model.mesh, T, K, window=win, size=(S, S), image_size=(rgb.shape[1], rgb.shape[0]))
+    o_rgb, o_xyz, o_valid, Ks = crop_observed(rgb, depth, K, win, S)
+    tau = max(cfg.tau_frac * model.diameter, cfg.tau_min_m)
+    out = []
+    for i in range(len(T)):
+        out.append(_score_one(ren.depth[i], ren.normals[i], ren.rgb[i], ren.mask[i], o_xyz[i], o_rgb[i],
+                              o_valid[i], tau, cfg))
+    return out
+
+
+def _obs_normals(xyz: np.ndarray) -> np.ndarray:
+    dx = np.zeros_like(xyz)
+    dy = np.zeros_like(xyz)
+    dx[:, 1:-1] = xyz[:, 2:] - xyz[:, :-2]
+    dy[1:-1] = xyz[2:] - xyz[:-2]
+    n = np.cross(dx, dy)
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    return n / np.maximum(norm, 1e-12)
+
+
+def _score_one(r_depth, r_nrm, r_rgb, r_mask, o_xyz, o_rgb, o_valid, tau, cfg: ScoreConfig) -> Score:
+    n_ren = int(r_mask.sum())
+    if n_ren < 10:
+        return Score(0.0, 0.0, 0.0, 0.0, 0.0, n_ren, 0)
+    d_obs = o_xyz[..., 2]
+    both = r_mask & o_valid
+    diff = d_obs - r_depth
+    consistent = both & (np.abs(diff) < tau)
+    contra = both & (diff >= tau)
+    n_con, n_contra = int(consistent.sum()), int(contra.sum())
+    depth_ratio = n_con / (n_con + n_contra + 1.0)
+    visibility = min(1.0, n_con / (cfg.full_visibility * n_ren))
+    if n_con < 10:
+        return Score(0.0, depth_ratio, visibility, 0.0, 0.0, n_ren, n_con)
+    on = _obs_normals(o_xyz)
+    cosang = np.abs(np.sum(on[consistent] * r_nrm[consistent], axis=1))
+    normal = float(np.mean(cosang > 0.8))
+    g_obs = cv2.cvtColor(o_rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)[consistent]
+    g_ren = cv2.cvtColor(r_rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)[consistent]
+    a, b = g_obs - g_obs.mean(), g_ren - g_ren.mean()
+    den = np.sqrt((a * a).sum() * (b * b).sum())
+    colour = float(np.clip((a * b).sum() / den, 0.0, 1.0)) if den > 1e-6 else 0.5
+    conf = depth_ratio * visibility * (0.5 + 0.25 * normal + 0.25 * colour)
+    return Score(float(conf), float(depth_ratio), float(visibility), normal, colour, n_ren, n_con)

@@ -25,7 +25,7 @@ def add_arguments(p) -> None:
                    help="folder with poses/<method>/SSSS_NNN_name.txt, points/ and ycbv_models_info.json")
     p.add_argument("--methods", nargs="*", default=None, help="only these method folders (default: all)")
     p.add_argument("--per-object", action="store_true", help="also report AUCs per object")
-    p.add_argument("--workers", type=int, default=1, help="KD-tree query threads (default 1)")
+    p.add_argument("--workers", type=int, default=-1, help="KD-tree query threads (default -1: all cores)")
 
 
 def score_method(gt: D.GroundTruth, estimates: list[D.Estimate], workers: int = 1) -> dict:

@@ -1,0 +1,500 @@
+"""Zenoh output: publishes PoseEstimates (JSON `any6d.pose/1`), answers status queries, announces the
+tracker with a liveliness token and, optionally, speaks ROS 2 (rmw_zenoh) PoseStamped.
+
+Keys, under a prefix (default `any6d/<tracker_id>`):
+  <prefix>/<object>/pose   pose samples: express, CongestionControl.DROP (a slow reader never stalls us)
+  <prefix>/events          lifecycle and state changes: reliable, BLOCK (sent by a background thread)
+  <prefix>/status          queryable (latest status) and a ~1 Hz reliable status sample
+  <prefix>/alive           liveliness token: appears when the sink opens, vanishes when it closes/dies
+
+The tracker thread only ever does DROP puts; everything that may block (BLOCK puts) runs on the
+sink's own worker thread behind a bounded queue, so `write()` returns in microseconds whatever the
+network does.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import queue
+import re
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import zenoh
+
+from tracker import ros2_cdr
+from tracker.types import PoseEstimate
+from tracker.zenoh_config import ZenohSettings, open_session
+
+log = logging.getLogger(__name__)
+
+POSE_SCHEMA = "any6d.pose/1"
+STATUS_SCHEMA = "any6d.status/1"
+EVENT_SCHEMA = "any6d.event/1"
+POSE_ENCODING = zenoh.Encoding.APPLICATION_JSON.with_schema(POSE_SCHEMA)
+STATUS_ENCODING = zenoh.Encoding.APPLICATION_JSON.with_schema(STATUS_SCHEMA)
+EVENT_ENCODING = zenoh.Encoding.APPLICATION_JSON.with_schema(EVENT_SCHEMA)
+
+
+class SchemaError(ValueError):
+    """A payload that is not a valid any6d.pose/1 (or status/event) document."""
+
+
+# --- keys ----------------------------------------------------------------------------------------
+
+_CHUNK_BAD = re.compile(r"[/*$?#\s]")
+
+
+def key_chunk(name: str) -> str:
+    """`name` as one key-expression chunk (no '/', wildcards or blanks)."""
+    chunk = _CHUNK_BAD.sub("_", str(name))
+    if not chunk:
+        raise ValueError("empty name cannot be a key chunk")
+    return chunk
+
+
+def default_tracker_id() -> str:
+    """This machine's short hostname as a key chunk, so trackers on different robots never collide."""
+    return key_chunk(socket.gethostname().split(".")[0] or "tracker")
+
+
+def default_prefix(tracker_id: str) -> str:
+    return f"any6d/{key_chunk(tracker_id)}"
+
+
+def pose_key(prefix: str, object_name: str) -> str:
+    return f"{prefix}/{key_chunk(object_name)}/pose"
+
+
+def status_key(prefix: str) -> str:
+    return f"{prefix}/status"
+
+
+def events_key(prefix: str) -> str:
+    return f"{prefix}/events"
+
+
+def alive_key(prefix: str) -> str:
+    return f"{prefix}/alive"
+
+
+def watch_key(prefix_expr: str, suffix: str) -> str:
+    """Key expression for `suffix` under a prefix that may hold wildcards (`any6d/*`, `**`)."""
+    return str(zenoh.KeyExpr.autocanonize(f"{prefix_expr.strip('/')}/{suffix}"))
+
+
+def prefix_of(key: str, suffix_chunks: int) -> str:
+    """The tracker prefix of a received key, dropping its last `suffix_chunks` chunks."""
+    return "/".join(str(key).split("/")[:-suffix_chunks])
+
+
+# --- pose schema ---------------------------------------------------------------------------------
+
+def _finite_list(values, n: int, what: str) -> list[float]:
+    out = [float(v) for v in values]
+    if len(out) != n or not all(math.isfinite(v) for v in out):
+        raise SchemaError(f"{what} must be {n} finite numbers, got {values!r}")
+    return out
+
+
+def pose_document(est: PoseEstimate, seq: int, tracker_id: str, sent_ns: int | None = None) -> dict:
+    """The any6d.pose/1 document for one estimate."""
+    return {
+        "schema": POSE_SCHEMA,
+        "tracker": tracker_id,
+        "object": est.object_name,
+        "seq": int(seq),
+        "stamp_ns": int(est.stamp_ns),
+        "frame_index": int(est.frame_index),
+        "frame_id": est.frame_id,
+        "position": [float(v) for v in est.position],
+        "orientation": [float(v) for v in est.quaternion_xyzw],
+        "size": [float(v) for v in est.size_m],
+        "confidence": float(est.confidence),
+        "state": getattr(est.state, "value", str(est.state)),
+        "latency_ms": float(est.latency_ms),
+        "sent_ns": int(time.time_ns() if sent_ns is None else sent_ns),
+    }
+
+
+def encode_pose(est: PoseEstimate, seq: int, tracker_id: str, sent_ns: int | None = None) -> bytes:
+    return json.dumps(pose_document(est, seq, tracker_id, sent_ns), separators=(",", ":")).encode()
+
+
+@dataclass(frozen=True)
+class PoseMessage:
+    """A received any6d.pose/1 sample. `position` in metres, `orientation` quaternion xyzw,
+    `T_cam_obj` the 4x4 object->camera transform; `sent_ns`/`received_ns` are wall-clock ns."""
+
+    tracker: str
+    object: str
+    seq: int
+    stamp_ns: int
+    frame_index: int
+    frame_id: str
+    position: tuple[float, float, float]
+    orientation: tuple[float, float, float, float]
+    size: tuple[float, float, float]
+    confidence: float
+    state: str
+    latency_ms: float
+    sent_ns: int
+    key: str = ""
+    received_ns: int = 0
+
+    @property
+    def T_cam_obj(self):
+        import numpy as np
+        from tracker.geometry import quat_xyzw_to_mat
+        T = np.eye(4)
+        T[:3, :3] = quat_xyzw_to_mat(np.asarray(self.orientation))
+        T[:3, 3] = self.position
+        return T
+
+    @property
+    def transport_ms(self) -> float:
+        """Publish-to-receive time (meaningful on one machine or with synchronised clocks)."""
+        return (self.received_ns - self.sent_ns) / 1e6 if self.received_ns and self.sent_ns else float("nan")
+
+
+_REQUIRED = ("object", "stamp_ns", "frame_index", "frame_id", "position", "orientation", "size",
+             "confidence", "state", "latency_ms")
+
+
+def decode_pose(payload: bytes | str, key: str = "", received_ns: int | None = None) -> PoseMessage:
+    """Parse and validate an any6d.pose/1 payload; raises SchemaError naming what is wrong."""
+    try:
+        doc = json.loads(payload)
+    except (ValueError, TypeError) as e:
+        raise SchemaError(f"pose payload on {key or '?'} is not JSON: {e}") from None
+    if not isinstance(doc, dict) or doc.get("schema") != POSE_SCHEMA:
+        got = doc.get("schema") if isinstance(doc, dict) else type(doc).__name__
+        raise SchemaError(f"payload on {key or '?'} is not {POSE_SCHEMA} (schema {got!r})")
+    missing = [k for k in _REQUIRED if k not in doc]
+    if missing:
+        raise SchemaError(f"{POSE_SCHEMA} on {key or '?'} lacks {', '.join(missing)}")
+    try:
+        return PoseMessage(
+            tracker=str(doc.get("tracker", "")), object=str(doc["object"]), seq=int(doc.get("seq", -1)),
+            stamp_ns=int(doc["stamp_ns"]), frame_index=int(doc["frame_index"]), frame_id=str(doc["frame_id"]),
+            position=tuple(_finite_list(doc["position"], 3, "position")),
+            orientation=tuple(_finite_list(doc["orientation"], 4, "orientation")),
+            size=tuple(_finite_list(doc["size"], 3, "size")), confidence=float(doc["confidence"]),
+            state=str(doc["state"]), latency_ms=float(doc["latency_ms"]), sent_ns=int(doc.get("sent_ns", 0)),
+            key=str(key), received_ns=int(time.time_ns() if received_ns is None else received_ns))
+    except SchemaError:
+        raise
+    except (TypeError, ValueError) as e:
+        raise SchemaError(f"{POSE_SCHEMA} on {key or '?'}: bad field value: {e}") from None
+
+
+# --- configuration -------------------------------------------------------------------------------
+
+def _env_domain() -> int:
+    try:
+        return int(os.environ.get("ROS_DOMAIN_ID", "0"))
+    except ValueError:
+        return 0
+
+
+@dataclass(frozen=True)
+class Ros2Config:
+    """ROS 2 interop over rmw_zenoh: one geometry_msgs/msg/PoseStamped topic per object.
+    `topic` may use {tracker} and {object}; a relative topic joins `namespace`."""
+
+    domain_id: int = field(default_factory=_env_domain)
+    topic: str = "any6d/{tracker}/{object}/pose"
+    namespace: str = "/"
+    node_name: str = "any6d_tracker"
+    depth: int = 5
+
+
+@dataclass(frozen=True)
+class ZenohSinkConfig:
+    tracker_id: str = field(default_factory=default_tracker_id)
+    prefix: str | None = None            # default any6d/<tracker_id>
+    objects: tuple[str, ...] = ()        # declare these publishers up front (else on first pose)
+    status_period_s: float = 1.0         # reliable status sample at most this often (0 = never)
+    event_queue: int = 256               # bounded backlog of reliable samples for the worker
+    ros2: Ros2Config | None = None       # None: no ROS 2 output
+
+    @property
+    def effective_prefix(self) -> str:
+        p = (self.prefix or default_prefix(self.tracker_id)).strip("/")
+        zenoh.KeyExpr(p)  # raises on an invalid key expression
+        if any(c in p for c in "*$?#"):
+            raise ValueError(f"prefix {p!r} must not contain wildcards")
+        return p
+
+
+# --- ROS 2 ---------------------------------------------------------------------------------------
+
+class _RosTopic:
+    __slots__ = ("key", "publisher", "token", "token_key", "gid", "seq")
+
+    def __init__(self, key, publisher, token, token_key, gid):
+        self.key, self.publisher, self.token, self.token_key = key, publisher, token, token_key
+        self.gid, self.seq = gid, 0
+
+
+class _Ros2Output:
+    """PoseStamped publishers on rmw_zenoh keys, plus the node and publisher graph tokens."""
+
+    def __init__(self, session: zenoh.Session, cfg: Ros2Config, tracker_id: str):
+        self.session, self.cfg, self.tracker_id = session, cfg, tracker_id
+        self.zid = str(session.zid())
+        self.namespace = "/" + ros2_cdr.ros_name(cfg.namespace).strip("/")
+        self.node_name = ros2_cdr.ros_name(cfg.node_name).strip("/").replace("/", "_") or "any6d_tracker"
+        self.node_key = ros2_cdr.node_token(cfg.domain_id, self.zid, 0, self.namespace, self.node_name)
+        self.node_token = session.liveliness().declare_token(self.node_key)
+        self.qos = ros2_cdr.qos_keyexpr(ros2_cdr.QOS_RELIABILITY_BEST_EFFORT, cfg.depth)
+        self.topics: dict[str, _RosTopic] = {}
+        self._next_eid = 1
+
+    def topic_name(self, object_name: str) -> str:
+        t = self.cfg.topic.format(tracker=ros2_cdr.ros_name(self.tracker_id),
+                                  object=ros2_cdr.ros_name(object_name))
+        return ros2_cdr.fully_qualified(t, self.namespace)
+
+    def declare(self, object_name: str) -> _RosTopic:
+        fq = self.topic_name(object_name)
+        key = ros2_cdr.topic_key(self.cfg.domain_id, fq)
+        pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
+                                             express=True)
+        tok_key = ros2_cdr.publisher_token(self.cfg.domain_id, self.zid, 0, self._next_eid, self.namespace,
+                                           self.node_name, fq, self.qos)
+        self._next_eid += 1
+        tok = self.session.liveliness().declare_token(tok_key)
+        t = _RosTopic(key, pub, tok, tok_key, ros2_cdr.gid_for(tok_key))
+        self.topics[object_name] = t
+        return t
+
+    def write(self, est: PoseEstimate) -> None:
+        t = self.topics.get(est.object_name) or self.declare(est.object_name)
+        t.seq += 1
+        payload = ros2_cdr.encode_pose_stamped(est.stamp_ns, est.frame_id, est.position, est.quaternion_xyzw)
+        t.publisher.put(payload, attachment=ros2_cdr.pack_attachment(t.seq, time.time_ns(), t.gid))
+
+    def close(self) -> None:
+        for t in self.topics.values():
+            for obj in (t.token, t.publisher):
+                try:
+                    obj.undeclare()
+                except Exception:
+                    pass
+        try:
+            self.node_token.undeclare()
+        except Exception:
+            pass
+        self.topics.clear()
+
+
+# --- the sink ------------------------------------------------------------------------------------
+
+_STOP = object()
+
+
+class ZenohSink:
+    """Sink publishing poses, status and liveliness over Zenoh (see the module docstring).
+
+    Either pass `session` (shared, not closed by the sink) or `settings` (the sink opens and owns a
+    session; default: loopback peer). `write()` never raises and never blocks on the network.
+    """
+
+    def __init__(self, config: ZenohSinkConfig | None = None, settings: ZenohSettings | None = None,
+                 session: zenoh.Session | None = None):
+        self.config = config or ZenohSinkConfig()
+        self.prefix = self.config.effective_prefix
+        self.tracker_id = self.config.tracker_id
+        self._own_session = session is None
+        self.session = session if session is not None else open_session(settings)
+        self._lock = threading.Lock()
+        self._closed = False
+        self._t0 = time.monotonic()
+        self._status: dict[str, Any] = {"state": "STARTING"}
+        self._objects: dict[str, dict[str, Any]] = {}
+        self._pubs: dict[str, Any] = {}
+        self._seq: dict[str, int] = {}
+        self.published = 0
+        self.publish_errors = 0
+        self.events_dropped = 0
+        self.write_ms_max = 0.0
+        self._last_error_log = 0.0
+        try:
+            s = self.session
+            self._events_pub = s.declare_publisher(events_key(self.prefix), encoding=EVENT_ENCODING,
+                                                   congestion_control=zenoh.CongestionControl.BLOCK)
+            self._status_pub = s.declare_publisher(status_key(self.prefix), encoding=STATUS_ENCODING,
+                                                   congestion_control=zenoh.CongestionControl.BLOCK)
+            self._queryable = s.declare_queryable(status_key(self.prefix), self._on_query, complete=True)
+            self._ros2 = _Ros2Output(s, self.config.ros2, self.tracker_id) if self.config.ros2 else None
+            for name in self.config.objects:
+                self._declare(name)
+            self._token = s.liveliness().declare_token(alive_key(self.prefix))
+        except Exception:
+            if self._own_session:
+                self.session.close()
+            raise
+        self._queue: queue.Queue = queue.Queue(maxsize=max(1, self.config.event_queue))
+        self._worker = threading.Thread(target=self._run_worker, name="zenoh-sink", daemon=True)
+        self._worker.start()
+        self._event("start")
+        log.info("zenoh sink: publishing under %s/ (zid %s)", self.prefix, self.session.zid())
+
+    # -- Sink protocol --
+
+    def write(self, est: PoseEstimate, frame=None) -> None:
+        if self._closed:
+            return
+        t0 = time.perf_counter()
+        name = est.object_name
+        try:
+            pub = self._pubs.get(name) or self._declare(name)
+            seq = self._seq[name] = self._seq.get(name, 0) + 1
+            pub.put(encode_pose(est, seq, self.tracker_id))
+            if self._ros2 is not None:
+                self._ros2.write(est)
+            self.published += 1
+        except Exception as e:
+            self._error(f"pose for {name!r} not published: {e}")
+        state = getattr(est.state, "value", str(est.state))
+        with self._lock:
+            o = self._objects.setdefault(name, {"state": None})
+            prev = o["state"]
+            o.update(state=state, confidence=float(est.confidence), seq=self._seq.get(name, 0),
+                     frame_index=int(est.frame_index), stamp_ns=int(est.stamp_ns))
+        if prev != state:
+            self._event("state", object=name, previous=prev, state=state, frame_index=int(est.frame_index),
+                        stamp_ns=int(est.stamp_ns), confidence=float(est.confidence))
+        dt = (time.perf_counter() - t0) * 1e3
+        if dt > self.write_ms_max:
+            self.write_ms_max = dt
+
+    def update_status(self, status: Mapping[str, Any]) -> None:
+        if self._closed:
+            return
+        with self._lock:
+            prev = self._status.get("state")
+            self._status.update(dict(status))
+            changed = self._status.get("state") != prev
+        if changed:
+            self._event("status", state=self._status.get("state"), previous=prev)
+            self._enqueue(self._status_pub, self._status_bytes)
+
+    def close(self) -> None:
+        """Say goodbye (stop event, liveliness token gone), stop the worker, close an owned session."""
+        if self._closed:
+            return
+        with self._lock:
+            self._status["state"] = "STOPPED"
+        self._event("stop")
+        self._closed = True
+        self._enqueue(None, _STOP)
+        self._worker.join(timeout=2.0)
+        for obj in [self._token, self._queryable, self._events_pub, self._status_pub, *self._pubs.values()]:
+            try:
+                obj.undeclare()
+            except Exception:
+                pass
+        if self._ros2 is not None:
+            self._ros2.close()
+        self._pubs.clear()
+        if self._own_session:
+            try:
+                self.session.close()
+            except Exception as e:
+                log.warning("zenoh sink: closing the session failed: %s", e)
+
+    def __enter__(self) -> "ZenohSink":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- status --
+
+    def status(self) -> dict[str, Any]:
+        """The document the status queryable returns."""
+        with self._lock:
+            doc = {"schema": STATUS_SCHEMA, "tracker": self.tracker_id, "prefix": self.prefix,
+                   "zid": str(self.session.zid()), "uptime_s": round(time.monotonic() - self._t0, 3)}
+            doc.update(self._status)
+            doc["objects"] = {k: dict(v) for k, v in self._objects.items()}
+            doc["zenoh"] = {"published": self.published, "publish_errors": self.publish_errors,
+                            "events_dropped": self.events_dropped,
+                            "write_ms_max": round(self.write_ms_max, 4)}
+            if self._ros2 is not None:
+                doc["ros2"] = {"domain_id": self._ros2.cfg.domain_id, "node": self._ros2.node_name,
+                               "topics": {k: self._ros2.topic_name(k) for k in self._ros2.topics}}
+        doc["stamp_ns"] = time.time_ns()
+        return doc
+
+    def _status_bytes(self) -> bytes:
+        return json.dumps(self.status(), separators=(",", ":"), default=str).encode()
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        try:
+            query.reply(status_key(self.prefix), self._status_bytes(), encoding=STATUS_ENCODING)
+        except Exception as e:  # the querier may be gone already
+            log.debug("zenoh sink: status reply failed: %s", e)
+
+    # -- internals --
+
+    def _declare(self, name: str):
+        pub = self.session.declare_publisher(pose_key(self.prefix, name), encoding=POSE_ENCODING,
+                                             congestion_control=zenoh.CongestionControl.DROP, express=True)
+        self._pubs[name] = pub
+        if self._ros2 is not None and name not in self._ros2.topics:
+            self._ros2.declare(name)
+        return pub
+
+    def _event(self, kind: str, **fields) -> None:
+        doc = {"schema": EVENT_SCHEMA, "tracker": self.tracker_id, "event": kind, "wall_ns": time.time_ns(),
+               **fields}
+        self._enqueue(self._events_pub, json.dumps(doc, separators=(",", ":"), default=str).encode())
+
+    def _enqueue(self, publisher, payload) -> None:
+        item = (publisher, payload)
+        try:
+            self._queue.put_nowait(item)
+        except queue.Full:
+            # Keep the newest: drop the oldest pending reliable sample rather than wait.
+            try:
+                self._queue.get_nowait()
+                self.events_dropped += 1
+            except queue.Empty:
+                pass
+            try:
+                self._queue.put_nowait(item)
+            except queue.Full:
+                self.events_dropped += 1
+
+    def _run_worker(self) -> None:
+        period = self.config.status_period_s
+        next_status = time.monotonic() + period if period > 0 else math.inf
+        while True:
+            timeout = max(0.0, next_status - time.monotonic()) if period > 0 else None
+            try:
+                publisher, payload = self._queue.get(timeout=timeout)
+            except queue.Empty:
+                publisher, payload = self._status_pub, self._status_bytes
+            if payload is _STOP:
+                return
+            if publisher is self._status_pub and period > 0:
+                next_status = time.monotonic() + period
+            try:
+                publisher.put(payload() if callable(payload) else payload)
+            except Exception as e:
+                self._error(f"reliable sample not published: {e}")
+
+    def _error(self, msg: str) -> None:
+        self.publish_errors += 1
+        now = time.monotonic()
+        if now - self._last_error_log > 5.0:  # a dead session would otherwise log at frame rate
+            self._last_error_log = now
+            log.warning("zenoh sink: %s (%d errors so far)", msg, self.publish_errors)

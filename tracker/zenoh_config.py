@@ -1,0 +1,225 @@
+"""Zenoh session configuration shared by the tracker's sink, `any6d subscribe`, the client API and the
+bench: safe loopback defaults, the usual `-m/-e/-l/-c` flags, and config files with errors that name
+the offending key.
+
+Default (no flags, no file): peer mode, multicast scouting off, everything on 127.0.0.1. Every process
+listens on the rendezvous port (7447) if it is free, and on a random loopback port otherwise, and
+connects to the rendezvous port; so the first process to start owns the port, the others connect to it
+and gossip finds the rest. No packet leaves the machine. A `zenohd` (or rmw_zenohd) already on 7447 is
+simply the process that owns the port. For several machines use client mode to routers
+(config/router.yaml, `-c config/router.yaml`).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+DEFAULT_PORT = 7447
+MODES = ("peer", "client", "router")
+ROUTER_YAML = Path(__file__).resolve().parent.parent / "config" / "router.yaml"
+
+# Ceiling on how long a DROP put may wait for room in a full transmit queue before dropping
+# (zenoh's default is 1000 us); the tracker's publish call must stay well under 1 ms.
+DROP_WAIT_US = 100
+
+
+class ZenohConfigError(ValueError):
+    """Invalid Zenoh configuration; the message names the file and key."""
+
+
+class ZenohSessionError(RuntimeError):
+    """The Zenoh session could not be opened (e.g. no router reachable in client mode)."""
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    """What the user asked for. Empty `connect`/`listen` mean "the loopback defaults" unless a config
+    file gives its own; flags given explicitly override the file."""
+
+    mode: str | None = None
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    config_file: str | None = None
+    port: int = DEFAULT_PORT
+    overrides: tuple[tuple[str, Any], ...] = field(default=())  # extra (key path, value) pairs
+
+    @staticmethod
+    def loopback(port: int, mode: str = "peer") -> "ZenohSettings":
+        """Peer (or client/router) session on 127.0.0.1:`port` only; what tests use with a free port."""
+        return ZenohSettings(mode=mode, port=port)
+
+    def build(self) -> "zenoh.Config":  # noqa: F821
+        return build_config(self)
+
+    def describe(self) -> str:
+        """One line: mode and endpoints as they will be used."""
+        cfg = build_config(self)
+        parts = [f"mode={_get(cfg, 'mode')}"]
+        if self.config_file:
+            parts.append(f"config={self.config_file}")
+        parts.append("connect=" + ",".join(_get(cfg, "connect/endpoints") or []))
+        listen = _get(cfg, "listen/endpoints")
+        parts.append("listen=" + ",".join(listen if isinstance(listen, list) else []))
+        return " ".join(parts)
+
+
+def _default_connect(s: ZenohSettings) -> tuple[str, ...]:
+    return () if s.mode == "router" else (f"tcp/127.0.0.1:{s.port}",)
+
+
+def _default_listen(s: ZenohSettings) -> tuple[str, ...]:
+    if s.mode == "client":
+        return ()
+    if s.mode == "router":
+        return (f"tcp/127.0.0.1:{s.port}",)
+    return (f"tcp/127.0.0.1:{s.port}", "tcp/127.0.0.1:0")
+
+
+_MSG = re.compile(r'msg: "((?:[^"\\]|\\.)*)"')
+
+
+def _zenoh_message(exc: Exception) -> str:
+    text = str(exc)
+    m = _MSG.search(text)
+    if m:
+        text = m.group(1).encode().decode("unicode_escape")
+    text = re.sub(r"\s+at /\S+:\d+\.?", "", text)
+    text = re.sub(r'^Str\("(.*)"\)$', r"\1", text.strip())
+    return " ".join(text.split())
+
+
+def _flatten(tree: Any, prefix: str = "") -> list[tuple[str, Any]]:
+    if isinstance(tree, dict) and tree:
+        out = []
+        for k, v in tree.items():
+            if not isinstance(k, str) or not k or "/" in k:
+                raise ZenohConfigError(f"invalid key {prefix + str(k)!r}")
+            out += _flatten(v, f"{prefix}{k}/")
+        return out
+    return [(prefix.rstrip("/"), tree)]
+
+
+def _load_file(path: str | Path):
+    """Read a Zenoh config file (.yaml/.yml, .json or .json5) into a zenoh.Config, key by key for
+    YAML/JSON so that an error names the key."""
+    import zenoh
+
+    p = Path(path)
+    if not p.is_file():
+        raise ZenohConfigError(f"zenoh config file not found: {p}")
+    text = p.read_text()
+    if p.suffix == ".json5":
+        try:
+            return zenoh.Config.from_json5(text)
+        except Exception as e:
+            raise ZenohConfigError(f"{p}: {_zenoh_message(e)}") from None
+    try:
+        if p.suffix in (".yaml", ".yml"):
+            import yaml
+            data = yaml.safe_load(text)
+        else:
+            data = json.loads(text)
+    except Exception as e:  # yaml.YAMLError, json.JSONDecodeError
+        raise ZenohConfigError(f"{p}: cannot parse: {' '.join(str(e).split())}") from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ZenohConfigError(f"{p}: top level must be a mapping, got {type(data).__name__}")
+    cfg = zenoh.Config()
+    for key, value in _flatten(data):
+        _insert(cfg, key, value, str(p))
+    return cfg
+
+
+def _insert(cfg, key: str, value: Any, origin: str) -> None:
+    if key == "mode" and value not in MODES:
+        raise ZenohConfigError(f"{origin}: key 'mode': {value!r} is not one of {', '.join(MODES)}")
+    try:
+        cfg.insert_json5(key, json.dumps(value))
+    except Exception as e:
+        raise ZenohConfigError(f"{origin}: key {key!r}: {_zenoh_message(e)}") from None
+
+
+def _get(cfg, key: str) -> Any:
+    return json.loads(cfg.get_json(key))
+
+
+def build_config(settings: ZenohSettings | None = None):
+    """A zenoh.Config from settings: the file first (if any), then the flags on top, then safe
+    defaults for whatever both left unsaid (mode, endpoints, multicast scouting off)."""
+    import zenoh
+
+    s = settings or ZenohSettings()
+    cfg = _load_file(s.config_file) if s.config_file else zenoh.Config()
+    if s.mode is not None:
+        _insert(cfg, "mode", s.mode, "flag -m/--mode")
+    mode = _get(cfg, "mode") or "peer"
+    _insert(cfg, "mode", mode, "defaults")
+    eff = ZenohSettings(mode=mode, port=s.port)
+    if s.connect:
+        _insert(cfg, "connect/endpoints", list(s.connect), "flag -e/--connect")
+    elif not _get(cfg, "connect/endpoints"):
+        _insert(cfg, "connect/endpoints", list(_default_connect(eff)), "defaults")
+    if s.listen:
+        _insert(cfg, "listen/endpoints", list(s.listen), "flag -l/--listen")
+    elif not isinstance(_get(cfg, "listen/endpoints"), list):
+        _insert(cfg, "listen/endpoints", list(_default_listen(eff)), "defaults")
+        if mode == "peer" and _get(cfg, "listen/exit_on_failure") is None:
+            # The rendezvous port is usually owned by whoever started first; not an error.
+            _insert(cfg, "listen/exit_on_failure", False, "defaults")
+    if _get(cfg, "scouting/multicast/enabled") is None:
+        _insert(cfg, "scouting/multicast/enabled", False, "defaults")
+    drop_wait = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"
+    if _get(cfg, drop_wait) == 1000:  # zenoh's default: left unsaid
+        _insert(cfg, drop_wait, DROP_WAIT_US, "defaults")
+    for key, value in s.overrides:
+        _insert(cfg, key, value, "override")
+    return cfg
+
+
+def open_session(settings: ZenohSettings | None = None):
+    """Open a Zenoh session; failures become ZenohSessionError with the settings in the message."""
+    import zenoh
+
+    s = settings or ZenohSettings()
+    cfg = build_config(s)
+    try:
+        return zenoh.open(cfg)
+    except Exception as e:
+        hint = ""
+        if _get(cfg, "mode") == "client":
+            hint = " (client mode needs a reachable zenohd router: is it running, is the endpoint right?)"
+        raise ZenohSessionError(f"cannot open zenoh session [{s.describe()}]: {_zenoh_message(e)}{hint}") from None
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser, short: bool = True) -> argparse.ArgumentParser:
+    """Add the zenoh examples' flags: -m/--mode, -e/--connect, -l/--listen, -c/--config (long forms
+    only with short=False, for commands whose short flags mean something else)."""
+    g = parser.add_argument_group("zenoh")
+
+    def names(letter: str, long: str) -> list[str]:
+        return [f"-{letter}", long] if short else [long]
+
+    g.add_argument(*names("m", "--mode"), choices=MODES, default=None,
+                   help="zenoh mode (default: peer; client for a zenohd router)")
+    g.add_argument(*names("e", "--connect"), action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable)")
+    g.add_argument(*names("l", "--listen"), action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to listen on (repeatable)")
+    g.add_argument(*names("c", "--zenoh-config" if not short else "--config"), dest="zenoh_config", default=None, metavar="FILE",
+                   help="zenoh config file (.yaml/.json5), e.g. config/router.yaml")
+    g.add_argument("--zenoh-port", type=int, default=DEFAULT_PORT, metavar="PORT",
+                   help=f"loopback rendezvous port for the default peer setup (default {DEFAULT_PORT})")
+    return parser
+
+
+def settings_from_args(args: argparse.Namespace) -> ZenohSettings:
+    return ZenohSettings(mode=getattr(args, "mode", None),
+                         connect=tuple(getattr(args, "connect", None) or ()),
+                         listen=tuple(getattr(args, "listen", None) or ()),
+                         config_file=getattr(args, "zenoh_config", None),
+                         port=int(getattr(args, "zenoh_port", DEFAULT_PORT) or DEFAULT_PORT))

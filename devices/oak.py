@@ -544,6 +544,7 @@ class OakSource(SourceBase):
                 link = self._factory(self._link_config)
             except Exception as e:
                 if not (is_link_fault(e) or isinstance(e, RuntimeError)):
+                    self._closed = True
                     raise SourceError(f"OAK reconnection failed on a non-link error: {type(e).__name__}: {e}") from e
                 log.warning("OAK reconnection attempt %d/%d failed: %s", attempt, cfg.reconnect_attempts, e)
                 last = e

@@ -269,12 +269,19 @@ def read_native_gt(root: str | Path) -> GroundTruth:
             w, h = intr.get("width"), intr.get("height")
         if meta.get("depth_units", "mm") == "m":
             scale = 1.0
+        scale = float(meta.get("depth_scale_m", scale))
     inst = []
     for index, stamp, objs in F.read_gt_jsonl(root / "gt.jsonl"):
         dp = root / "depth" / f"{index:06d}.png"
         for name, T in objs.items():
             inst.append(GtInstance((None, index), name, T, K, w, h, stamp, dp if dp.is_file() else None, scale))
-    return GroundTruth("native", root, inst)
+    gt = GroundTruth("native", root, inst)
+    # tracker/sim.py recordings carry their object's mesh.
+    if (root / "object.glb").is_file() and len(gt.object_names) == 1:
+        from tracker.object_model import load_mesh
+        name = gt.object_names[0]
+        gt.objects[name] = object_from_mesh(name, load_mesh(root / "object.glb", units="m"))
+    return gt
 
 
 def read_ycbineoat(root: str | Path, object_name: str | None = None) -> GroundTruth:
@@ -327,7 +334,7 @@ def _bop_root_for(scene: Path) -> Path | None:
 def read_bop(path: str | Path, with_models: bool = True) -> GroundTruth:
     """A BOP dataset root, split folder, one scene folder or a single-frame folder (camera.json + rgb.png).
 
-    Keys are (scene_id, im_id); with one scene the sequence is None so pose logs of a replayed scene match.
+    Keys are (scene_id, im_id), scene_id None where the folder name is not a number.
     Models come from the dataset's models/ folder when there is one.
     """
     path = Path(path)
@@ -336,8 +343,7 @@ def read_bop(path: str | Path, with_models: bool = True) -> GroundTruth:
         raise ValueError(f"{path}: no BOP scene (scene_gt.json) found")
     inst = []
     for sdir in scenes:
-        sid = int(sdir.name) if sdir.name.isdigit() else None
-        seq = sid if len(scenes) > 1 else None
+        seq = int(sdir.name) if sdir.name.isdigit() else None
         gts = F.read_bop_scene_gt(sdir / "scene_gt.json")
         info = F.read_bop_scene_gt_info(sdir / "scene_gt_info.json") if (sdir / "scene_gt_info.json").is_file() else {}
         size = _bop_image_size(sdir)
@@ -520,7 +526,11 @@ def match(gt: GroundTruth, estimates: Sequence[Estimate], lost_as_missing: bool 
     notes = []
     seqs = gt.sequences
     est_seqs = {e.key[0] for e in estimates}
-    drop_seq = est_seqs == {None} and len(seqs) == 1
+    # One sequence on each side: pair them whatever their ids (a replayed scene's log has none).
+    drop_seq = len(est_seqs) == 1 and len(seqs) == 1
+    if drop_seq and None not in est_seqs and None not in seqs and est_seqs != set(seqs):
+        notes.append(f"estimates of sequence {next(iter(est_seqs))} scored against ground truth of "
+                     f"sequence {seqs[0]}")
     if est_seqs == {None} and len(seqs) > 1:
         raise ValueError(f"the pose log has no scene/sequence ids but the ground truth has {len(seqs)} "
                          "sequences; point --gt at one of them")

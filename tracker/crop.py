@@ -41,6 +41,18 @@ def crop_observed(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, windows: np
     return rgb_c, xyz, dep_c > 0, Ks
 
 
+def crop_depth(depth: np.ndarray, K: np.ndarray, windows: np.ndarray, S: int):
+    """Depth-only crops: (None, xyz N,S,S,3, valid N,S,S, Ks) like crop_observed without colour."""
+    dep_c = np.zeros((len(windows), S, S), np.float32)
+    for i, (x0, y0, w, h) in enumerate(windows):
+        a = w / S
+        M = np.array([[a, 0.0, x0 - 0.5 + 0.5 * a], [0.0, h / S, y0 - 0.5 + 0.5 * h / S]])
+        dep_c[i] = cv2.warpAffine(depth, M, (S, S), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                                  borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    Ks = np.stack([window_K(K, w, (S, S)) for w in windows])
+    return None, depth_to_xyz(dep_c, Ks), dep_c > 0, Ks
+
+
 def depth_to_xyz(depth: np.ndarray, Ks: np.ndarray) -> np.ndarray:
     """N,H,W depth and N,3,3 intrinsics -> N,H,W,3 camera-frame points."""
     n, h, w = depth.shape

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from tracker.crop import crop_observed, crop_windows
+from tracker.crop import crop_depth, crop_windows
 from tracker.geometry import rotvec_to_mat
 from tracker.render import Renderer, default_renderer
 
@@ -36,6 +36,7 @@ class IcpConfig:
     ball_frac: float = 0.9      # observed points farther than this x diameter from the centre are ignored
     huber_m: float = 0.005
     min_pairs: int = 30
+    max_points: int = 1200
 
 
 def point_to_plane_step(src: np.ndarray, dst: np.ndarray, normals: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -55,7 +56,7 @@ def icp(model, depth: np.ndarray, K: np.ndarray, T_init: np.ndarray, cfg: IcpCon
     diam = model.diameter
     T = np.array(T_init, dtype=np.float64, copy=True)
     win = crop_windows(T[None], K, diam, cfg.crop_scale)
-    ren = renderer.render(model.mesh, T, K, window=win, size=(cfg.S * 2, cfg.S * 2),
+    ren = renderer.render(model.mesh, T, K, window=win, size=(cfg.S, cfg.S),
                           image_size=(depth.shape[1], depth.shape[0]))
     m = ren.mask[0]
     if m.sum() < cfg.min_pairs:
@@ -63,12 +64,15 @@ def icp(model, depth: np.ndarray, K: np.ndarray, T_init: np.ndarray, cfg: IcpCon
     # model samples expressed in the object frame, so re-posing them needs no re-render
     pts_cam = ren.xyz[0][m].astype(np.float64)
     nrm_cam = ren.normals[0][m].astype(np.float64)
+    if len(pts_cam) > cfg.max_points:
+        sel = np.random.default_rng(0).choice(len(pts_cam), cfg.max_points, replace=False)
+        pts_cam, nrm_cam = pts_cam[sel], nrm_cam[sel]
     R0, t0 = T[:3, :3], T[:3, 3]
     pts_obj = (pts_cam - t0) @ R0
     nrm_obj = nrm_cam @ R0
     dmask = depth if obs_mask is None else np.where(obs_mask, depth, 0).astype(np.float32)
     big = crop_windows(T[None], K, diam, cfg.crop_scale * 1.3)
-    _, oxyz, ovalid, _ = crop_observed(np.zeros((*depth.shape, 3), np.uint8), dmask, K, big, cfg.S * 2)
+    _, oxyz, ovalid, _ = crop_depth(dmask, K, big, int(cfg.S * 1.5))
     obs = oxyz[0][ovalid[0]].astype(np.float64)
     obs = obs[np.linalg.norm(obs - t0, axis=1) < cfg.ball_frac * diam]
     if len(obs) < cfg.min_pairs:

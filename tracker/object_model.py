@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -84,15 +85,31 @@ class ObjectModel:
     provenance: dict[str, Any] = field(default_factory=dict)
     T_anchor: np.ndarray | None = None  # T_cam_obj of the anchor frame, when registered
 
-    @property
+    @cached_property
     def extents(self) -> np.ndarray:
         return np.asarray(self.mesh.extents, dtype=np.float64)
 
-    @property
-    def diameter(self) -> float:
-        return float(_diameter(self.mesh))
+    @cached_property
+    def hull_points(self) -> np.ndarray:
+        """Convex-hull vertices (subsampled when huge): they bound every extent of the mesh."""
+        return _hull_points(self.mesh)
 
-    @property
+    @cached_property
+    def diameter(self) -> float:
+        from scipy.spatial.distance import pdist
+        v = self.hull_points
+        return float(pdist(v).max()) if len(v) > 1 else 0.0
+
+    def scaled(self, scale) -> "ObjectModel":
+        """This model with its mesh scaled per axis; the hull is reused (affine maps keep hulls)."""
+        s = np.broadcast_to(np.asarray(scale, dtype=np.float64), (3,))
+        m = self.mesh.copy()
+        m.vertices = m.vertices * s
+        out = replace(self, mesh=m)
+        out.__dict__["hull_points"] = self.hull_points * s
+        return out
+
+    @cached_property
     def radius(self) -> float:
         return 0.5 * self.diameter
 
@@ -133,12 +150,15 @@ class ObjectModel:
                    provenance=info.get("provenance", {}), T_anchor=None if T is None else np.asarray(T, float))
 
 
-def _diameter(mesh: trimesh.Trimesh) -> float:
-    v = np.asarray(mesh.convex_hull.vertices if len(mesh.vertices) > 2000 else mesh.vertices)
-    if len(v) > 3000:
-        v = v[np.random.default_rng(0).choice(len(v), 3000, replace=False)]
-    d2 = np.max(np.sum((v[:, None, :] - v[None, :, :]) ** 2, axis=-1))
-    return float(np.sqrt(d2))
+def _hull_points(mesh: trimesh.Trimesh) -> np.ndarray:
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    try:
+        v = np.asarray(mesh.convex_hull.vertices, dtype=np.float64)
+    except Exception:  # qhull fails on degenerate input; all vertices still bound the answer
+        pass
+    if len(v) > 1500:
+        v = v[np.random.default_rng(0).choice(len(v), 1500, replace=False)]
+    return v
 
 
 def ycb_mesh_path(name: str) -> Path:

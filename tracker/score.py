@@ -6,7 +6,9 @@ Inside the crop the rendered object is compared with the observation pixel by pi
 - visibility: enough consistent pixels, relative to the rendered silhouette;
 - normals: observed normals (from depth gradients) agree with rendered ones;
 - colour: zero-mean normalised cross-correlation of intensity over consistent pixels (light-invariant).
-confidence = depth_ratio * visibility * (0.5 + 0.25 * normal + 0.25 * colour).
+- separation: just outside the silhouette, the observed surface does not continue at the same depth.
+confidence = depth_ratio * visibility * (0.2 + 0.15 normal + 0.65 colour') * (0.4 + 0.6 separation),
+with colour' = clip((ncc - 0.1) / 0.5, 0, 1).
 """
 from __future__ import annotations
 
@@ -37,6 +39,7 @@ class Score:
     colour: float
     rendered_px: int
     consistent_px: int
+    separation: float = 1.0
 
 
 def score_poses(model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np.ndarray,
@@ -90,5 +93,16 @@ def _score_one(r_depth, r_nrm, r_rgb, r_mask, o_xyz, o_rgb, o_valid, tau, cfg: S
     a, b = g_obs - g_obs.mean(), g_ren - g_ren.mean()
     den = np.sqrt((a * a).sum() * (b * b).sum())
     colour = float(np.clip((a * b).sum() / den, 0.0, 1.0)) if den > 1e-6 else 0.5
-    conf = depth_ratio * visibility * (0.5 + 0.25 * normal + 0.25 * colour)
-    return Score(float(conf), float(depth_ratio), float(visibility), normal, colour, n_ren, n_con)
+    # just outside the silhouette the observation should step away (background) or towards us
+    # (occluder); a surface that continues at the same depth means the model sits inside a bigger one
+    ring = cv2.dilate(r_mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    ring &= ~r_mask & o_valid
+    if ring.sum() >= 10:
+        near_d = cv2.dilate(np.where(r_mask, r_depth, 0).astype(np.float32), np.ones((5, 5), np.uint8))
+        cont = np.abs(d_obs[ring] - near_d[ring]) < tau * 0.5
+        separation = 1.0 - float(cont.mean())
+    else:
+        separation = 1.0
+    colour_f = float(np.clip((colour - 0.1) / 0.5, 0.0, 1.0))
+    conf = depth_ratio * visibility * (0.2 + 0.15 * normal + 0.65 * colour_f) * (0.4 + 0.6 * separation)
+    return Score(float(conf), float(depth_ratio), float(visibility), normal, colour, n_ren, n_con, separation)

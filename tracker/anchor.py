@@ -1,0 +1,333 @@
+"""One-time anchor registration (Any6D object alignment) and single-frame pose estimation.
+
+register(): anchor RGB-D + mask + shape source -> metric ObjectModel and the anchor pose.
+  1. anchor cloud: masked depth, statistical outlier removal;
+  2. coarse: oriented boxes of the cloud and of the mesh; the 24 proper axis permutations/signs,
+     each with an isotropic scale from the two axes the camera sees in full, ranked by box IoU; the
+     object centre from the oriented box, pushed back along the view ray by the hidden depth;
+  3. fine: hypotheses (top coarse rotations x in-plane turns) refined by the ONNX refiner, picked by
+     the absolute render-and-compare score times silhouette IoU with the anchor mask;
+  4. size: per-axis scales sampled in [0.6, 1.4], each refined and scored, the best kept;
+  5. final refine (refiner + point-to-plane polish).
+estimate(): a registered model in a new frame (with a mask): hypotheses from viewpoints around the
+  object centre, refined and scored the same way; also the relative pose anchor -> query.
+"""
+from __future__ import annotations
+
+import itertools
+import logging
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import trimesh
+
+from tracker.crop import crop_windows
+from tracker.geometry import backproject, inv_T, make_T, relative_pose, rotvec_to_mat
+from tracker.icp import IcpConfig, icp
+from tracker.masks import MaskError
+from tracker.object_model import MeshError, ObjectModel
+from tracker.refiner import Refiner
+from tracker.render import Renderer, default_renderer
+from tracker.score import ScoreConfig, score_poses
+from tracker.shape import Shape, ShapeSource, remove_outliers
+
+log = logging.getLogger(__name__)
+
+
+class RegistrationError(ValueError):
+    """Registration cannot proceed: bad mask, no depth on the object, degenerate mesh."""
+
+
+@dataclass(frozen=True)
+class RegisterConfig:
+    min_valid_px: int = 100
+    coarse_keep: int = 6
+    inplane_deg: tuple[float, ...] = (0.0, 90.0, 180.0, 270.0)
+    refine_iters: int = 3
+    top_polish: int = 3
+    size_samples: int = 12
+    size_range: tuple[float, float] = (0.6, 1.4)
+    size_rounds: int = 2
+    use_axis_alignment: bool = True
+    use_size_refinement: bool = True
+    use_refiner: bool = True
+    use_icp: bool = True
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Registration:
+    model: ObjectModel
+    T_cam_obj: np.ndarray
+    confidence: float
+    scale: np.ndarray
+    timings_s: dict = field(default_factory=dict)
+
+
+# ------------------------------------------------------------------------------------ helpers
+
+def check_anchor(depth: np.ndarray, mask: np.ndarray, min_valid: int) -> None:
+    if mask is None:
+        raise RegistrationError("registration needs a mask (or a box or click to make one)")
+    if mask.shape != depth.shape:
+        raise RegistrationError(f"mask is {mask.shape[1]}x{mask.shape[0]} but the frame is "
+                                f"{depth.shape[1]}x{depth.shape[0]}")
+    if not mask.any():
+        raise RegistrationError("the mask is empty")
+    valid = int((mask & (depth > 0) & np.isfinite(depth)).sum())
+    if valid == 0:
+        raise RegistrationError("the anchor has no depth on the object (every masked depth pixel is 0 or NaN)")
+    if valid < min_valid:
+        raise RegistrationError(f"only {valid} valid depth pixels inside the mask; need at least {min_valid}")
+
+
+def anchor_cloud(depth: np.ndarray, K: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    m = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    m &= (depth > 0) & np.isfinite(depth)
+    if m.sum() < 30:
+        m = mask & (depth > 0) & np.isfinite(depth)
+    pts = backproject(np.nan_to_num(depth), K)[m].astype(np.float64)
+    if len(pts) > 20000:
+        pts = pts[np.random.default_rng(0).choice(len(pts), 20000, replace=False)]
+    return pts[remove_outliers(pts)]
+
+
+def proper_rotations() -> list[np.ndarray]:
+    """The 24 signed permutation matrices with determinant +1."""
+    out = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1, -1), repeat=3):
+            P = np.zeros((3, 3))
+            for i, j in enumerate(perm):
+                P[i, j] = signs[i]
+            if np.linalg.det(P) > 0:
+                out.append(P)
+    return out
+
+
+def oriented_box(pts: np.ndarray):
+    """(R_world_box, centre, extents) of the points' minimum-volume oriented box."""
+    to_origin, ext = trimesh.bounds.oriented_bounds(pts)
+    T = np.linalg.inv(to_origin)
+    return T[:3, :3], T[:3, 3], np.asarray(ext, float)
+
+
+def box_iou(ea: np.ndarray, eb: np.ndarray, offset: np.ndarray) -> float:
+    lo = np.maximum(-ea / 2, offset - eb / 2)
+    hi = np.minimum(ea / 2, offset + eb / 2)
+    inter = float(np.prod(np.clip(hi - lo, 0, None)))
+    return inter / (np.prod(ea) + np.prod(eb) - inter + 1e-12)
+
+
+def coarse_alignment(cloud: np.ndarray, mesh: trimesh.Trimesh, metric: bool, use_axis_alignment: bool = True):
+    """Ranked (iou, R_cam_obj, t, scale) candidates from oriented boxes and box IoU over 24 rotations."""
+    Ra, ca, ea = oriented_box(cloud)
+    to_m, em = trimesh.bounds.oriented_bounds(mesh)
+    R_box_mesh = to_m[:3, :3]
+    c_mesh = -R_box_mesh.T @ to_m[:3, 3]   # mesh-frame centre of its box
+    em = np.asarray(em, float)
+    ray = ca / np.linalg.norm(ca)
+    view_axis = int(np.argmax(np.abs(Ra.T @ ray)))  # anchor box axis the camera looks along
+    seen = [i for i in range(3) if i != view_axis]
+    cands = []
+    rots = proper_rotations() if use_axis_alignment else [np.eye(3)]
+    for P in rots:
+        e_perm = np.abs(P) @ em                     # mesh box extents in anchor-box axes
+        if metric:
+            s = 1.0
+        else:
+            s = float(np.exp(np.mean(np.log(ea[seen] / e_perm[seen]))))
+        eb = s * e_perm
+        # the camera sees the front face: align front faces, let the hidden depth extend away
+        ea_full = ea.copy()
+        ea_full[view_axis] = max(ea[view_axis], eb[view_axis])
+        off = np.zeros(3)
+        sign = np.sign((Ra.T @ ray)[view_axis])
+        shift_a = (ea_full[view_axis] - ea[view_axis]) / 2
+        off[view_axis] = 0.0
+        iou = box_iou(ea_full, eb, off)
+        centre_a = ca + Ra[:, view_axis] * sign * shift_a
+        R = Ra @ P @ R_box_mesh
+        t = centre_a - s * (R @ c_mesh)
+        cands.append((iou, R, t, s))
+    cands.sort(key=lambda c: -c[0])
+    return cands
+
+
+def mask_iou(model: ObjectModel, T: np.ndarray, mask: np.ndarray, K: np.ndarray, renderer: Renderer,
+             S: int = 64) -> np.ndarray:
+    """Silhouette IoU of the model at each pose with the given mask, compared in each pose's crop."""
+    win = crop_windows(T, K, model.diameter, 1.5)
+    ren = renderer.render(model.mesh, T, K, window=win, size=(S, S), image_size=(mask.shape[1], mask.shape[0]))
+    out = np.zeros(len(T))
+    m8 = mask.astype(np.uint8)
+    for i, (x0, y0, w, h) in enumerate(win):
+        M = np.array([[w / S, 0, x0 - 0.5 + 0.5 * w / S], [0, h / S, y0 - 0.5 + 0.5 * h / S]])
+        obs = cv2.warpAffine(m8, M, (S, S), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP) > 0
+        r = ren.mask[i]
+        out[i] = (r & obs).sum() / max((r | obs).sum(), 1)
+    return out
+
+
+class Aligner:
+    """Refines and scores pose hypotheses for one frame: shared by register, estimate and recovery."""
+
+    def __init__(self, refiner: Refiner | None, renderer: Renderer | None = None, use_icp: bool = True):
+        self.refiner = refiner
+        self.renderer = renderer or (refiner.renderer if refiner is not None else default_renderer())
+        self.use_icp = use_icp
+
+    def refine(self, model, rgb, depth, K, T: np.ndarray, iters: int, mask=None) -> np.ndarray:
+        if self.refiner is not None and iters > 0:
+            T = self.refiner.refine(model, rgb, depth, K, T, iterations=iters)
+        return T
+
+    def polish(self, model, depth, K, T: np.ndarray, mask=None) -> np.ndarray:
+        if not self.use_icp:
+            return T
+        return np.stack([icp(model, depth, K, t, IcpConfig(), self.renderer, obs_mask=mask).T for t in T])
+
+    def score(self, model, rgb, depth, K, T: np.ndarray, mask=None) -> np.ndarray:
+        sc = np.array([s.confidence for s in score_poses(model, rgb, depth, K, T, ScoreConfig(), self.renderer)])
+        if mask is not None:
+            sc = sc * mask_iou(model, T, mask, K, self.renderer)
+        return sc
+
+    def best(self, model, rgb, depth, K, T: np.ndarray, iters: int, top: int, mask=None):
+        """Refine all, polish the top ones, return (best pose, its score, all scores)."""
+        T = self.refine(model, rgb, depth, K, T, iters, mask)
+        sc = self.score(model, rgb, depth, K, T, mask)
+        order = np.argsort(-sc)[:top]
+        Tp = self.polish(model, depth, K, T[order], mask)
+        if self.refiner is not None:
+            Tp = self.refine(model, rgb, depth, K, Tp, 1, mask)
+            Tp = self.polish(model, depth, K, Tp, mask)
+        sp = self.score(model, rgb, depth, K, Tp, mask)
+        k = int(np.argmax(sp))
+        return Tp[k], float(sp[k]), sp
+
+
+def _inplane(R: np.ndarray, t: np.ndarray, angles_deg) -> list[np.ndarray]:
+    ray = t / np.linalg.norm(t)
+    return [make_T(rotvec_to_mat(ray * np.radians(a)) @ R, t) for a in angles_deg]
+
+
+# ------------------------------------------------------------------------------------ register
+
+def register(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.ndarray, shape_source: ShapeSource,
+             refiner: Refiner | None, cfg: RegisterConfig = RegisterConfig(), name: str | None = None,
+             stamp_ns: int = 0) -> Registration:
+    t_start = time.perf_counter()
+    times = {}
+    check_anchor(depth, mask, cfg.min_valid_px)
+    depth = np.where(np.isfinite(depth), depth, 0).astype(np.float32)
+    cloud = anchor_cloud(depth, K, mask)
+    if len(cloud) < 30:
+        raise RegistrationError("the anchor cloud has fewer than 30 points after outlier removal")
+    try:
+        shape: Shape = shape_source.build(rgb, depth, K, mask)
+    except MeshError as e:
+        raise RegistrationError(str(e)) from None
+    times["shape"] = time.perf_counter() - t_start
+    aligner = Aligner(refiner if cfg.use_refiner else None, use_icp=cfg.use_icp)
+    obj_name = name or shape.name
+    prov = {"shape_source": shape.kind, "anchor_stamp_ns": int(stamp_ns)}
+    if shape.kind == "depth":
+        model = ObjectModel(obj_name, shape.mesh, provenance=prov)
+        T = aligner.polish(model, depth, K, shape.T_cam_obj[None], mask)[0]
+        conf = float(aligner.score(model, rgb, depth, K, T[None], mask)[0])
+        times["total"] = time.perf_counter() - t_start
+        return Registration(ObjectModel(obj_name, shape.mesh, provenance=prov, T_anchor=T), T, conf, np.ones(3), times)
+
+    t0 = time.perf_counter()
+    cands = coarse_alignment(cloud, shape.mesh, shape.metric, cfg.use_axis_alignment)
+    times["coarse"] = time.perf_counter() - t0
+    s0 = cands[0][3]
+    base = ObjectModel(obj_name, shape.mesh, provenance=prov)
+    model = base.scaled(s0)
+    hyps = []
+    for iou, R, t, s in cands[: cfg.coarse_keep]:
+        # candidates share s0's mesh; rescale their translation offset accordingly
+        hyps += _inplane(R, t, cfg.inplane_deg if cfg.use_axis_alignment else (0.0,))
+    t0 = time.perf_counter()
+    T, conf, _ = aligner.best(model, rgb, depth, K, np.stack(hyps), cfg.refine_iters, cfg.top_polish, mask)
+    times["fine"] = time.perf_counter() - t0
+    scale = np.full(3, s0)
+    if not shape.metric and cfg.use_size_refinement:
+        t0 = time.perf_counter()
+        rng = np.random.default_rng(cfg.seed)
+        lo, hi = cfg.size_range
+        cur = np.ones(3)
+        for rnd in range(cfg.size_rounds):
+            width = (hi - lo) / 2 / (1 + 2 * rnd)
+            samples = [cur] + [np.clip(cur * rng.uniform(1 - width, 1 + width, 3), lo, hi)
+                               for _ in range(cfg.size_samples - 1)]
+            best = (conf, cur, T)
+            for f in samples[1:]:
+                m = base.scaled(s0 * f)
+                Tf = aligner.refine(m, rgb, depth, K, T[None], 1)
+                Tf = aligner.polish(m, depth, K, Tf, mask)
+                sf = float(aligner.score(m, rgb, depth, K, Tf, mask)[0])
+                if sf > best[0]:
+                    best = (sf, f, Tf[0])
+            conf, cur, T = best
+        scale = s0 * cur
+        model = base.scaled(scale)
+        times["size"] = time.perf_counter() - t0
+    T = aligner.refine(model, rgb, depth, K, T[None], 2)
+    T = aligner.polish(model, depth, K, T, mask)[0]
+    conf = float(aligner.score(model, rgb, depth, K, T[None], mask)[0])
+    prov["scale"] = np.asarray(scale).tolist()
+    times["total"] = time.perf_counter() - t_start
+    model = ObjectModel(obj_name, model.mesh, provenance=prov, T_anchor=T)
+    return Registration(model, T, conf, np.asarray(scale), times)
+
+
+# ------------------------------------------------------------------------------------ estimate
+
+def viewpoint_rotations(n: int, inplane: int, rng_seed: int = 0) -> list[np.ndarray]:
+    """Rotations R_cam_obj covering the sphere: n Fibonacci viewpoints x `inplane` turns."""
+    from tracker.geometry import look_at
+    out = []
+    k = np.arange(n) + 0.5
+    phi = np.arccos(1 - 2 * k / n)
+    theta = np.pi * (1 + 5 ** 0.5) * k
+    dirs = np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], 1)
+    for d in dirs:
+        R_co = look_at(d, np.zeros(3))   # camera at d looking at the origin: rows are camera axes in obj frame
+        for a in np.linspace(0, 2 * np.pi, inplane, endpoint=False):
+            out.append(rotvec_to_mat([0, 0, a]) @ R_co)
+    return out
+
+
+@dataclass(frozen=True)
+class EstimateConfig:
+    viewpoints: int = 24
+    inplane: int = 4
+    refine_iters: int = 3
+    top_polish: int = 4
+
+
+def estimate(model: ObjectModel, rgb, depth, K, mask: np.ndarray, refiner: Refiner | None,
+             cfg: EstimateConfig = EstimateConfig(), use_icp: bool = True):
+    """(T_cam_obj, confidence) of a registered model in a frame, from the object's mask there."""
+    check_anchor(depth, mask, 30)
+    depth = np.where(np.isfinite(depth), depth, 0).astype(np.float32)
+    cloud = anchor_cloud(depth, K, mask)
+    if len(cloud) < 10:
+        raise RegistrationError("the query has too little depth inside the mask")
+    c = np.median(cloud, axis=0)
+    ray = c / np.linalg.norm(c)
+    t = c + ray * model.radius * 0.5  # the centre sits behind the visible surface
+    hyps = np.stack([make_T(R, t) for R in viewpoint_rotations(cfg.viewpoints, cfg.inplane)])
+    aligner = Aligner(refiner, use_icp=use_icp)
+    T, conf, _ = aligner.best(model, rgb, depth, K, hyps, cfg.refine_iters, cfg.top_polish, mask)
+    return T, conf
+
+
+def relative_anchor_to_query(model: ObjectModel, T_query: np.ndarray) -> np.ndarray:
+    if model.T_anchor is None:
+        raise RegistrationError("the model has no anchor pose (was it registered?)")
+    return relative_pose(model.T_anchor, T_query)

@@ -1,0 +1,157 @@
+"""Shape sources for registration: where the object's geometry comes from.
+
+- `mesh:PATH`  a mesh of unknown scale and frame (e.g. image-to-3D output); normalised to [-1, 1].
+- `cad:PATH`   a metric model; size estimation is skipped.
+- `depth`      a closed, coloured mesh built from the anchor frame alone: the masked depth as a front
+               surface, the hidden side mirrored through a plane at the silhouette depth, side walls
+               stitched along the mask outline. Limits: the back is a guess (a mirror of the front), so
+               thin, concave or strongly asymmetric objects come out wrong behind; the model covers only
+               what the anchor sees; depth noise becomes geometry.
+New sources (a local image-to-3D model, say) implement the ShapeSource protocol.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import cv2
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from tracker.geometry import backproject
+from tracker.object_model import MeshError, check_mesh, load_mesh
+
+
+@dataclass(frozen=True)
+class Shape:
+    """Geometry for registration. metric: true size known. T_cam_obj: anchor pose when it is known."""
+
+    name: str
+    mesh: trimesh.Trimesh
+    metric: bool
+    kind: str
+    T_cam_obj: np.ndarray | None = None
+
+
+class ShapeSource(Protocol):
+    def build(self, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.ndarray) -> Shape: ...
+
+
+def normalise(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """Centre at the bounding-box centre and scale the largest extent to 2 (the [-1, 1] cube)."""
+    m = mesh.copy()
+    m.vertices = m.vertices - m.bounds.mean(axis=0)
+    m.vertices = m.vertices * (2.0 / float(np.max(m.extents)))
+    return m
+
+
+@dataclass(frozen=True)
+class MeshShape:
+    path: str
+
+    def build(self, rgb, depth, K, mask) -> Shape:
+        mesh = load_mesh(self.path, units="m", max_faces=500_000)
+        if len(mesh.faces) > 60_000:
+            mesh = _decimate(mesh, 60_000)
+        return Shape(Path(self.path).stem, normalise(mesh), False, "mesh")
+
+
+@dataclass(frozen=True)
+class CadShape:
+    path: str
+    units: str = "auto"
+
+    def build(self, rgb, depth, K, mask) -> Shape:
+        mesh = load_mesh(self.path, units=self.units)
+        mesh.vertices = mesh.vertices - mesh.bounds.mean(axis=0)
+        return Shape(Path(self.path).stem, mesh, True, "cad")
+
+
+def _decimate(mesh: trimesh.Trimesh, faces: int) -> trimesh.Trimesh:
+    try:
+        return mesh.simplify_quadric_decimation(face_count=faces)
+    except Exception:  # the optional decimation backend is missing: keep the full mesh
+        return mesh
+
+
+def remove_outliers(pts: np.ndarray, k: int = 16, std_ratio: float = 2.0) -> np.ndarray:
+    """Statistical outlier removal: drop points whose mean k-NN distance is far above the average."""
+    if len(pts) <= k + 1:
+        return np.ones(len(pts), bool)
+    d, _ = cKDTree(pts).query(pts, k=k + 1)
+    md = d[:, 1:].mean(axis=1)
+    return md < md.mean() + std_ratio * md.std()
+
+
+@dataclass(frozen=True)
+class DepthShape:
+    """Closed mesh from the anchor's masked depth (see the module docstring for its limits)."""
+
+    step: int = 2
+    name: str = "object"
+
+    def build(self, rgb, depth, K, mask) -> Shape:
+        h, w = depth.shape
+        m = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        m &= (depth > 0) & np.isfinite(depth)
+        xyz = backproject(np.nan_to_num(depth), K).astype(np.float64)
+        ys, xs = np.nonzero(m)
+        if len(xs) < 50:
+            raise MeshError("depth shape: fewer than 50 valid depth pixels inside the mask")
+        keep = remove_outliers(xyz[ys, xs])
+        m[ys[~keep], xs[~keep]] = False
+        s = max(1, int(self.step if len(xs) < 40_000 else np.sqrt(len(xs) / 10_000)))
+        grid = m[::s, ::s]
+        gxyz = xyz[::s, ::s]
+        gh, gw = grid.shape
+        ids = -np.ones((gh, gw), np.int64)
+        ids[grid] = np.arange(grid.sum())
+        front = gxyz[grid]
+        col = rgb[::s, ::s][grid]
+        a, b, c, d = ids[:-1, :-1], ids[:-1, 1:], ids[1:, :-1], ids[1:, 1:]
+        z = gxyz[..., 2]
+        jump = 0.03
+        zc = [z[:-1, :-1], z[:-1, 1:], z[1:, :-1], z[1:, 1:]]
+        smooth = (np.max(zc, axis=0) - np.min(zc, axis=0)) < jump
+        full = (a >= 0) & (b >= 0) & (c >= 0) & (d >= 0) & smooth
+        tris = np.concatenate([np.stack([a[full], c[full], b[full]], 1), np.stack([b[full], c[full], d[full]], 1)])
+        if len(tris) < 10:
+            raise MeshError("depth shape: the masked depth is too sparse to triangulate")
+        # mirror plane: perpendicular to the view ray, at the depth of the silhouette rim
+        centre = front.mean(axis=0)
+        v = centre / np.linalg.norm(centre)
+        along = front @ v
+        surf = trimesh.Trimesh(front, tris, process=False)
+        be = surf.edges[trimesh.grouping.group_rows(surf.edges_sorted, require_count=1)]
+        rim_vid = np.unique(be.ravel())
+        plane = float(np.median(along[rim_vid])) if len(rim_vid) else float(np.percentile(along, 90))
+        plane = max(plane, float(np.percentile(along, 60)))
+        back = front + (2 * np.maximum(plane - along, 0.0) + 1e-3)[:, None] * v
+        n = len(front)
+        verts = np.concatenate([front, back])
+        faces = [tris, tris[:, ::-1] + n]
+        faces.append(np.stack([be[:, 0], be[:, 1], be[:, 1] + n], 1))
+        faces.append(np.stack([be[:, 0], be[:, 1] + n, be[:, 0] + n], 1))
+        colors = np.concatenate([col, col])
+        mesh = trimesh.Trimesh(verts, np.concatenate(faces), process=False,
+                               vertex_colors=np.c_[colors, np.full(len(colors), 255)].astype(np.uint8))
+        trimesh.repair.fix_normals(mesh)
+        to_origin, _ = trimesh.bounds.oriented_bounds(mesh)
+        mesh.apply_transform(to_origin)
+        check_mesh(mesh, "depth shape")
+        T = np.linalg.inv(to_origin)
+        return Shape(self.name, mesh, True, "depth", T)
+
+
+def parse_shape(spec: str) -> ShapeSource:
+    """'mesh:PATH' | 'cad:PATH' | 'depth'."""
+    kind, _, arg = spec.partition(":")
+    if kind == "mesh" and arg:
+        return MeshShape(arg)
+    if kind == "cad" and arg:
+        return CadShape(arg)
+    if kind == "depth":
+        return DepthShape()
+    raise ValueError(f"unknown shape source {spec!r}: use mesh:PATH, cad:PATH or depth")

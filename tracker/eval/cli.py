@@ -255,15 +255,22 @@ def write_report(res: EvalResult, out: Path, title: str, run: str, gt: str) -> l
                         "" if r.confidence is None else f"{r.confidence:.4f}", r.state or ""])
     files.append(out / "per_instance.csv")
     summary = {"auc": res.auc, "objects": res.objects, "mean": res.mean, "notes": res.notes}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n")
+    (out / "summary.json").write_text(json.dumps(_finite(summary), indent=2, allow_nan=False) + "\n")
     files.append(out / "summary.json")
     return files + plots
 
 
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    raise TypeError(type(o))
+def _finite(o):
+    """JSON-safe copy: numpy scalars to Python, NaN/inf to null."""
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite(v) for v in o]
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (float, np.floating)):
+        return float(o) if math.isfinite(o) else None
+    return o
 
 
 # ----------------------------------------------------------------------------------------- plots

@@ -20,7 +20,7 @@ import time
 from typing import Callable, Iterator
 
 from tracker.sinks.zenoh import PoseMessage, SchemaError, decode_pose, prefix_of, watch_key
-from tracker.zenoh_config import ZenohSettings, open_session
+from tracker.zenoh_config import ZenohSettings, close_session, open_session
 
 log = logging.getLogger(__name__)
 
@@ -164,7 +164,7 @@ class PoseClient:
             except Exception:
                 pass
         if self._own_session:
-            self.session.close()
+            close_session(self.session)
 
     def __enter__(self) -> "PoseClient":
         return self

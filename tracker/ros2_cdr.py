@@ -112,9 +112,10 @@ def mangle(name: str) -> str:
     return name.replace("/", "%")
 
 
-def topic_key(domain_id: int, fq_topic: str) -> str:
+def topic_key(domain_id: int, fq_topic: str, dds_type: str = POSE_STAMPED_DDS_TYPE,
+              type_hash: str = POSE_STAMPED_HASH) -> str:
     """Data key expression: `<domain>/<topic without outer slashes>/<dds type>/<type hash>`."""
-    return f"{domain_id}/{fq_topic.strip('/')}/{POSE_STAMPED_DDS_TYPE}/{POSE_STAMPED_HASH}"
+    return f"{domain_id}/{fq_topic.strip('/')}/{dds_type}/{type_hash}"
 
 
 def qos_keyexpr(reliability: int | None = QOS_RELIABILITY_BEST_EFFORT, depth: int | None = 5) -> str:
@@ -133,10 +134,11 @@ def node_token(domain_id: int, zid: str, node_id: int, namespace: str, node_name
 
 
 def publisher_token(domain_id: int, zid: str, node_id: int, entity_id: int, namespace: str,
-                    node_name: str, fq_topic: str, qos: str, enclave: str = "/") -> str:
+                    node_name: str, fq_topic: str, qos: str, enclave: str = "/",
+                    dds_type: str = POSE_STAMPED_DDS_TYPE, type_hash: str = POSE_STAMPED_HASH) -> str:
     """`@ros2_lv/<domain>/<zid>/<nid>/<eid>/MP/<enclave>/<ns>/<node>/<topic>/<type>/<hash>/<qos>`."""
     return (f"@ros2_lv/{domain_id}/{zid}/{node_id}/{entity_id}/MP/{mangle(enclave)}/{mangle(namespace)}/"
-            f"{mangle(node_name)}/{mangle(fq_topic)}/{POSE_STAMPED_DDS_TYPE}/{POSE_STAMPED_HASH}/{qos}")
+            f"{mangle(node_name)}/{mangle(fq_topic)}/{dds_type}/{type_hash}/{qos}")
 
 
 def gid_for(token_key: str) -> bytes:

@@ -23,8 +23,14 @@ MODES = ("peer", "client", "router")
 ROUTER_YAML = Path(__file__).resolve().parent.parent / "config" / "router.yaml"
 
 # Ceiling on how long a DROP put may wait for room in a full transmit queue before dropping
-# (zenoh's default is 1000 us); the tracker's publish call must stay well under 1 ms.
-DROP_WAIT_US = 100
+# (zenoh's default is 1000 us); the tracker's publish call must stay under 1 ms.
+DROP_WAIT_US = 200
+# Transmit queue depth (batches) for data priority; zenoh's default of 2 overflows when one frame's
+# 5+ express samples (one batch each) arrive faster than the tx thread gets CPU, and DROP then drops.
+DATA_QUEUE_BATCHES = 16
+
+
+CLOSE_TIMEOUT_S = 10.0  # zenoh's own bound on Session.close() with an unresponsive peer
 
 
 class ZenohConfigError(ValueError):
@@ -176,6 +182,9 @@ def build_config(settings: ZenohSettings | None = None):
     drop_wait = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"
     if _get(cfg, drop_wait) == 1000:  # zenoh's default: left unsaid
         _insert(cfg, drop_wait, DROP_WAIT_US, "defaults")
+    queue_key = "transport/link/tx/queue/size/data"
+    if _get(cfg, queue_key) == 2:  # zenoh's default: left unsaid
+        _insert(cfg, queue_key, DATA_QUEUE_BATCHES, "defaults")
     for key, value in s.overrides:
         _insert(cfg, key, value, "override")
     return cfg
@@ -188,12 +197,79 @@ def open_session(settings: ZenohSettings | None = None):
     s = settings or ZenohSettings()
     cfg = build_config(s)
     try:
-        return zenoh.open(cfg)
+        session = zenoh.open(cfg)
     except Exception as e:
         hint = ""
         if _get(cfg, "mode") == "client":
             hint = " (client mode needs a reachable zenohd router: is it running, is the endpoint right?)"
         raise ZenohSessionError(f"cannot open zenoh session [{s.describe()}]: {_zenoh_message(e)}{hint}") from None
+    _track(session)
+    return session
+
+
+_open_sessions: list = []
+
+
+def _track(session) -> None:
+    # A session still open when the interpreter finalizes can hang the exit for ever (seen with a
+    # client whose router had gone), so whatever the caller forgot is closed at exit.
+    import atexit
+
+    if not _open_sessions:
+        atexit.register(_close_forgotten)
+    _open_sessions[:] = [x for x in _open_sessions if not x.is_closed()]
+    _open_sessions.append(session)
+
+
+def _close_forgotten() -> None:
+    for session in _open_sessions:
+        if not session.is_closed():
+            close_session(session)
+    _join_pending_closes()
+
+
+_pending_closes: list = []
+
+
+def _join_pending_closes() -> None:
+    # A close thread that returns to Python after interpreter finalization has begun aborts the
+    # process (Rust frames cannot be unwound by the thread exit), so wait for them at exit.
+    for t in _pending_closes:
+        t.join(CLOSE_TIMEOUT_S + 1.0)
+
+
+def close_session(session, timeout: float = 1.0) -> bool:
+    """Close a session without letting an unresponsive peer hold the caller: zenoh waits up to 10 s
+    for a frozen peer before giving up, so the close runs on its own thread and we wait at most
+    `timeout`. Returns False (and logs) when the close is left to finish in the background; process
+    exit then waits for it."""
+    import atexit
+    import logging
+    import threading
+
+    errors: list[Exception] = []
+
+    def _close() -> None:
+        try:
+            session.close()
+        except Exception as e:  # e.g. "close operation timed out"
+            errors.append(e)
+
+    t = threading.Thread(target=_close, name="zenoh-close", daemon=True)
+    t.start()
+    t.join(timeout)
+    log = logging.getLogger(__name__)
+    if t.is_alive():
+        if not _pending_closes:
+            atexit.register(_join_pending_closes)
+        _pending_closes.append(t)
+        log.warning("zenoh: session close still waiting on an unresponsive peer after %.1f s; "
+                    "finishing in the background (exit may wait up to %.0f s)", timeout, CLOSE_TIMEOUT_S)
+        return False
+    if errors:
+        log.warning("zenoh: session close: %s", _zenoh_message(errors[0]))
+        return False
+    return True
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser, short: bool = True) -> argparse.ArgumentParser:

@@ -18,8 +18,8 @@ import queue
 import sys
 import time
 
-from tracker.zenoh_config import ZenohConfigError, ZenohSessionError, add_zenoh_arguments, open_session, \
-    settings_from_args
+from tracker.zenoh_config import ZenohConfigError, ZenohSessionError, add_zenoh_arguments, close_session, \
+    open_session, settings_from_args
 
 _WINDOW_S = 2.0
 
@@ -188,7 +188,7 @@ def run(args) -> int:
     finally:
         if client is not None:
             client.close()
-        session.close()
+        close_session(session)
     if args.count is not None and got < args.count:
         print(f"any6d subscribe: got {got} of {args.count} poses", file=sys.stderr)
         return 1

@@ -29,7 +29,7 @@ import zenoh
 
 from tracker import ros2_cdr
 from tracker.types import PoseEstimate
-from tracker.zenoh_config import ZenohSettings, open_session
+from tracker.zenoh_config import ZenohSettings, close_session, open_session
 
 log = logging.getLogger(__name__)
 
@@ -102,8 +102,33 @@ def _finite_list(values, n: int, what: str) -> list[float]:
     return out
 
 
+def _quat_xyzw(R) -> list[float]:
+    """Unit quaternion (x, y, z, w), w >= 0, of a rotation matrix given as nested lists. Plain floats
+    because scipy's Rotation costs ~90 us a call, most of a 200 Hz frame's publish budget."""
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R
+    tr = m00 + m11 + m22
+    # Shepperd: divide by the largest of 4w^2, 4x^2, 4y^2, 4z^2 for numerical stability.
+    if tr >= m00 and tr >= m11 and tr >= m22:
+        s = 2.0 * math.sqrt(max(1.0 + tr, 1e-300))
+        q = [(m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s, 0.25 * s]
+    elif m00 >= m11 and m00 >= m22:
+        s = 2.0 * math.sqrt(max(1.0 + m00 - m11 - m22, 1e-300))
+        q = [0.25 * s, (m01 + m10) / s, (m02 + m20) / s, (m21 - m12) / s]
+    elif m11 >= m22:
+        s = 2.0 * math.sqrt(max(1.0 + m11 - m00 - m22, 1e-300))
+        q = [(m01 + m10) / s, 0.25 * s, (m12 + m21) / s, (m02 - m20) / s]
+    else:
+        s = 2.0 * math.sqrt(max(1.0 + m22 - m00 - m11, 1e-300))
+        q = [(m02 + m20) / s, (m12 + m21) / s, 0.25 * s, (m10 - m01) / s]
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if q[3] < 0:
+        n = -n
+    return [q[0] / n, q[1] / n, q[2] / n, q[3] / n]
+
+
 def pose_document(est: PoseEstimate, seq: int, tracker_id: str, sent_ns: int | None = None) -> dict:
     """The any6d.pose/1 document for one estimate."""
+    T = est.T_cam_obj.tolist()
     return {
         "schema": POSE_SCHEMA,
         "tracker": tracker_id,
@@ -112,8 +137,8 @@ def pose_document(est: PoseEstimate, seq: int, tracker_id: str, sent_ns: int | N
         "stamp_ns": int(est.stamp_ns),
         "frame_index": int(est.frame_index),
         "frame_id": est.frame_id,
-        "position": [float(v) for v in est.position],
-        "orientation": [float(v) for v in est.quaternion_xyzw],
+        "position": [T[0][3], T[1][3], T[2][3]],
+        "orientation": _quat_xyzw([row[:3] for row in T[:3]]),
         "size": [float(v) for v in est.size_m],
         "confidence": float(est.confidence),
         "state": getattr(est.state, "value", str(est.state)),
@@ -338,7 +363,7 @@ class ZenohSink:
             self._token = s.liveliness().declare_token(alive_key(self.prefix))
         except Exception:
             if self._own_session:
-                self.session.close()
+                close_session(self.session)
             raise
         self._queue: queue.Queue = queue.Queue(maxsize=max(1, self.config.event_queue))
         self._worker = threading.Thread(target=self._run_worker, name="zenoh-sink", daemon=True)
@@ -395,7 +420,8 @@ class ZenohSink:
         self._event("stop")
         self._closed = True
         self._enqueue(None, _STOP)
-        self._worker.join(timeout=2.0)
+        # The goodbye is best effort: a BLOCK put to a frozen peer may hold the worker for seconds.
+        self._worker.join(timeout=0.5)
         for obj in [self._token, self._queryable, self._events_pub, self._status_pub, *self._pubs.values()]:
             try:
                 obj.undeclare()
@@ -405,10 +431,7 @@ class ZenohSink:
             self._ros2.close()
         self._pubs.clear()
         if self._own_session:
-            try:
-                self.session.close()
-            except Exception as e:
-                log.warning("zenoh sink: closing the session failed: %s", e)
+            close_session(self.session)
 
     def __enter__(self) -> "ZenohSink":
         return self

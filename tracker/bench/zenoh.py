@@ -78,7 +78,7 @@ def publisher_main(argv: list[str]) -> int:
     p.add_argument("--tracker-id", default=TRACKER_ID)
     p.add_argument("--objects", default=",".join(OBJECTS[:2]))
     p.add_argument("--rate", type=float, default=30.0)
-    p.add_argument("--seconds", type=float, default=None)
+    p.add_argument("--seconds", type=float, default=120.0, help="hard stop, so a lost child cannot linger")
     p.add_argument("--count", type=int, default=None)
     p.add_argument("--ros2", action="store_true")
     p.add_argument("--status-period", type=float, default=1.0)
@@ -94,9 +94,9 @@ def publisher_main(argv: list[str]) -> int:
     print(json.dumps({"ready": True, "zid": str(sink.session.zid()), "prefix": sink.prefix}), flush=True)
     period = 1.0 / a.rate
     t_next = time.perf_counter()
-    end = None if a.seconds is None else time.monotonic() + a.seconds
+    end = time.monotonic() + a.seconds
     n = 0
-    while not stop.is_set() and (a.count is None or n < a.count) and (end is None or time.monotonic() < end):
+    while not stop.is_set() and (a.count is None or n < a.count) and time.monotonic() < end:
         for i, name in enumerate(names):
             sink.write(synthetic_estimate(i, name, n))
         n += 1
@@ -147,6 +147,62 @@ def subscriber_main(argv: list[str]) -> int:
     sys.stdout.write(json.dumps({"rows": out}) + "\n")
     sys.stdout.flush()
     return 0
+
+
+def router_main(argv: list[str]) -> int:
+    """A Zenoh router in Python (what CI uses instead of zenohd): loopback only, until SIGTERM."""
+    from tracker.zenoh_config import open_session
+
+    p = argparse.ArgumentParser(prog="tracker.bench.zenoh router")
+    p.add_argument("--port", type=int, required=True)
+    p.add_argument("--seconds", type=float, default=120.0, help="hard stop, so a lost child cannot linger")
+    a = p.parse_args(argv)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    session = open_session(ZenohSettings(mode="router", port=a.port))
+    print(json.dumps({"ready": True, "zid": str(session.zid())}), flush=True)
+    stop.wait(a.seconds)
+    session.close()
+    return 0
+
+
+def start_child(role: str, argv: list[str], ready_timeout: float = 30.0) -> tuple[subprocess.Popen, dict]:
+    """Start `python -m tracker.bench.zenoh <role> ...` and wait for its JSON ready line."""
+    import select
+
+    env = dict(os.environ)
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    proc = subprocess.Popen([sys.executable, "-m", "tracker.bench.zenoh", role, *argv], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env)
+    ready, _, _ = select.select([proc.stdout], [], [], ready_timeout)
+    line = proc.stdout.readline() if ready else ""
+    try:
+        info = json.loads(line)
+    except ValueError:
+        proc.kill()
+        _, err = proc.communicate(timeout=10)
+        raise RuntimeError(f"{role} child did not start: {line!r} {err[-2000:]}") from None
+    return proc, info
+
+
+def stop_child(proc: subprocess.Popen, timeout: float = 15.0) -> tuple[int, dict | None, str]:
+    """SIGTERM a child, wait; returns (returncode, its last JSON line or None, stderr)."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+    last = None
+    for line in reversed(out.strip().splitlines()):
+        try:
+            last = json.loads(line)
+            break
+        except ValueError:
+            continue
+    return proc.returncode, last, err
 
 
 # --- the bench -----------------------------------------------------------------------------------
@@ -334,5 +390,7 @@ if __name__ == "__main__":
         sys.exit(publisher_main(rest))
     if role == "sub":
         sys.exit(subscriber_main(rest))
-    print("usage: python -m tracker.bench.zenoh pub|sub [options]  (or: any6d bench zenoh)", file=sys.stderr)
+    if role == "router":
+        sys.exit(router_main(rest))
+    print("usage: python -m tracker.bench.zenoh pub|sub|router [options]  (or: any6d bench zenoh)", file=sys.stderr)
     sys.exit(2)

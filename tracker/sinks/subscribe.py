@@ -22,6 +22,7 @@ from tracker.zenoh_config import ZenohConfigError, ZenohSessionError, add_zenoh_
     open_session, settings_from_args
 
 _WINDOW_S = 2.0
+_BLOCK_END = "=" * 40  # ends each table refresh when stdout is not a terminal
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -177,10 +178,10 @@ def run(args) -> int:
                 if sys.stdout.isatty():
                     sys.stdout.write("\x1b[H\x1b[2J" + text + "\n")
                 else:
-                    sys.stdout.write(text + "\n\n")
+                    sys.stdout.write(text + "\n" + _BLOCK_END + "\n")
                 sys.stdout.flush()
         if not as_json:
-            sys.stdout.write(_table(stats, alive, status, events, time.monotonic()) + "\n")
+            sys.stdout.write(_table(stats, alive, status, events, time.monotonic()) + "\n" + _BLOCK_END + "\n")
         for s in side:
             s.undeclare()
     except KeyboardInterrupt:

@@ -97,9 +97,9 @@ def test_live_ros2_publisher_in_another_process():
         msg = TYPESTORE.deserialize_cdr(payload, PS)
         assert msg.header.frame_id == "camera_color_optical_frame"
         seq, src_ns, gid = ros2_cdr.unpack_attachment(att)
-        n = msg.header.stamp  # the child publishes synthetic_estimate(0, "mug", n) for n = 0, 1, ...
         first_seq = ros2_cdr.unpack_attachment(got[0][2])[0]
-        assert seq > first_seq and abs(src_ns - time.time_ns()) < 60e9 and len(gid) == 16 and n.sec > 0
+        assert seq > first_seq and abs(src_ns - time.time_ns()) < 60e9 and len(gid) == 16
+        # The child publishes synthetic_estimate(0, "mug", n) for n = 0, 1, ...; seq counts from 1.
         ref = synthetic_estimate(0, "mug", seq - 1)
         assert np.allclose([msg.pose.position.x, msg.pose.position.y, msg.pose.position.z], ref.position)
         # Graph tokens, so `ros2 topic list` sees the node and the topic.

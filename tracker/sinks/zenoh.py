@@ -341,7 +341,9 @@ class ZenohSink:
         self._lock = threading.Lock()
         self._closed = False
         self._t0 = time.monotonic()
-        self._status: dict[str, Any] = {"state": "STARTING"}
+        # Every status document carries these keys; the pipeline's update_status() fills them in.
+        self._status: dict[str, Any] = {"state": "STARTING", "fps": None, "drops": None, "latency_ms": None,
+                                        "device": None, "model": None}
         self._objects: dict[str, dict[str, Any]] = {}
         self._pubs: dict[str, Any] = {}
         self._seq: dict[str, int] = {}

@@ -467,10 +467,11 @@ def read_pose_jsonl(path: str | Path) -> list[Estimate]:
             T = np.asarray(T, dtype=np.float64)
             if T.shape != (4, 4) or not np.all(np.isfinite(T)):
                 raise ValueError(f"{path}: line {lineno}: T_cam_obj must be a finite 4x4 nested list")
-        scene = d.get("scene_id")
-        out.append(Estimate((scene, int(d["frame_index"])), str(d.get("object", "object")), T,
-                            float(d.get("confidence", 1.0) if d.get("confidence") is not None else 1.0),
-                            d.get("stamp_ns"), d.get("state"), d.get("latency_ms", None) and d["latency_ms"] / 1e3))
+        conf = d.get("confidence")
+        lat = d.get("latency_ms")
+        out.append(Estimate((d.get("scene_id"), int(d["frame_index"])), str(d.get("object", "object")), T,
+                            1.0 if conf is None else float(conf), d.get("stamp_ns"), d.get("state"),
+                            None if lat is None else float(lat) / 1e3))
     return out
 
 

@@ -24,11 +24,11 @@ net:
   rot_max: 0.7
   trans_max: 0.7
 train:
-  epochs: 12
-  batch: 128
-  lr: 0.002
+  epochs: 30
+  batch: 64
+  lr: 0.001
   weight_decay: 0.0001
-  max_minutes: 55
+  max_minutes: 65
   threads: 0
   val_fraction: 0.03
   seed: 0

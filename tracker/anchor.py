@@ -47,6 +47,9 @@ class RegisterConfig:
     inplane_deg: tuple[float, ...] = (0.0, 90.0, 180.0, 270.0)
     refine_iters: int = 3
     top_polish: int = 3
+    viewpoints: int = 20
+    viewpoint_inplane: int = 4
+    triage: int = 16
     size_samples: int = 12
     size_range: tuple[float, float] = (0.6, 1.4)
     size_rounds: int = 2
@@ -184,10 +187,11 @@ class Aligner:
             T = self.refiner.refine(model, rgb, depth, K, T, iterations=iters)
         return T
 
-    def polish(self, model, depth, K, T: np.ndarray, mask=None) -> np.ndarray:
+    def polish(self, model, depth, K, T: np.ndarray, mask=None, iterations: int = 12) -> np.ndarray:
         if not self.use_icp:
             return T
-        return np.stack([icp(model, depth, K, t, IcpConfig(), self.renderer, obs_mask=mask).T for t in T])
+        cfg = IcpConfig(iterations=iterations)
+        return np.stack([icp(model, depth, K, t, cfg, self.renderer, obs_mask=mask).T for t in T])
 
     def score(self, model, rgb, depth, K, T: np.ndarray, mask=None) -> np.ndarray:
         sc = np.array([s.confidence for s in score_poses(model, rgb, depth, K, T, ScoreConfig(), self.renderer)])
@@ -195,18 +199,41 @@ class Aligner:
             sc = sc * mask_iou(model, T, mask, K, self.renderer)
         return sc
 
-    def best(self, model, rgb, depth, K, T: np.ndarray, iters: int, top: int, mask=None):
-        """Refine all, polish the top ones, return (best pose, its score, all scores)."""
+    def best(self, model, rgb, depth, K, T: np.ndarray, iters: int, top: int, mask=None, triage: int = 16):
+        """Triage by score, refine and polish the survivors, return (best pose, its score, their scores)."""
+        if len(T) > triage:
+            # a quick ICP first: raw hypotheses a few degrees off all score alike
+            T = self.polish(model, depth, K, T, mask, iterations=5)
+            sc = self.score(model, rgb, depth, K, T, mask)
+            T = T[np.argsort(-sc)[:triage]]
         T = self.refine(model, rgb, depth, K, T, iters, mask)
+        T = self.polish(model, depth, K, T, mask)
         sc = self.score(model, rgb, depth, K, T, mask)
         order = np.argsort(-sc)[:top]
-        Tp = self.polish(model, depth, K, T[order], mask)
+        Tp = T[order]
         if self.refiner is not None:
             Tp = self.refine(model, rgb, depth, K, Tp, 1, mask)
-            Tp = self.polish(model, depth, K, Tp, mask)
+        Tp = self.polish(model, depth, K, Tp, mask)
         sp = self.score(model, rgb, depth, K, Tp, mask)
         k = int(np.argmax(sp))
-        return Tp[k], float(sp[k]), sp
+        T_best, s_best = self.local_search(model, rgb, depth, K, Tp[k], float(sp[k]), mask)
+        return T_best, s_best, sp
+
+    def local_search(self, model, rgb, depth, K, T: np.ndarray, s: float, mask=None,
+                     steps_deg=(20.0, 8.0, 3.0), n: int = 12, seed: int = 0):
+        """Coarse-to-fine random rotations about the object centre, ICP-polished and kept when the
+        score (which sees colour, so resolves turns about a symmetry axis) improves."""
+        rng = np.random.default_rng(seed)
+        for step in steps_deg:
+            axes = rng.normal(size=(n, 3))
+            axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+            H = np.stack([make_T(rotvec_to_mat(a * np.radians(step)) @ T[:3, :3], T[:3, 3]) for a in axes])
+            H = self.polish(model, depth, K, H, mask)
+            sc = self.score(model, rgb, depth, K, H, mask)
+            k = int(np.argmax(sc))
+            if sc[k] > s:
+                T, s = H[k], float(sc[k])
+        return T, s
 
 
 def _inplane(R: np.ndarray, t: np.ndarray, angles_deg) -> list[np.ndarray]:
@@ -249,10 +276,14 @@ def register(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.ndarray
     model = base.scaled(s0)
     hyps = []
     for iou, R, t, s in cands[: cfg.coarse_keep]:
-        # candidates share s0's mesh; rescale their translation offset accordingly
         hyps += _inplane(R, t, cfg.inplane_deg if cfg.use_axis_alignment else (0.0,))
+    if cfg.viewpoints and cfg.use_axis_alignment:
+        # boxes close to cubes leave the axis assignment ambiguous: add viewpoints around the centre
+        t_c = cands[0][2]
+        hyps += [make_T(R, t_c) for R in viewpoint_rotations(cfg.viewpoints, cfg.viewpoint_inplane)]
     t0 = time.perf_counter()
-    T, conf, _ = aligner.best(model, rgb, depth, K, np.stack(hyps), cfg.refine_iters, cfg.top_polish, mask)
+    T, conf, _ = aligner.best(model, rgb, depth, K, np.stack(hyps), cfg.refine_iters, cfg.top_polish, mask,
+                              cfg.triage)
     times["fine"] = time.perf_counter() - t0
     scale = np.full(3, s0)
     if not shape.metric and cfg.use_size_refinement:

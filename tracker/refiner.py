@@ -116,7 +116,7 @@ class Refiner:
 
     def build_inputs(self, model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np.ndarray):
         """(rendered, observed) N,C,S,S for poses T, plus the render output (for scoring)."""
-        S, diam = self.S, model.diameter
+        S, diam = self.S, 2.0 * box_radius(model)
         t0 = time.perf_counter()
         win = crop_windows(T, K, diam, self.contract.crop_scale)
         ren = self.renderer.render(model.mesh, T, K, window=win, size=(S, S),
@@ -124,8 +124,8 @@ class Refiner:
         t1 = time.perf_counter()
         o_rgb, o_xyz, o_valid, _ = crop_observed(rgb, depth, K, win, S)
         t_h = T[:, :3, 3]
-        rendered = make_input(ren.rgb, ren.xyz, ren.mask, t_h, model.radius)
-        observed = make_input(o_rgb, o_xyz, o_valid, t_h, model.radius)
+        rendered = make_input(ren.rgb, ren.xyz, ren.mask, t_h, diam / 2)
+        observed = make_input(o_rgb, o_xyz, o_valid, t_h, diam / 2)
         t2 = time.perf_counter()
         self.timings["render"] += t1 - t0
         self.timings["crop"] += t2 - t1
@@ -143,8 +143,13 @@ class Refiner:
             t0 = time.perf_counter()
             rot, trans = self.infer(rendered, observed)
             self.timings["infer"] += time.perf_counter() - t0
-            T = apply_update(T, rot, trans, model.radius)
+            T = apply_update(T, rot, trans, box_radius(model))
         return T[0] if single else T
+
+
+def box_radius(model) -> float:
+    """The refiner's length unit: half the diagonal of the mesh's axis-aligned box (as in training)."""
+    return 0.5 * float(np.linalg.norm(model.extents))
 
 
 def apply_update(T: np.ndarray, rot: np.ndarray, trans: np.ndarray, radius: float) -> np.ndarray:

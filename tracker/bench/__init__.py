@@ -9,7 +9,7 @@ import pkgutil
 def _names() -> list[str]:
     import tracker.bench as pkg
     return sorted(m.name for m in pkgutil.iter_modules(pkg.__path__) if not m.name.startswith("_")
-                  and m.name != "common")
+                  and m.name not in ("common",))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -172,7 +172,7 @@ def train(net: RefinerNet, data: ShardData, cfg: TrainConfig, log_path: Path | N
             loss.backward()
             opt.step()
             step += 1
-            run_l += float(loss) * len(rot)
+            run_l += float(loss.detach()) * len(rot)
             run_n += len(rot)
             if (time.time() - t0) / 60 > cfg.max_minutes:
                 stop = True

@@ -1,0 +1,139 @@
+"""Refiner accuracy and latency on held-out meshes: the stage (refiner then ICP), each part alone, wide inits, real LM-O."""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tracker.bench.common import emit, latency
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--model", default=None, help="ONNX refiner (default models/refiner.onnx)")
+    p.add_argument("--cases", type=int, default=8, help="cases per object")
+    p.add_argument("--objects", type=int, default=12, help="held-out YCB objects (plus 3 unseen procedural)")
+    p.add_argument("--iters", type=int, default=3, help="refiner iterations in the stage")
+    p.add_argument("--lmo", default=None, help="path of the real LM-O frame (../shared/data/real/lmo_scene2_frame3)")
+    p.add_argument("--seed", type=int, default=0)
+
+
+def _errors(T, T_gt):
+    from tracker.geometry import rotation_error_deg
+    return rotation_error_deg(T[:3, :3], T_gt[:3, :3]), float(np.linalg.norm(T[:3, 3] - T_gt[:3, 3]) * 1000)
+
+
+def _summary(errs: list, per_obj: dict | None = None) -> dict:
+    e = np.asarray(errs, float).reshape(-1, 2)
+    ok = (e[:, 0] <= 5) & (e[:, 1] <= 5)
+    out = {"median_rot_deg": float(np.median(e[:, 0])), "median_trans_mm": float(np.median(e[:, 1])),
+           "success_5deg_5mm": float(ok.mean()), "n": int(len(e))}
+    if per_obj is not None:
+        out["per_object"] = {k: _summary(v) for k, v in per_obj.items()}
+    return out
+
+
+def run(args) -> int:
+    from tracker.bench._scenes import make_scene, perturb
+    from tracker.icp import icp
+    from tracker.meshes import HELDOUT_SEED0, HELDOUT_YCB, textured_shape, textured_ycb
+    from tracker.object_model import ObjectModel
+    from tracker.refiner import Refiner
+    from tracker.render import Renderer
+
+    rng = np.random.default_rng(args.seed)
+    renderer = Renderer()
+    refiner = Refiner(args.model, renderer=renderer)
+    objects = [(n, textured_ycb(n, seed=7)) for n in HELDOUT_YCB[: args.objects]]
+    objects += [(f"{k}_{HELDOUT_SEED0 + i}", textured_shape(k, HELDOUT_SEED0 + i))
+                for i, k in enumerate(("bottle", "superquadric", "blob"))]
+    methods = ("stage", "refiner_only", "icp", "stage_wide", "icp_wide")
+    errs = {m: [] for m in methods}
+    per = {m: {} for m in methods}
+    stage_ms = []
+    occl = []
+    for name, mesh in objects:
+        model = ObjectModel(name, mesh)
+        d = model.diameter
+        for _ in range(args.cases):
+            sc = make_scene(mesh, rng, renderer)
+            occl.append(sc.occlusion)
+            inits = {"n": perturb(rng, sc.T_gt, 15.0, 0.1 * d), "w": perturb(rng, sc.T_gt, 30.0, 0.2 * d)}
+            for m in methods:
+                T0 = inits["w" if m.endswith("wide") else "n"]
+                t = time.perf_counter()
+                if m.startswith("stage"):
+                    T = refiner.refine(model, sc.rgb, sc.depth, sc.K, T0, iterations=args.iters)
+                    T = icp(model, sc.depth, sc.K, T, renderer=renderer).T
+                    if m == "stage":
+                        stage_ms.append((time.perf_counter() - t) * 1e3)
+                elif m == "refiner_only":
+                    T = refiner.refine(model, sc.rgb, sc.depth, sc.K, T0, iterations=5)
+                else:
+                    T = icp(model, sc.depth, sc.K, T0, renderer=renderer).T
+                e = _errors(T, sc.T_gt)
+                errs[m].append(e)
+                per[m].setdefault(name, []).append(e)
+    results = {
+        "heldout": _summary(errs["stage"], per["stage"]),
+        "refiner_only": _summary(errs["refiner_only"], per["refiner_only"]),
+        "icp": _summary(errs["icp"], per["icp"]),
+        "heldout_wide": _summary(errs["stage_wide"], per["stage_wide"]),
+        "icp_wide": _summary(errs["icp_wide"], per["icp_wide"]),
+        "stage_ms_per_hypothesis": latency(stage_ms),
+    }
+    # network latency at batch 1 and 32 on the configured threads
+    S, C = refiner.S, refiner.contract.C
+    for b in (1, 32):
+        x = np.random.default_rng(0).random((b, C, S, S), dtype=np.float32)
+        for _ in range(5):
+            refiner.infer(x, x)
+        ts = []
+        for _ in range(60 if b == 1 else 15):
+            t = time.perf_counter()
+            refiner.infer(x, x)
+            ts.append((time.perf_counter() - t) * 1e3)
+        results[f"latency_b{b}"] = {"latency_ms": latency(ts), "per_pair_ms": float(np.median(ts)) / b}
+    if args.lmo:
+        results["lmo_real"] = lmo(args.lmo, refiner, renderer, args.iters, rng)
+    cfg = {"model": str(refiner.path), "S": S, "cases_per_object": args.cases, "objects": [n for n, _ in objects],
+           "occlusion_range": [0.2, 0.4], "occlusion_mean": float(np.mean(occl)), "init": "15 deg / 0.1 diameter",
+           "init_wide": "30 deg / 0.2 diameter", "stage": f"refiner x{args.iters} + point-to-plane ICP",
+           "threads": refiner.session.get_session_options().intra_op_num_threads}
+    emit("refiner", cfg, results, args.json_path)
+    return 0
+
+
+def lmo(path: str, refiner, renderer, iters: int, rng) -> dict:
+    """ADD after the stage on the real LM-O frame, from 10 deg / 15 mm off the ground truth."""
+    from devices import open_source
+    from tracker.eval.metrics import add
+    from tracker.icp import icp
+    from tracker.object_model import ObjectModel, load_mesh
+    from tracker.bench._scenes import perturb
+    root = Path(path)
+    with open_source(f"replay:{root}") as src:
+        frame = next(iter(src))
+    out = {}
+    for oid in (5, 6, 8, 9, 12):
+        name = f"obj_{oid:06d}"
+        T_gt = frame.gt[name]
+        model = ObjectModel(name, load_mesh(root / "models" / f"{name}.ply", units="mm"))
+        pts = model.sample_points(2000)
+        vals, icp_vals = [], []
+        for k in range(5):
+            axis = rng.normal(size=3)
+            axis /= np.linalg.norm(axis)
+            d = rng.normal(size=3)
+            d /= np.linalg.norm(d)
+            from tracker.geometry import rotvec_to_mat
+            T0 = T_gt.copy()
+            T0[:3, :3] = rotvec_to_mat(axis * np.radians(10)) @ T_gt[:3, :3]
+            T0[:3, 3] = T_gt[:3, 3] + d * 0.015
+            T = refiner.refine(model, frame.rgb, frame.depth, frame.intrinsics.K, T0, iterations=iters)
+            T = icp(model, frame.depth, frame.intrinsics.K, T, renderer=renderer).T
+            vals.append(add(T, T_gt, pts) * 1000)
+            icp_vals.append(add(icp(model, frame.depth, frame.intrinsics.K, T0, renderer=renderer).T, T_gt, pts) * 1000)
+        out[str(oid)] = {"add_mm": float(np.median(vals)), "icp_add_mm": float(np.median(icp_vals))}
+    return out

@@ -1,0 +1,409 @@
+"""The main job: Source -> (register once) -> Tracker -> sinks. `any6d run` and the demo use it.
+
+The loop never falls behind the camera: live and real-time sources hand over only the newest frame
+and count the ones they dropped. Every sink is flushed on exit, including Ctrl-C and SIGTERM. Bad
+frames (no depth, NaN depth, changed intrinsics) and a truncated recording are counted and logged;
+the stream goes on.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from devices import SourceError
+from tracker.anchor import RegisterConfig, RegistrationError, register
+from tracker.object_model import ObjectModel
+from tracker.track import Tracker, TrackerConfig
+from tracker.types import PoseEstimate, TrackState
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SinkConfig:
+    pose_log: str | None = "out/poses.jsonl"
+    bop_csv: str | None = None
+    tum: str | None = None
+    video: str | None = "out/overlay.mp4"
+    video_every: int = 1
+    zenoh: bool = True
+    zenoh_mode: str = "peer"
+    zenoh_connect: tuple[str, ...] = ()
+    zenoh_listen: tuple[str, ...] = ()
+    zenoh_config: str | None = None
+    zenoh_port: int = 7447
+    ros2: bool = False
+    tracker_id: str | None = None
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    source: str = "synthetic:demo"
+    realtime: bool = False
+    object: str | None = None
+    model: str | None = None          # a registered model directory
+    shape: str | None = None          # mesh:PATH | cad:PATH | depth (register on the first frame)
+    mask: str | None = None           # PATH | "recording" (the source's anchor mask)
+    bbox: tuple[int, int, int, int] | None = None
+    click: tuple[int, int] | None = None
+    refiner_model: str | None = None
+    threads: int = 0
+    max_frames: int | None = None
+    register_retries: int = 30
+    save_model: str | None = "out/model"
+    progress: bool = True
+    tracker: TrackerConfig = TrackerConfig()
+    register: RegisterConfig = RegisterConfig()
+    sinks: SinkConfig = SinkConfig()
+
+
+def _dc(cls, d: dict | None, where: str):
+    d = dict(d or {})
+    names = {f.name: f for f in fields(cls)}
+    bad = set(d) - set(names)
+    if bad:
+        raise ValueError(f"{where}: unknown keys {sorted(bad)}")
+    for k, v in list(d.items()):
+        if isinstance(v, list):
+            d[k] = tuple(v)
+    return cls(**d)
+
+
+def load_config(path: str | Path | None, overrides: dict[str, Any] | None = None) -> PipelineConfig:
+    raw = yaml.safe_load(Path(path).read_text()) if path else {}
+    raw = raw or {}
+    for k, v in (overrides or {}).items():
+        if v is not None:
+            raw[k] = v
+    tracker = _dc(TrackerConfig, raw.pop("tracker", None), "tracker")
+    reg = _dc(RegisterConfig, raw.pop("register", None), "register")
+    sinks = _dc(SinkConfig, raw.pop("sinks", None), "sinks")
+    cfg = _dc(PipelineConfig, raw, "config")
+    return replace(cfg, tracker=tracker, register=reg, sinks=sinks)
+
+
+@dataclass
+class RunStats:
+    frames: int = 0
+    dropped: int = 0
+    bad_frames: int = 0
+    intrinsics_changes: int = 0
+    register_failures: int = 0
+    source_errors: int = 0
+    states: dict = field(default_factory=lambda: {s.value: 0 for s in TrackState})
+    latencies_ms: list = field(default_factory=list)
+    stages_ms: dict = field(default_factory=dict)
+    add_m: list = field(default_factory=list)
+    adds_m: list = field(default_factory=list)
+    started: float = field(default_factory=time.monotonic)
+    interrupted: bool = False
+
+    def fps(self) -> float:
+        return self.frames / max(time.monotonic() - self.started, 1e-9)
+
+
+class _Stop:
+    """Flag set by SIGINT/SIGTERM so the loop ends between frames and the sinks get flushed."""
+
+    def __init__(self):
+        self.event = threading.Event()
+        self._old = {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum, _frame):
+        log.warning("signal %d: stopping after this frame", signum)
+        self.event.set()
+
+    def __exit__(self, *exc):
+        for sig, h in self._old.items():
+            signal.signal(sig, h)
+
+
+def make_sinks(cfg: SinkConfig, out_objects: list[str]):
+    from tracker.sinks.posefile import PoseLogSink
+    sinks = []
+    if cfg.pose_log:
+        Path(cfg.pose_log).parent.mkdir(parents=True, exist_ok=True)
+        sinks.append(PoseLogSink(cfg.pose_log, bop_path=cfg.bop_csv, tum_path=cfg.tum))
+    if cfg.video:
+        from tracker.sinks.overlay import OverlayVideoSink
+        Path(cfg.video).parent.mkdir(parents=True, exist_ok=True)
+        sinks.append(OverlayVideoSink(cfg.video, every=cfg.video_every))
+    if cfg.zenoh:
+        from tracker.sinks.zenoh import Ros2Config, ZenohSink, ZenohSinkConfig
+        from tracker.zenoh_config import ZenohSettings
+        settings = ZenohSettings(mode=cfg.zenoh_mode, connect=tuple(cfg.zenoh_connect), listen=tuple(cfg.zenoh_listen),
+                                 config_file=cfg.zenoh_config, port=cfg.zenoh_port)
+        zc = ZenohSinkConfig(objects=tuple(out_objects), ros2=Ros2Config() if cfg.ros2 else None,
+                             **({"tracker_id": cfg.tracker_id} if cfg.tracker_id else {}))
+        sinks.append(ZenohSink(zc, settings=settings))
+    return sinks
+
+
+def anchor_mask(cfg: PipelineConfig, frame) -> np.ndarray | None:
+    from tracker.masks import load_mask, mask_from_bbox, mask_from_click
+    K = frame.intrinsics.K
+    if cfg.mask == "recording":
+        return frame.mask
+    if cfg.mask:
+        return load_mask(cfg.mask, frame.depth.shape)
+    if cfg.bbox:
+        return mask_from_bbox(frame.depth, K, cfg.bbox)
+    if cfg.click:
+        return mask_from_click(frame.depth, K, cfg.click)
+    return frame.mask
+
+
+class Pipeline:
+    """Wires a source, the registration, the tracker and the sinks together for one object."""
+
+    def __init__(self, cfg: PipelineConfig, source=None, sinks=None, refiner=None):
+        self.cfg = cfg
+        self.stats = RunStats()
+        self._source = source
+        self._sinks = sinks
+        self._refiner = refiner
+        self.model: ObjectModel | None = None
+        self.tracker: Tracker | None = None
+        self._gt_points = None
+
+    def _open(self):
+        from tracker.sim import open_source
+        return self._source if self._source is not None else open_source(self.cfg.source, realtime=self.cfg.realtime)
+
+    def _refiner_or_none(self):
+        if not self.cfg.tracker.use_refiner:
+            return None
+        if self._refiner is None:
+            from tracker.refiner import Refiner
+            self._refiner = Refiner(self.cfg.refiner_model, threads=self.cfg.threads or None)
+        return self._refiner
+
+    def _register(self, frame) -> bool:
+        from tracker.shape import parse_shape
+        cfg = self.cfg
+        try:
+            mask = anchor_mask(cfg, frame)
+            if mask is None:
+                raise RegistrationError("no anchor mask: pass --mask, --bbox or --click (or a model)")
+            reg = register(frame.rgb, frame.depth, frame.intrinsics.K, mask, parse_shape(cfg.shape),
+                           self._refiner_or_none(), cfg.register, name=cfg.object, stamp_ns=frame.stamp_ns)
+        except (RegistrationError, ValueError) as e:
+            self.stats.register_failures += 1
+            log.warning("frame %d: registration failed (%s); trying the next frame", frame.index, e)
+            return False
+        self.model = reg.model
+        log.info("registered %s on frame %d in %.2f s (confidence %.2f, extents %s mm)", reg.model.name, frame.index,
+                 reg.timings_s.get("total", 0), reg.confidence, np.round(reg.model.extents * 1000, 1).tolist())
+        if cfg.save_model:
+            reg.model.save(cfg.save_model)
+        self.tracker = Tracker(self.model, self._refiner_or_none(), cfg.tracker)
+        self.tracker.init(reg.T_cam_obj, frame.stamp_ns)
+        return True
+
+    def run(self) -> RunStats:
+        cfg = self.cfg
+        st = self.stats
+        if cfg.model:
+            self.model = ObjectModel.load(cfg.model)
+            if cfg.object:
+                self.model = replace(self.model, name=cfg.object)
+        sinks = self._sinks
+        source = None
+        last_status = 0.0
+        intr = None
+        try:
+            source = self._open()
+            if sinks is None:
+                sinks = make_sinks(cfg.sinks, [self.model.name] if self.model else ([cfg.object] if cfg.object else []))
+            total = getattr(source, "length", None)
+            with _Stop() as stop:
+                it = iter(source)
+                while not stop.event.is_set():
+                    try:
+                        frame = next(it)
+                    except StopIteration:
+                        break
+                    except SourceError as e:
+                        st.source_errors += 1
+                        log.error("source error, ending the stream: %s", e)
+                        break
+                    if intr is not None and frame.intrinsics != intr:
+                        st.intrinsics_changes += 1
+                        log.warning("frame %d: intrinsics changed (%s -> %s)", frame.index, intr, frame.intrinsics)
+                    intr = frame.intrinsics
+                    if self.tracker is None:
+                        if self.model is not None:
+                            self.tracker = Tracker(self.model, self._refiner_or_none(), cfg.tracker)
+                            if self.model.T_anchor is None:
+                                raise RegistrationError("the model has no anchor pose to start from")
+                            self.tracker.init(self.model.T_anchor, frame.stamp_ns)
+                        elif not self._register(frame):
+                            if st.register_failures >= cfg.register_retries:
+                                log.error("registration failed on %d frames; giving up", st.register_failures)
+                                break
+                            continue
+                        for s in sinks:
+                            if hasattr(s, "set_model"):
+                                s.set_model(self.model)
+                    if not np.isfinite(frame.depth).all() or not (frame.depth > 0).any():
+                        st.bad_frames += 1
+                        if st.bad_frames in (1, 10, 100) or st.bad_frames % 1000 == 0:
+                            log.warning("frame %d: depth is all zero or has NaN (%d such frames so far)",
+                                        frame.index, st.bad_frames)
+                    t0 = time.perf_counter()
+                    est = self.tracker.step(frame)
+                    t_track = time.perf_counter()
+                    for s in sinks:
+                        s.write(est, frame)
+                    io_ms = (time.perf_counter() - t_track) * 1e3
+                    lat = (time.perf_counter() - t0) * 1e3
+                    est_stages = dict(est.stages_ms)
+                    est_stages["io"] = io_ms
+                    self._account(est, frame, lat, est_stages)
+                    st.dropped = getattr(source, "dropped", 0)
+                    now = time.monotonic()
+                    if now - last_status > 1.0:
+                        status = self.status()
+                        for s in sinks:
+                            s.update_status(status)
+                        last_status = now
+                    if cfg.progress:
+                        self._progress(total, est)
+                    if cfg.max_frames and st.frames >= cfg.max_frames:
+                        break
+                st.interrupted = stop.event.is_set()
+        finally:
+            if cfg.progress:
+                sys.stderr.write("\n")
+            for s in sinks or []:
+                try:
+                    s.update_status(self.status(final=True))
+                    s.close()
+                except Exception as e:  # one failing sink must not keep the others from flushing
+                    log.error("closing sink %s failed: %s", type(s).__name__, e)
+            if source is not None and self._source is None:
+                source.close()
+        return st
+
+    def _account(self, est: PoseEstimate, frame, lat_ms: float, stages: dict) -> None:
+        st = self.stats
+        st.frames += 1
+        st.states[est.state.value] = st.states.get(est.state.value, 0) + 1
+        st.latencies_ms.append(lat_ms)
+        for k, v in stages.items():
+            st.stages_ms.setdefault(k, []).append(v)
+        gt = (frame.gt or {}).get(self.model.name) if self.model else None
+        if gt is not None:
+            if self._gt_points is None:
+                self._gt_points = self.model.sample_points(1000)
+            from tracker.eval.metrics import add, adds
+            st.add_m.append(add(est.T_cam_obj, gt, self._gt_points))
+            st.adds_m.append(adds(est.T_cam_obj, gt, self._gt_points))
+
+    def status(self, final: bool = False) -> dict:
+        st = self.stats
+        lat = st.latencies_ms[-100:]
+        return {"state": self.tracker.state.value if self.tracker else "INIT", "fps": st.fps(), "frames": st.frames,
+                "drops": st.dropped, "bad_frames": st.bad_frames, "latency_ms": float(np.median(lat)) if lat else None,
+                "device": self.cfg.source, "model": self.model.name if self.model else None,
+                "uptime_s": time.monotonic() - st.started, "final": final}
+
+    def _progress(self, total, est: PoseEstimate) -> None:
+        st = self.stats
+        lat = np.median(st.latencies_ms[-30:])
+        if total:
+            n = 30
+            done = int(n * min(st.frames / total, 1))
+            bar = "#" * done + "-" * (n - done)
+            line = f"\r[{bar}] {st.frames}/{total} "
+        else:
+            line = "\r"
+        line += f"{st.fps():5.1f} fps  {lat:5.1f} ms  conf {est.confidence:.2f}  {est.state.value:<8}  drops {st.dropped}"
+        sys.stderr.write(line)
+        sys.stderr.flush()
+
+
+def summary(st: RunStats) -> dict:
+    from tracker.eval.metrics import auc_vocap as auc_ycbv
+    lat = np.asarray(st.latencies_ms) if st.latencies_ms else np.zeros(1)
+    out = {"frames": st.frames, "fps": round(st.fps(), 2), "latency_ms_p50": round(float(np.percentile(lat, 50)), 2),
+           "latency_ms_p99": round(float(np.percentile(lat, 99)), 2), "states": st.states, "dropped": st.dropped,
+           "bad_frames": st.bad_frames, "register_failures": st.register_failures,
+           "stages_ms_p50": {k: round(float(np.median(v)), 2) for k, v in st.stages_ms.items()}}
+    if st.add_m:
+        out["add_auc"] = round(float(auc_ycbv(np.asarray(st.add_m))), 2)
+        out["adds_auc"] = round(float(auc_ycbv(np.asarray(st.adds_m))), 2)
+        out["add_mm_median"] = round(float(np.median(st.add_m)) * 1000, 2)
+    return out
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", default="config/default.yaml", help="YAML config (command-line flags override it)")
+    p.add_argument("--source", help="oak | oak:CONFIG | replay:PATH | synthetic:SPEC")
+    p.add_argument("--object", help="object name used in poses and topics")
+    p.add_argument("--model", help="a registered model directory (skips registration)")
+    p.add_argument("--shape", help="mesh:PATH | cad:PATH | depth (register on the first frame)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--mask", help="anchor mask PNG, or 'recording' to use the source's mask")
+    g.add_argument("--bbox", help="anchor box x0,y0,x1,y1 (pixels)")
+    g.add_argument("--click", help="anchor pixel x,y on the object")
+    p.add_argument("--realtime", action="store_true", default=None, help="pace replay by its stamps, dropping stale frames")
+    p.add_argument("--max-frames", type=int)
+    p.add_argument("--out", help="directory for the pose log, overlay video and model (overrides the sinks' paths)")
+    p.add_argument("--no-zenoh", action="store_true")
+    p.add_argument("--no-video", action="store_true")
+    p.add_argument("--bop-csv", help="also write BOP results CSV here")
+    p.add_argument("--tum", help="also write a TUM trajectory here")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def config_from_args(args) -> PipelineConfig:
+    ov: dict[str, Any] = {"source": args.source, "object": args.object, "model": args.model, "shape": args.shape,
+                          "mask": args.mask, "realtime": args.realtime, "max_frames": args.max_frames}
+    if args.bbox:
+        ov["bbox"] = tuple(int(v) for v in args.bbox.split(","))
+        ov["mask"] = None
+    if args.click:
+        ov["click"] = tuple(int(v) for v in args.click.split(","))
+        ov["mask"] = None
+    cfg = load_config(args.config if args.config and Path(args.config).is_file() else None, ov)
+    sinks = cfg.sinks
+    if getattr(args, "out", None):
+        o = Path(args.out)
+        sinks = replace(sinks, pose_log=str(o / "poses.jsonl"), video=None if sinks.video is None else str(o / "overlay.mp4"))
+        cfg = replace(cfg, save_model=str(o / "model"))
+    if args.no_zenoh:
+        sinks = replace(sinks, zenoh=False)
+    if args.no_video:
+        sinks = replace(sinks, video=None)
+    if args.bop_csv:
+        sinks = replace(sinks, bop_csv=args.bop_csv)
+    if args.tum:
+        sinks = replace(sinks, tum=args.tum)
+    return replace(cfg, sinks=sinks, progress=not args.no_progress)
+
+
+def run(args) -> int:
+    cfg = config_from_args(args)
+    if not cfg.model and not cfg.shape:
+        raise SystemExit("any6d run: give --model DIR, or --shape (with --mask/--bbox/--click) to register")
+    st = Pipeline(cfg).run()
+    print(json.dumps(summary(st), indent=2))
+    return 0 if st.frames > 0 else 1

@@ -50,6 +50,12 @@ def test_long_only_flags_for_commands_with_their_own_short_flags():
     add_zenoh_arguments(p, short=False)
     args = p.parse_args(["-c", "x.yaml", "--zenoh-config", str(ROUTER_YAML), "--mode", "client"])
     assert args.pipeline_config == "x.yaml" and settings_from_args(args).config_file == str(ROUTER_YAML)
+    p = argparse.ArgumentParser()
+    p.add_argument("-c", "--config", dest="pipeline_config")
+    add_zenoh_arguments(p, short="mel")
+    args = p.parse_args(["-c", "x.yaml", "--zenoh-config", str(ROUTER_YAML), "-e", "tcp/127.0.0.1:1", "-m", "client"])
+    s = settings_from_args(args)
+    assert (s.config_file, s.connect, s.mode) == (str(ROUTER_YAML), ("tcp/127.0.0.1:1",), "client")
 
 
 @pytest.mark.parametrize("text,key", [

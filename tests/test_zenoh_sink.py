@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from tracker.bench.zenoh import _Child, free_port, start_child, stop_child, synthetic_estimate
+from tracker.bench.zenoh import _Child, free_port, matched, start_child, stop_child, synthetic_estimate
 from tracker.geometry import mat_to_quat_xyzw, quat_xyzw_to_mat, random_rotation
 from tracker.sinks import Sink
 from tracker.sinks.zenoh import (POSE_SCHEMA, SchemaError, ZenohSink, ZenohSinkConfig, _quat_xyzw, decode_pose,
@@ -155,7 +155,7 @@ def test_publishing_with_a_frozen_subscriber_does_not_stall(port):
     sink = ZenohSink(ZenohSinkConfig(tracker_id="bench", objects=("obj0",)), settings=ZenohSettings.loopback(port))
     child = _Child(["sub", "--port", str(port)])
     try:
-        assert _wait(lambda: sink._pubs["obj0"].matching_status)
+        assert _wait(lambda: matched(sink._pubs["obj0"]))
         child.proc.send_signal(signal.SIGSTOP)
         worst = 0.0
         for n in range(2000):

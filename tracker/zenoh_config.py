@@ -272,13 +272,16 @@ def close_session(session, timeout: float = 1.0) -> bool:
     return True
 
 
-def add_zenoh_arguments(parser: argparse.ArgumentParser, short: bool = True) -> argparse.ArgumentParser:
-    """Add the zenoh examples' flags: -m/--mode, -e/--connect, -l/--listen, -c/--config (long forms
-    only with short=False, for commands whose short flags mean something else)."""
+def add_zenoh_arguments(parser: argparse.ArgumentParser, short: bool | str = True) -> argparse.ArgumentParser:
+    """Add the zenoh examples' flags: -m/--mode, -e/--connect, -l/--listen, -c/--config, plus
+    --zenoh-port. `short` picks which one-letter forms to add (True: all of "melc", False: none, or
+    e.g. "mel" for a command whose -c means something else); without "c" the long form is
+    --zenoh-config."""
+    letters = "melc" if short is True else (short or "")
     g = parser.add_argument_group("zenoh")
 
     def names(letter: str, long: str) -> list[str]:
-        return [f"-{letter}", long] if short else [long]
+        return [f"-{letter}", long] if letter in letters else [long]
 
     g.add_argument(*names("m", "--mode"), choices=MODES, default=None,
                    help="zenoh mode (default: peer; client for a zenohd router)")
@@ -286,8 +289,8 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, short: bool = True) -> 
                    help="endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable)")
     g.add_argument(*names("l", "--listen"), action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to listen on (repeatable)")
-    g.add_argument(*names("c", "--zenoh-config" if not short else "--config"), dest="zenoh_config", default=None, metavar="FILE",
-                   help="zenoh config file (.yaml/.json5), e.g. config/router.yaml")
+    g.add_argument(*names("c", "--config" if "c" in letters else "--zenoh-config"), dest="zenoh_config",
+                   default=None, metavar="FILE", help="zenoh config file (.yaml/.json5), e.g. config/router.yaml")
     g.add_argument("--zenoh-port", type=int, default=DEFAULT_PORT, metavar="PORT",
                    help=f"loopback rendezvous port for the default peer setup (default {DEFAULT_PORT})")
     return parser

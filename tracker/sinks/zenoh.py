@@ -251,9 +251,12 @@ class ZenohSinkConfig:
     @property
     def effective_prefix(self) -> str:
         p = (self.prefix or default_prefix(self.tracker_id)).strip("/")
-        zenoh.KeyExpr(p)  # raises on an invalid key expression
-        if any(c in p for c in "*$?#"):
-            raise ValueError(f"prefix {p!r} must not contain wildcards")
+        if not p or any(c in p for c in "*$?#"):
+            raise ValueError(f"zenoh sink: prefix {p!r} must be a non-empty key expression without wildcards")
+        try:
+            zenoh.KeyExpr(p)
+        except Exception as e:
+            raise ValueError(f"zenoh sink: prefix {p!r} is not a valid key expression: {e}") from None
         return p
 
 

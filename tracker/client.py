@@ -47,9 +47,14 @@ class PoseClient:
         self.dropped = 0
         self.invalid = 0
         self._closed = False
-        self._sub = self.session.declare_subscriber(watch_key(self.prefix, "*/pose"), self._on_sample)
-        self._live = self.session.liveliness().declare_subscriber(watch_key(self.prefix, "alive"), self._on_alive,
-                                                                  history=True)
+        try:
+            self._sub = self.session.declare_subscriber(watch_key(self.prefix, "*/pose"), self._on_sample)
+            self._live = self.session.liveliness().declare_subscriber(watch_key(self.prefix, "alive"),
+                                                                      self._on_alive, history=True)
+        except Exception:
+            if self._own_session:
+                close_session(self.session)
+            raise
 
     # -- callbacks (zenoh threads) --
 

@@ -335,7 +335,7 @@ def _block_case(port: int, names, how: str, seconds: float, rate: float = 200.0)
 
         filler = sink.session.declare_publisher(f"any6d/{TRACKER_ID}/filler/pose",
                                                 congestion_control=zenoh.CongestionControl.DROP)
-        blob = json.dumps({"filler": "x" * 65000}).encode()
+        blob = json.dumps({"filler": "x" * 32000}).encode()  # under one 64 KiB batch: no fragments
         filled = {}
 
         def on_tick(n: int) -> None:
@@ -350,7 +350,7 @@ def _block_case(port: int, names, how: str, seconds: float, rate: float = 200.0)
                 # Socket buffers hold ~10 MB on loopback: 20 s of poses. Fill them now so that the
                 # rest of the case publishes into a full transmit queue, the state under test.
                 t0 = time.perf_counter()
-                for _ in range(FILLER_MB * 16):
+                for _ in range(FILLER_MB * 32):
                     filler.put(blob)
                 filled["s"] = round(time.perf_counter() - t0, 3)
 

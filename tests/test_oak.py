@@ -8,7 +8,9 @@ import os
 
 os.environ.setdefault("DEPTHAI_TELEMETRY", "0")
 
+import json
 import logging
+import threading
 import time
 from datetime import timedelta
 from pathlib import Path
@@ -537,3 +539,98 @@ def test_non_link_errors_while_reconnecting_are_not_retried(links):
         with pytest.raises(SourceError, match="non-link error: ValueError: bad pipeline"):
             next(src)
     assert len(factory.configs) == 2
+
+
+# ---------------------------------------------------------------------------------------------------------
+# recording from the OAK source
+
+class Camera:
+    """Streams frames into a HostLink at `fps` from a thread, like a device would."""
+
+    def __init__(self, link, fps=30.0, t0=10.0):
+        self.link, self.fps, self.t0 = link, fps, t0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        seq = 0
+        while not self._stop.is_set():
+            self.link.send(seq, self.t0 + seq / self.fps)
+            seq += 1
+            time.sleep(1 / self.fps)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+
+
+def test_any6d_record_from_oak_writes_aligned_depth_and_intrinsics(links, monkeypatch, tmp_path):
+    from tracker.cli import main
+
+    link = links()
+    monkeypatch.setattr(oak, "open_device_link", lambda _config: link.link)
+    out = tmp_path / "rec"
+    with Camera(link):
+        assert main(["record", "--source", "oak", "--out", str(out), "--frames", "5"]) == 0
+    with open_source(f"replay:{out}") as rec:
+        frames = list(rec)
+        assert rec.intrinsics.K.tolist() == K
+    assert len(frames) == 5
+    stamps = [f.stamp_ns for f in frames]
+    assert stamps == sorted(stamps)
+    for f in frames:
+        seq = round((f.stamp_ns - 10_000_000_000) / 1e9 * 30)
+        np.testing.assert_array_equal(f.rgb, bgr_image(seq)[..., ::-1])
+        np.testing.assert_array_equal(np.round(f.depth * 1000).astype(np.uint16), depth_msg(seq, 0).getFrame())
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["device"]["kind"] == "oak" and meta["device"]["device_id"] == "host-only-test"
+    assert meta["device"]["config"]["fps"] == 30.0
+
+
+# ---------------------------------------------------------------------------------------------------------
+# first-run measurements
+
+def scene(shift=(0, 0)):
+    """A near box in front of a far wall, in colour and in depth; depth displaced by `shift` px."""
+    rgb = np.full((120, 160, 3), 40, np.uint8)
+    rgb[30:90, 50:110] = 220
+    depth = np.full((120, 160), 2.0, np.float32)
+    dx, dy = shift
+    depth[30 + dy:90 + dy, 50 + dx:110 + dx] = 1.0
+    return rgb, depth
+
+
+@pytest.mark.parametrize("shift", [(0, 0), (3, -2), (-5, 4)])
+def test_edge_alignment_finds_the_depth_offset(shift):
+    a = oak.edge_alignment(*scene(shift))
+    assert (a["dx_px"], a["dy_px"]) == shift
+    assert a["mean_dist_px"] < 0.5 and (shift == (0, 0) or a["mean_dist_at_zero_px"] > 1.5)
+
+
+def test_edge_alignment_needs_depth_edges():
+    rgb, _ = scene()
+    assert oak.edge_alignment(rgb, np.full((120, 160), 1.5, np.float32)) is None
+    assert not oak.depth_edges(np.zeros((4, 4), np.float32)).any()  # invalid pixels make no edges
+
+
+def test_measure_reports_first_run_numbers(links, tmp_path):
+    link = links()
+    with Camera(link, fps=30.0):
+        link.wait_size(1)
+        with oak.OakSource(link_factory=lambda _c: link.link) as src:
+            report = oak.measure(src, seconds=0.5, overlay=tmp_path / "overlay.png")
+    assert report["frames"] >= 5
+    assert 20 <= report["fps"] <= 31  # stamps are 1/30 s apart; host-side drops only lower it
+    assert report["latency_ms"]["p50"] is not None and report["color_depth_skew_ms"]["p99"] == 0.0
+    mm = depth_msg(0, 0).getFrame()
+    assert report["depth_fill"]["mean"] == pytest.approx((mm > 0).mean())
+    assert report["intrinsics"]["fx"] == 40.0
+    assert report["intrinsics"]["hfov_deg"] == pytest.approx(np.degrees(2 * np.arctan(W / 80)))
+    assert report["intrinsics_check"] == "ok" and report["reconnects"] == 0
+    assert 0 <= report["drop_fraction"] < 1
+    assert (tmp_path / "overlay.png").is_file()
+    json.dumps(report, default=str)

@@ -43,11 +43,11 @@ class RegistrationError(ValueError):
 @dataclass(frozen=True)
 class RegisterConfig:
     min_valid_px: int = 100
-    coarse_keep: int = 6
+    coarse_keep: int = 4
     inplane_deg: tuple[float, ...] = (0.0, 90.0, 180.0, 270.0)
     refine_iters: int = 3
     top_polish: int = 3
-    viewpoints: int = 20
+    viewpoints: int = 12
     viewpoint_inplane: int = 4
     triage: int = 16
     size_samples: int = 12
@@ -187,10 +187,10 @@ class Aligner:
             T = self.refiner.refine(model, rgb, depth, K, T, iterations=iters)
         return T
 
-    def polish(self, model, depth, K, T: np.ndarray, mask=None, iterations: int = 12) -> np.ndarray:
+    def polish(self, model, depth, K, T: np.ndarray, mask=None, quick: bool = False) -> np.ndarray:
         if not self.use_icp:
             return T
-        cfg = IcpConfig(iterations=iterations)
+        cfg = IcpConfig(iterations=5, max_points=300, S=48) if quick else IcpConfig()
         return np.stack([icp(model, depth, K, t, cfg, self.renderer, obs_mask=mask).T for t in T])
 
     def score(self, model, rgb, depth, K, T: np.ndarray, mask=None) -> np.ndarray:
@@ -203,7 +203,7 @@ class Aligner:
         """Triage by score, refine and polish the survivors, return (best pose, its score, their scores)."""
         if len(T) > triage:
             # a quick ICP first: raw hypotheses a few degrees off all score alike
-            T = self.polish(model, depth, K, T, mask, iterations=5)
+            T = self.polish(model, depth, K, T, mask, quick=True)
             sc = self.score(model, rgb, depth, K, T, mask)
             T = T[np.argsort(-sc)[:triage]]
         T = self.refine(model, rgb, depth, K, T, iters, mask)

@@ -87,7 +87,7 @@ def mask_from_bbox(depth: np.ndarray, K: np.ndarray, bbox: tuple[int, int, int, 
     best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
     seed_px = _nearest_allowed(lab == best, cx, cy)
     m = _grow(depth, lab == best, seed_px, 0.01)
-    return m & inside
+    return _tidy(m, depth) & inside
 
 
 def mask_from_click(depth: np.ndarray, K: np.ndarray, click: tuple[int, int], radius_px: int = 160,
@@ -103,7 +103,20 @@ def mask_from_click(depth: np.ndarray, K: np.ndarray, click: tuple[int, int], ra
     start = _nearest_allowed(allowed, x, y)
     if start is None or (start[0] - x) ** 2 + (start[1] - y) ** 2 > 20 ** 2:
         raise MaskError(f"no valid depth off the support plane near the click {click}")
-    return _grow(depth, allowed, start, 0.01)
+    return _tidy(_grow(depth, allowed, start, 0.01), depth)
+
+
+def _tidy(m: np.ndarray, depth: np.ndarray, hole_px: int = 3) -> np.ndarray:
+    """Close small gaps and take in the depth holes that stereo sensors leave along object edges."""
+    m8 = cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
+    near = cv2.dilate(m8, np.ones((2 * hole_px + 1, 2 * hole_px + 1), np.uint8)) > 0
+    out = (m8 > 0) | (near & ~(depth > 0))
+    n, lab = cv2.connectedComponents((~out).astype(np.uint8), connectivity=4)
+    border = set(np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]])))
+    for k in range(1, n):  # fill holes that do not reach the border
+        if k not in border:
+            out |= lab == k
+    return out
 
 
 def _surface_without_plane(depth: np.ndarray, K: np.ndarray, region: np.ndarray, seed: int) -> np.ndarray:

@@ -8,7 +8,8 @@ Inside the crop the rendered object is compared with the observation pixel by pi
 - colour: zero-mean normalised cross-correlation of intensity over consistent pixels (light-invariant).
 - separation: just outside the silhouette, the observed surface does not continue at the same depth.
 confidence = depth_ratio * visibility * (0.2 + 0.15 normal + 0.65 colour') * (0.4 + 0.6 separation),
-with colour' = clip((ncc - 0.1) / 0.5, 0, 1).
+with colour' = clip((ncc - 0.1) / 0.5, 0, 1) on the rendered albedo, blended towards a neutral 0.6
+as the model's texture (grey-level spread) vanishes.
 """
 from __future__ import annotations
 
@@ -51,7 +52,8 @@ def score_poses(model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np.
         T = T[None]
     S = cfg.S
     win = crop_windows(T, K, model.diameter, cfg.crop_scale)
-    ren = renderer.render(model.mesh, T, K, window=win, size=(S, S), image_size=(rgb.shape[1], rgb.shape[0]))
+    ren = renderer.render(model.mesh, T, K, window=win, size=(S, S), image_size=(rgb.shape[1], rgb.shape[0]),
+                          shade=False)
     o_rgb, o_xyz, o_valid, Ks = crop_observed(rgb, depth, K, win, S)
     tau = max(cfg.tau_frac * model.diameter, cfg.tau_min_m)
     out = []
@@ -93,6 +95,8 @@ def _score_one(r_depth, r_nrm, r_rgb, r_mask, o_xyz, o_rgb, o_valid, tau, cfg: S
     a, b = g_obs - g_obs.mean(), g_ren - g_ren.mean()
     den = np.sqrt((a * a).sum() * (b * b).sum())
     colour = float(np.clip((a * b).sum() / den, 0.0, 1.0)) if den > 1e-6 else 0.5
+    # colour can only vouch for a pose when the model has texture to compare
+    texture = float(np.clip((b.std() - 4.0) / 16.0, 0.0, 1.0))
     # just outside the silhouette the observation should step away (background) or towards us
     # (occluder); a surface that continues at the same depth means the model sits inside a bigger one
     ring = cv2.dilate(r_mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
@@ -103,6 +107,6 @@ def _score_one(r_depth, r_nrm, r_rgb, r_mask, o_xyz, o_rgb, o_valid, tau, cfg: S
         separation = 1.0 - float(cont.mean())
     else:
         separation = 1.0
-    colour_f = float(np.clip((colour - 0.1) / 0.5, 0.0, 1.0))
+    colour_f = texture * float(np.clip((colour - 0.1) / 0.5, 0.0, 1.0)) + (1.0 - texture) * 0.6
     conf = depth_ratio * visibility * (0.2 + 0.15 * normal + 0.65 * colour_f) * (0.4 + 0.6 * separation)
     return Score(float(conf), float(depth_ratio), float(visibility), normal, colour, n_ren, n_con, separation)

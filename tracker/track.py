@@ -33,6 +33,7 @@ class TrackerConfig:
     refine_iters: int = 2
     use_refiner: bool = True
     use_icp: bool = True
+    use_colour: bool = True        # texture-flow correspondences inside the ICP polish
     icp_iterations: int = 8
     soft_conf: float = 0.35        # below for M frames -> LOST
     hard_conf: float = 0.15        # below once -> LOST
@@ -127,7 +128,7 @@ class Tracker:
             stages["refine"] = stages.get("refine", 0.0) + (time.perf_counter() - t) * 1e3
         if self.cfg.use_icp:
             t = time.perf_counter()
-            T = icp(self.model, depth, K, T, self._icp_cfg, self.renderer).T
+            T = icp(self.model, depth, K, T, self._icp_cfg, self.renderer, rgb=rgb if self.cfg.use_colour else None).T
             stages["icp"] = stages.get("icp", 0.0) + (time.perf_counter() - t) * 1e3
         return T
 
@@ -271,6 +272,8 @@ class Tracker:
             self.state = state
 
     def _estimate(self, frame: Frame, T, conf, t0, stages) -> PoseEstimate:
+        if self.state == TrackState.LOST and self.T is not None:
+            T = self.T  # while lost, report the last believed pose rather than a rejected hypothesis
         T_out = np.asarray(T if T is not None else np.eye(4), dtype=np.float64)
         return PoseEstimate(object_name=self.model.name, T_cam_obj=T_out, confidence=float(conf), state=self.state,
                             stamp_ns=frame.stamp_ns, frame_index=frame.index,

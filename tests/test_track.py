@@ -1,0 +1,103 @@
+"""Tracking end to end on short synthetic sequences: accuracy, loss and recovery, bad frames."""
+import json
+import logging
+
+import numpy as np
+import pytest
+
+from devices import Frame, open_source
+from tracker.object_model import ObjectModel, load_mesh
+from tracker.sim import SimSpec, generate
+from tracker.track import Tracker, TrackerConfig
+from tracker.types import TrackState
+
+
+def _model(rec):
+    meta = json.loads((rec / "meta.json").read_text())
+    name = next(iter(meta["objects"]))
+    return name, ObjectModel(name, load_mesh(rec / "object.glb", units="m"))
+
+
+USE_REFINER = False
+
+
+def _refiner():
+    from tracker.refiner import Refiner
+    return Refiner()
+
+
+@pytest.fixture(scope="module")
+def occlusion_sequence(tmp_path_factory):
+    spec = SimSpec(object="shape:box:5", frames=60, width=320, height=240, fx=300.0, profile="smooth",
+                   occluders=0, full_occlusion=15, seed=4)
+    return generate(spec, tmp_path_factory.mktemp("occ") / "rec")
+
+
+@pytest.fixture(scope="module")
+def box_sequence(tmp_path_factory):
+    spec = SimSpec(object="shape:superquadric:2", frames=30, width=320, height=240, fx=300.0, profile="smooth",
+                   occluders=1, seed=2)
+    return generate(spec, tmp_path_factory.mktemp("box") / "rec")
+
+
+def test_tracks_a_short_sequence_within_tolerance(box_sequence):
+    short_sequence = box_sequence
+    name, model = _model(short_sequence)
+    tr = Tracker(model, _refiner(), TrackerConfig(use_refiner=USE_REFINER))
+    pts = model.sample_points(500)
+    errs = []
+    with open_source(f"replay:{short_sequence}") as src:
+        for f in src:
+            if tr.T is None:
+                tr.init(f.gt[name], f.stamp_ns)
+                continue
+            est = tr.step(f)
+            T = f.gt[name]
+            errs.append(np.linalg.norm((pts @ est.T_cam_obj[:3, :3].T + est.T_cam_obj[:3, 3]) -
+                                       (pts @ T[:3, :3].T + T[:3, 3]), axis=1).mean())
+            assert est.T_cam_obj.dtype == np.float64 and est.stamp_ns == f.stamp_ns
+    assert np.median(errs) < 0.05 * model.diameter
+    assert tr.state == TrackState.TRACKING
+
+
+def test_loss_is_detected_and_recovered(occlusion_sequence, caplog):
+    name, model = _model(occlusion_sequence)
+    meta = json.loads((occlusion_sequence / "meta.json").read_text())
+    occ_start, occ_stop = meta["full_occlusion"][0]
+    tr = Tracker(model, _refiner(), TrackerConfig(use_refiner=USE_REFINER))
+    states = {}
+    with caplog.at_level(logging.INFO, logger="tracker.track"), open_source(f"replay:{occlusion_sequence}") as src:
+        for f in src:
+            if tr.T is None:
+                tr.init(f.gt[name], f.stamp_ns)
+                continue
+            est = tr.step(f)
+            states[f.index] = est
+    hidden = [i for i in range(occ_start + 4, occ_stop - 4)]
+    assert all(states[i].state == TrackState.LOST for i in hidden), "a fully hidden object must be LOST"
+    visible_again = occ_stop
+    back = [i for i in range(visible_again, visible_again + 10) if states[i].state == TrackState.TRACKING]
+    assert back, "the tracker must re-acquire within 10 frames of reappearance"
+    T_gt = {i: None for i in back}
+    with open_source(f"replay:{occlusion_sequence}:{back[0]}:{back[0] + 1}") as src:
+        gt = next(iter(src)).gt[name]
+    assert np.linalg.norm(states[back[0]].T_cam_obj[:3, 3] - gt[:3, 3]) < 0.1 * model.diameter
+    # one log line per state change, not one per frame
+    changes = [r for r in caplog.records if "->" in r.getMessage()]
+    assert 2 <= len(changes) <= 6
+    assert tr.stats.losses >= 1 and tr.stats.recoveries >= 1
+
+
+def test_bad_frames_are_counted_not_fatal(short_sequence):
+    name, model = _model(short_sequence)
+    tr = Tracker(model, None, TrackerConfig(use_refiner=False))
+    with open_source(f"replay:{short_sequence}") as src:
+        frames = list(src)[:6]
+    tr.init(frames[0].gt[name], frames[0].stamp_ns)
+    zero = Frame(frames[1].rgb, np.zeros_like(frames[1].depth), frames[1].intrinsics, frames[1].stamp_ns, 1)
+    nan = Frame(frames[2].rgb, np.full_like(frames[2].depth, np.nan), frames[2].intrinsics, frames[2].stamp_ns, 2)
+    e1, e2 = tr.step(zero), tr.step(nan)
+    assert e1.confidence == 0 and e2.confidence == 0 and tr.stats.bad_frames == 2
+    for f in frames[3:]:
+        est = tr.step(f)
+    assert est.state == TrackState.TRACKING and est.confidence > 0.3

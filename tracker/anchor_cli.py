@@ -1,0 +1,87 @@
+"""`any6d register`: one anchor frame + mask + shape source -> a saved, reloadable ObjectModel."""
+from __future__ import annotations
+
+import json
+import logging
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+def add_mask_arguments(p) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--mask", help="mask PNG, or 'recording' for the recording's own mask of that frame")
+    g.add_argument("--bbox", help="x0,y0,x1,y1: the object is the surface inside this box")
+    g.add_argument("--click", help="x,y: the object is the surface around this pixel")
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--anchor", required=True, help="RECORDING[:index] (native, BOP scene or frame, YCBInEOAT)")
+    add_mask_arguments(p)
+    p.add_argument("--shape", required=True, help="mesh:PATH | cad:PATH | depth")
+    p.add_argument("--out", required=True, help="model directory to write")
+    p.add_argument("--name", help="object name (default: from the shape)")
+    p.add_argument("--refiner", help="ONNX refiner (default models/refiner.onnx)")
+    p.add_argument("--no-refiner", action="store_true", help="geometric alignment only")
+    p.add_argument("--overlay", help="also write an overlay PNG of the anchor pose")
+
+
+def load_frame(spec: str):
+    """A frame from RECORDING[:index]."""
+    from devices import SourceError
+    from tracker.sim import open_source
+    path, _, idx = spec.rpartition(":") if spec.rsplit(":", 1)[-1].isdigit() else (spec, "", "0")
+    index = int(idx or 0)
+    with open_source(f"replay:{path}:{index}:{index + 1}") as src:
+        for frame in src:
+            return frame
+    raise SourceError(f"{spec}: no frame {index}")
+
+
+def resolve_mask(args, frame) -> np.ndarray:
+    from tracker.masks import MaskError, load_mask, mask_from_bbox, mask_from_click
+    K = frame.intrinsics.K
+    if args.bbox:
+        return mask_from_bbox(frame.depth, K, tuple(int(v) for v in args.bbox.split(",")))
+    if args.click:
+        return mask_from_click(frame.depth, K, tuple(int(v) for v in args.click.split(",")))
+    if args.mask and args.mask != "recording":
+        return load_mask(args.mask, frame.depth.shape)
+    if frame.mask is None:
+        raise MaskError("no mask: give --mask PNG, --bbox or --click (the recording has no mask for this frame)")
+    return frame.mask
+
+
+def _refiner(args):
+    if getattr(args, "no_refiner", False):
+        return None
+    from tracker.refiner import Refiner
+    return Refiner(args.refiner)
+
+
+def pose_json(T: np.ndarray) -> dict:
+    from tracker.geometry import mat_to_quat_xyzw
+    return {"T": np.round(T, 6).tolist(), "position_m": np.round(T[:3, 3], 6).tolist(),
+            "orientation_xyzw": np.round(mat_to_quat_xyzw(T[:3, :3]), 6).tolist()}
+
+
+def run(args) -> int:
+    from tracker.anchor import RegistrationError, register
+    from tracker.masks import MaskError
+    from tracker.shape import parse_shape
+    frame = load_frame(args.anchor)
+    try:
+        mask = resolve_mask(args, frame)
+        reg = register(frame.rgb, frame.depth, frame.intrinsics.K, mask, parse_shape(args.shape), _refiner(args),
+                       name=args.name, stamp_ns=frame.stamp_ns)
+    except (RegistrationError, MaskError, ValueError) as e:
+        raise SystemExit(f"any6d register: {e} (no model written)")
+    reg.model.save(args.out)
+    if args.overlay:
+        from tracker.sinks.overlay import write_overlay_png
+        write_overlay_png(args.overlay, frame.rgb, reg.model, reg.T_cam_obj, frame.intrinsics.K, confidence=reg.confidence)
+    print(json.dumps({"model": args.out, "name": reg.model.name, "extents_m": np.round(reg.model.extents, 5).tolist(),
+                      "confidence": round(reg.confidence, 3), "T_cam_obj_anchor": pose_json(reg.T_cam_obj),
+                      "seconds": {k: round(v, 3) for k, v in reg.timings_s.items()}}, indent=2))
+    return 0

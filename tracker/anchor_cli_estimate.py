@@ -1,0 +1,38 @@
+"""`any6d estimate`: a registered model's pose in one query frame, and the relative pose anchor -> query."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from tracker.anchor_cli import _refiner, add_mask_arguments, load_frame, pose_json, resolve_mask
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--model", required=True, help="a directory written by `any6d register`")
+    p.add_argument("--query", required=True, help="RECORDING[:index]")
+    add_mask_arguments(p)
+    p.add_argument("--refiner", help="ONNX refiner (default models/refiner.onnx)")
+    p.add_argument("--no-refiner", action="store_true")
+    p.add_argument("--overlay", help="write an overlay PNG (contour, axes, 3D box)")
+
+
+def run(args) -> int:
+    from tracker.anchor import RegistrationError, estimate, relative_anchor_to_query
+    from tracker.masks import MaskError
+    from tracker.object_model import MeshError, ObjectModel
+    try:
+        model = ObjectModel.load(args.model)
+        frame = load_frame(args.query)
+        mask = resolve_mask(args, frame)
+        T, conf = estimate(model, frame.rgb, frame.depth, frame.intrinsics.K, mask, _refiner(args))
+    except (RegistrationError, MaskError, MeshError, ValueError) as e:
+        raise SystemExit(f"any6d estimate: {e}")
+    out = {"object": model.name, "confidence": round(conf, 3), "T_cam_obj": pose_json(T)}
+    if model.T_anchor is not None:
+        out["T_anchor_to_query"] = pose_json(relative_anchor_to_query(model, T))
+    if args.overlay:
+        from tracker.sinks.overlay import write_overlay_png
+        write_overlay_png(args.overlay, frame.rgb, model, T, frame.intrinsics.K, confidence=conf)
+    print(json.dumps(out, indent=2))
+    return 0

@@ -20,7 +20,7 @@ tracker:
   lost_frames: 3
   reacquire_conf: 0.55
 register:
-  coarse_keep: 6
+  coarse_keep: 4
   size_samples: 12
 sinks:
   pose_log: out/poses.jsonl
@@ -28,6 +28,6 @@ sinks:
   tum: null
   video: out/overlay.mp4
   zenoh: true
-  zenoh_mode: peer
+  zenoh_mode: null                # null: peer on loopback (or what zenoh_config sets)
   zenoh_port: 7447                # listens and connects on tcp/127.0.0.1 only
   ros2: false

@@ -89,8 +89,9 @@ class HostLink:
         self.out = sync.out.createOutputQueue(maxSize=queue_size, blocking=False)
         self.imu = dai.MessageQueue("imu", 50, False) if imu else None
         self.pipeline.start()
+        self.stopped = False
         self.link = oak.OakLink(self.out, imu=self.imu, calibration_K=calibration_K,
-                                info={"device_id": "host-only-test"}, close=self.pipeline.stop)
+                                info={"device_id": "host-only-test"}, close=self.stop)
 
     def send(self, seq, t_s, **kw):
         self.inputs["rgb"].send(color_msg(seq, t_s, **{k: v for k, v in kw.items() if k != "mm"}))
@@ -114,7 +115,9 @@ class HostLink:
             time.sleep(0.005)
 
     def stop(self):
-        self.pipeline.stop()
+        if not self.stopped:
+            self.stopped = True
+            oak.stop_pipeline(self.pipeline)
 
 
 @pytest.fixture

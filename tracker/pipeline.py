@@ -38,7 +38,7 @@ class SinkConfig:
     video: str | None = "out/overlay.mp4"
     video_every: int = 1
     zenoh: bool = True
-    zenoh_mode: str = "peer"
+    zenoh_mode: str | None = None    # None: peer on loopback, or what zenoh_config says
     zenoh_connect: tuple[str, ...] = ()
     zenoh_listen: tuple[str, ...] = ()
     zenoh_config: str | None = None
@@ -51,6 +51,7 @@ class SinkConfig:
 class PipelineConfig:
     source: str = "synthetic:demo"
     realtime: bool = False
+    loop: bool = False                # replay only: start again at the end (soak runs)
     object: str | None = None
     model: str | None = None          # a registered model directory
     shape: str | None = None          # mesh:PATH | cad:PATH | depth (register on the first frame)
@@ -185,7 +186,10 @@ class Pipeline:
 
     def _open(self):
         from tracker.sim import open_source
-        return self._source if self._source is not None else open_source(self.cfg.source, realtime=self.cfg.realtime)
+        if self._source is not None:
+            return self._source
+        opts = {"loop": True} if self.cfg.loop else {}
+        return open_source(self.cfg.source, realtime=self.cfg.realtime, **opts)
 
     def _refiner_or_none(self):
         if not self.cfg.tracker.use_refiner:
@@ -224,6 +228,12 @@ class Pipeline:
             self.model = ObjectModel.load(cfg.model)
             if cfg.object:
                 self.model = replace(self.model, name=cfg.object)
+        with _Stop() as stop:
+            return self._run(stop)
+
+    def _run(self, stop: "_Stop") -> RunStats:
+        cfg = self.cfg
+        st = self.stats
         sinks = self._sinks
         source = None
         last_status = 0.0
@@ -233,7 +243,7 @@ class Pipeline:
             if sinks is None:
                 sinks = make_sinks(cfg.sinks, [self.model.name] if self.model else ([cfg.object] if cfg.object else []))
             total = getattr(source, "length", None)
-            with _Stop() as stop:
+            if True:
                 it = iter(source)
                 while not stop.event.is_set():
                     try:
@@ -309,7 +319,10 @@ class Pipeline:
         st.latencies_ms.append(lat_ms)
         for k, v in stages.items():
             st.stages_ms.setdefault(k, []).append(v)
-        gt = (frame.gt or {}).get(self.model.name) if self.model else None
+        gts = frame.gt or {}
+        gt = gts.get(self.model.name) if self.model else None
+        if gt is None and len(gts) == 1:  # a single-object recording names its object its own way
+            gt = next(iter(gts.values()))
         if gt is not None:
             if self._gt_points is None:
                 self._gt_points = self.model.sample_points(1000)

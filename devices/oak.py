@@ -333,11 +333,18 @@ def open_device_link(config: OakConfig) -> OakLink:
 
     def close() -> None:
         try:
-            pipeline.stop()
+            stop_pipeline(pipeline)
         finally:
             device.close()
 
     return OakLink(frames, imu=imu, calibration_K=calib_K, info=info, close=close)
+
+
+def stop_pipeline(pipeline: dai.Pipeline) -> None:
+    """Stop and join a pipeline. Joining here matters: depthai's destructor joins its threads while holding
+    the GIL, and deadlocks when one of them needs it (seen with host-side queues, ~1 in 500 stops)."""
+    pipeline.stop()
+    pipeline.wait()
 
 
 def _build_pipeline(pipeline: dai.Pipeline, device: dai.Device, config: OakConfig):
@@ -560,3 +567,138 @@ class OakSource(SourceBase):
         self._closed = True
         raise SourceError(f"OAK link lost ({type(cause).__name__}: {cause}) and {cfg.reconnect_attempts} "
                           f"reconnection attempts failed; last error: {type(last).__name__}: {last}") from last
+
+
+# ---------------------------------------------------------------------------------------------------------
+# First-run measurements (docs/OAK.md): `python -m devices.oak [--config CONFIG.yaml] [--seconds S]`.
+
+def _jumps(img: np.ndarray, valid: np.ndarray, threshold: np.ndarray | float, relative: bool) -> np.ndarray:
+    """Pixels whose right or lower neighbour differs by more than `threshold` (both valid)."""
+    d = img.astype(np.float64)
+    out = np.zeros(d.shape, bool)
+    for sl_a, sl_b in ((np.s_[:, :-1], np.s_[:, 1:]), (np.s_[:-1, :], np.s_[1:, :])):
+        a, b = d[sl_a], d[sl_b]
+        limit = threshold * np.minimum(a, b) if relative else threshold
+        out[sl_a] |= valid[sl_a] & valid[sl_b] & (np.abs(a - b) > limit)
+    return out
+
+
+def depth_edges(depth: np.ndarray, jump: float = 0.05) -> np.ndarray:
+    """Pixels where valid depth jumps by more than `jump` (relative) to a right or lower neighbour."""
+    return _jumps(depth, depth > 0, jump, relative=True)
+
+
+def edge_alignment(rgb: np.ndarray, depth: np.ndarray, max_shift: int = 6) -> dict[str, Any] | None:
+    """How far depth edges sit from colour edges: dx/dy_px = (0, 0) when depth is aligned to colour.
+
+    Tries every shift up to `max_shift` px and keeps the one that brings depth-edge pixels closest to
+    colour edges (mean distance, capped at max_shift); None when the frame has too few depth edges to
+    judge (a flat or empty scene).
+    """
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    color_edges = _jumps(gray, np.ones(gray.shape, bool), 12.0, relative=False)
+    ys, xs = np.nonzero(depth_edges(depth))
+    if ys.size < 50 or not color_edges.any():
+        return None
+    dist = cv2.distanceTransform((~color_edges).astype(np.uint8), cv2.DIST_L2, 3)
+    dist = np.minimum(dist, max_shift)
+    h, w = gray.shape
+    shifts = sorted(((dx, dy) for dx in range(-max_shift, max_shift + 1) for dy in range(-max_shift, max_shift + 1)),
+                    key=lambda s: abs(s[0]) + abs(s[1]))  # on ties the smallest shift wins
+    cost = {}
+    for dx, dy in shifts:
+        y, x = ys - dy, xs - dx
+        inside = (y >= 0) & (y < h) & (x >= 0) & (x < w)
+        cost[(dx, dy)] = float(dist[y[inside], x[inside]].mean()) if inside.any() else float(max_shift)
+    dx, dy = min(shifts, key=lambda s: cost[s])
+    return {"dx_px": dx, "dy_px": dy, "mean_dist_px": cost[(dx, dy)], "mean_dist_at_zero_px": cost[(0, 0)]}
+
+
+def _pcts(values: list[float]) -> dict[str, float] | None:
+    if not values:
+        return None
+    a = np.asarray(values, dtype=np.float64)
+    return {"p50": float(np.percentile(a, 50)), "p90": float(np.percentile(a, 90)), "p99": float(np.percentile(a, 99))}
+
+
+def measure(source: "OakSource", seconds: float = 10.0, overlay: str | Path | None = None) -> dict[str, Any]:
+    """Stream for `seconds` and report what docs/OAK.md asks to check on a first run."""
+    n, first, last = 0, None, None
+    latency, skew, fill, imu_samples, offsets = [], [], [], 0, []
+    dropped0 = source.dropped
+    t_end = time.monotonic() + seconds
+    for frame in source:
+        n += 1
+        first = first or frame
+        last = frame
+        latency.append((frame.extras["received_ns"] - frame.stamp_ns) / 1e6)
+        skew.append(abs(frame.extras["depth_stamp_ns"] - frame.stamp_ns) / 1e6)
+        fill.append(float((frame.depth > 0).mean()))
+        if "imu" in frame.extras:
+            imu_samples += int(frame.extras["imu"]["stamp_ns"].size)
+        if n % 10 == 1:
+            a = edge_alignment(frame.rgb, frame.depth)
+            if a is not None:
+                offsets.append((a["dx_px"], a["dy_px"]))
+        if time.monotonic() >= t_end:
+            break
+    if last is None:
+        raise SourceError("the OAK delivered no frames to measure")
+    span_s = (last.stamp_ns - first.stamp_ns) / 1e9
+    dropped = source.dropped - dropped0
+    i = last.intrinsics
+    report: dict[str, Any] = {
+        "device": source.describe(),
+        "frames": n,
+        "fps": (n - 1) / span_s if span_s > 0 else None,
+        "dropped": dropped,
+        "drop_fraction": dropped / (dropped + n),
+        "latency_ms": _pcts(latency),
+        "color_depth_skew_ms": _pcts(skew),
+        "depth_fill": {"mean": float(np.mean(fill)), "min": float(np.min(fill))},
+        "intrinsics": i.to_dict() | {"hfov_deg": math.degrees(2 * math.atan(i.width / (2 * i.fx))),
+                                     "vfov_deg": math.degrees(2 * math.atan(i.height / (2 * i.fy)))},
+        "intrinsics_check": source.intrinsics_check or "ok",
+        "alignment_offset_px": (None if not offsets else
+                                {"dx": float(np.median([o[0] for o in offsets])),
+                                 "dy": float(np.median([o[1] for o in offsets])), "frames": len(offsets)}),
+        "imu_hz": imu_samples / span_s if imu_samples and span_s > 0 else None,
+        "reconnects": source.reconnects,
+    }
+    if overlay is not None:
+        d = last.depth
+        valid = d > 0
+        lo, hi = (np.percentile(d[valid], [2, 98]) if valid.any() else (0.0, 1.0))
+        norm = np.clip((d - lo) / max(hi - lo, 1e-6) * 255, 0, 255).astype(np.uint8)
+        color = cv2.applyColorMap(norm, cv2.COLORMAP_TURBO)
+        color[~valid] = 0
+        blend = cv2.addWeighted(cv2.cvtColor(last.rgb, cv2.COLOR_RGB2BGR), 0.5, color, 0.5, 0)
+        if not cv2.imwrite(str(overlay), blend):
+            raise SourceError(f"{overlay}: could not write the overlay image")
+        report["overlay"] = str(overlay)
+    return report
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+    import json
+
+    parser = argparse.ArgumentParser(prog="python -m devices.oak",
+                                     description="Open the OAK and print first-run numbers (docs/OAK.md).")
+    parser.add_argument("--config", help="OAK config YAML (default: embedded defaults)")
+    parser.add_argument("--seconds", type=float, default=10.0)
+    parser.add_argument("--overlay", help="write colour blended with depth of the last frame to this PNG")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        with OakSource.from_spec(args.config) as source:
+            report = measure(source, args.seconds, args.overlay)
+    except SourceError as e:
+        log.error("%s", e)
+        return 1
+    print(json.dumps(report, indent=2, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

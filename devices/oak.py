@@ -421,7 +421,6 @@ class OakSource(SourceBase):
         self._next_index = 0
         self._last_seq: int | None = None
         self._imu = ImuBuffer()
-        self._intrinsics: Intrinsics | None = None
         self._checked_link: OakLink | None = None
         try:
             self._link = self._factory(self.config)
@@ -437,13 +436,13 @@ class OakSource(SourceBase):
         except Exception as e:
             self._link.close()
             self._closed = True
-            if isinstance(e, (FrameError, SourceError)):
+            if isinstance(e, FrameError):
                 raise SourceError(f"OAK started but its first frame is unusable: {e}") from e
             if is_link_fault(e):
                 raise SourceError(f"OAK started but delivered no synced colour + depth frame within "
                                   f"{self.config.startup_timeout_s:g} s ({e})") from e
             raise
-        self._intrinsics = self._pending.intrinsics
+        self._intrinsics: Intrinsics = self._pending.intrinsics
 
     @classmethod
     def from_spec(cls, arg: str | None = None, **options) -> "OakSource":
@@ -456,11 +455,10 @@ class OakSource(SourceBase):
 
     @property
     def intrinsics(self) -> Intrinsics:
-        assert self._intrinsics is not None
         return self._intrinsics
 
     def describe(self) -> dict:
-        return {"kind": self.name, **self._link.info, "config": dataclasses.asdict(self.config),
+        return {"kind": self.name, **self._link.info, "config": dataclasses.asdict(self._link_config),
                 "dropped": self.dropped, "reconnects": self.reconnects,
                 "intrinsics_check": self.intrinsics_check or "ok"}
 
@@ -518,7 +516,7 @@ class OakSource(SourceBase):
         self._last_seq = seq
 
     def _check_intrinsics(self, frame: Frame) -> None:
-        if self._intrinsics is not None and frame.intrinsics != self._intrinsics:
+        if self._next_index > 0 and frame.intrinsics != self._intrinsics:
             log.warning("OAK intrinsics changed after reconnection: %s -> %s", self._intrinsics, frame.intrinsics)
             self._intrinsics = frame.intrinsics
         calib_K = self._link.calibration_K
@@ -565,6 +563,9 @@ class OakSource(SourceBase):
                         time.monotonic() - lost_at, link.info or "(no device info)")
             return
         self._closed = True
+        if cfg.reconnect_attempts == 0:
+            raise SourceError(f"OAK link lost ({type(cause).__name__}: {cause}); reconnection is off "
+                              "(reconnect_attempts: 0)") from cause
         raise SourceError(f"OAK link lost ({type(cause).__name__}: {cause}) and {cfg.reconnect_attempts} "
                           f"reconnection attempts failed; last error: {type(last).__name__}: {last}") from last
 

@@ -472,6 +472,7 @@ def test_reconnects_with_backoff_and_resumes_the_stream(links, caplog):
             resumed = next(src)
             assert resumed.index == 1 and resumed.stamp_ns == 5_000_000_000
             assert src.reconnects == 1 and src.outage_s > 0
+            assert src.describe()["config"]["usb2"] is True and src.config.usb2 is False
             later[0].send(1, 5.033)
             assert next(src).index == 2
             assert src.dropped == 0  # sequence numbers restarted with the new link: no false gap
@@ -503,6 +504,18 @@ def test_reconnection_gives_up_after_the_bounded_attempts(links):
     assert [c.usb2 for c in factory.configs] == [False] * 4
     with pytest.raises(StopIteration):
         next(src)
+
+
+def test_reconnection_can_be_turned_off(links):
+    first = links()
+    first.send(0, 1.0)
+    factory = FlakyFactory([first.link])
+    with oak.OakSource(oak.OakConfig(reconnect_attempts=0, **FAST), link_factory=factory) as src:
+        next(src)
+        first.stop()
+        with pytest.raises(SourceError, match="reconnection is off"):
+            next(src)
+    assert len(factory.configs) == 1
 
 
 def test_a_stalled_stream_counts_as_a_lost_link(links, caplog):

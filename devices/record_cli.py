@@ -132,15 +132,14 @@ def run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         log.error("interrupted while opening %s; nothing recorded", args.source)
         return 130
-    written_before_error = 0
     try:
         with source:
             result = record_source(source, args.out, max_frames=args.frames, max_seconds=args.seconds,
                                    overwrite=args.overwrite)
     except SourceError as e:
-        written_before_error = _frames_on_disk(args.out)
-        if written_before_error:
-            log.error("%s; the recording in %s is readable up to frame %d", e, args.out, written_before_error - 1)
+        written = _frames_on_disk(args.out)
+        if written:
+            log.error("%s; the recording in %s is readable up to frame %d", e, args.out, written - 1)
         else:
             log.error("%s", e)
         return 1

@@ -13,13 +13,16 @@ threads: 0                        # 0 = all cores
 max_frames: null
 save_model: out/model
 tracker:
+  use_refiner: false             # the shipped refiner does not yet help (see models/MODEL_CARD.md)
   refine_iters: 2
+  use_colour: true                # photometric term in the ICP polish
   use_icp: true
   soft_conf: 0.35
   hard_conf: 0.15
   lost_frames: 3
   reacquire_conf: 0.55
 register:
+  use_refiner: false
   coarse_keep: 4
   size_samples: 12
 sinks:

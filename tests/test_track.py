@@ -18,7 +18,7 @@ def _model(rec):
     return name, ObjectModel(name, load_mesh(rec / "object.glb", units="m"))
 
 
-USE_REFINER = False
+USE_REFINER = TrackerConfig().use_refiner  # follow the shipped default
 
 
 def _refiner():

@@ -55,7 +55,7 @@ class RegisterConfig:
     size_rounds: int = 2
     use_axis_alignment: bool = True
     use_size_refinement: bool = True
-    use_refiner: bool = True
+    use_refiner: bool = False      # see TrackerConfig.use_refiner
     use_icp: bool = True
     seed: int = 0
 

@@ -22,8 +22,8 @@ def add_arguments(p) -> None:
     p.add_argument("--shape", required=True, help="mesh:PATH | cad:PATH | depth")
     p.add_argument("--out", required=True, help="model directory to write")
     p.add_argument("--name", help="object name (default: from the shape)")
-    p.add_argument("--refiner", help="ONNX refiner (default models/refiner.onnx)")
-    p.add_argument("--no-refiner", action="store_true", help="geometric alignment only")
+    p.add_argument("--refiner", help="use this ONNX refiner in the fine alignment (default: geometric and "
+                   "photometric alignment only, see models/MODEL_CARD.md)")
     p.add_argument("--overlay", help="also write an overlay PNG of the anchor pose")
 
 
@@ -54,7 +54,7 @@ def resolve_mask(args, frame) -> np.ndarray:
 
 
 def _refiner(args):
-    if getattr(args, "no_refiner", False):
+    if not getattr(args, "refiner", None):
         return None
     from tracker.refiner import Refiner
     return Refiner(args.refiner)
@@ -73,8 +73,10 @@ def run(args) -> int:
     frame = load_frame(args.anchor)
     try:
         mask = resolve_mask(args, frame)
-        reg = register(frame.rgb, frame.depth, frame.intrinsics.K, mask, parse_shape(args.shape), _refiner(args),
-                       name=args.name, stamp_ns=frame.stamp_ns)
+        from tracker.anchor import RegisterConfig
+        ref = _refiner(args)
+        reg = register(frame.rgb, frame.depth, frame.intrinsics.K, mask, parse_shape(args.shape), ref,
+                       RegisterConfig(use_refiner=ref is not None), name=args.name, stamp_ns=frame.stamp_ns)
     except (RegistrationError, MaskError, ValueError) as e:
         raise SystemExit(f"any6d register: {e} (no model written)")
     reg.model.save(args.out)

@@ -12,8 +12,7 @@ def add_arguments(p) -> None:
     p.add_argument("--model", required=True, help="a directory written by `any6d register`")
     p.add_argument("--query", required=True, help="RECORDING[:index]")
     add_mask_arguments(p)
-    p.add_argument("--refiner", help="ONNX refiner (default models/refiner.onnx)")
-    p.add_argument("--no-refiner", action="store_true")
+    p.add_argument("--refiner", help="use this ONNX refiner (default: geometric and photometric alignment only)")
     p.add_argument("--overlay", help="write an overlay PNG (contour, axes, 3D box)")
 
 

@@ -187,28 +187,30 @@ class Renderer:
         mask = np.zeros((n, out_h, out_w), bool)
         rgb = np.zeros((n, out_h, out_w, 3), np.uint8)
 
-        def one(i: int) -> None:
+        def trace_one(i: int):
             # only pixels inside the projected bounding box can see the mesh
             r = _footprint(md.corners, T[i], Ks[i], out_w, out_h)
             if r is None:
-                return
+                return None
             x0, y0, x1, y1 = r
             Kr = Ks[i].copy()
             Kr[0, 2] -= x0
             Kr[1, 2] -= y0
-            w, h = x1 - x0, y1 - y0
-            prim, bu, bv, z = trace(md, T[i], Kr, w, h)
-            sl = (slice(y0, y1), slice(x0, x1))
-            sub = [np.ascontiguousarray(a[i][sl]) for a in (depth, xyz, nrm, mask, rgb)]
-            _shade_into(md, T[i], Kr, prim, bu, bv, z, w, h, shade, *sub)
-            for a, s_ in zip((depth, xyz, nrm, mask, rgb), sub):
-                a[i][sl] = s_
+            prim, bu, bv, z = trace(md, T[i], Kr, x1 - x0, y1 - y0)
+            hit = np.nonzero(prim >= 0)[0]
+            ys, xs = np.divmod(hit, x1 - x0)
+            return prim[hit], bu[hit], bv[hit], z[hit], ys + y0, xs + x0
 
+        def group(ids) -> None:
+            traced = [(i, trace_one(i)) for i in ids]
+            _shade_batch(md, T, Ks, traced, shade, depth, xyz, nrm, mask, rgb)
+
+        # each worker casts its share of poses (embreex releases the GIL) and shades them in one
+        # vectorised pass; workers write disjoint poses
         if self._pool is not None and n > 1:
-            list(self._pool.map(one, range(n)))
+            list(self._pool.map(group, np.array_split(np.arange(n), min(self.threads, n))))
         else:
-            for i in range(n):
-                one(i)
+            group(range(n))
         return RenderOut(depth=depth, xyz=xyz, normals=nrm, mask=mask, rgb=rgb, K=Ks)
 
     # --- backends: return flat per-pixel (prim id or -1, bary u, bary v, depth) -------------------
@@ -328,30 +330,30 @@ def _footprint(corners: np.ndarray, T: np.ndarray, K: np.ndarray, w: int, h: int
     return x0, y0, x1, y1
 
 
-def _shade_into(md: _MeshData, T, K, prim, bu, bv, z, w, h, shade, depth, xyz, nrm, mask, rgb) -> None:
-    hit = prim >= 0
-    if not np.any(hit):
+def _shade_batch(md: _MeshData, T, Ks, traced, shade, depth, xyz, nrm, mask, rgb) -> None:
+    """Fill the output images from per-pose hits (prim, bary u, bary v, depth, row, col)."""
+    parts = [(i, t) for i, t in traced if t is not None and len(t[0])]
+    if not parts:
         return
-    idx = np.nonzero(hit)[0]
-    p = prim[idx]
-    zz = z[idx].astype(np.float32)
-    ys, xs = np.divmod(idx, w)
-    x = (xs - K[0, 2]) / K[0, 0] * zz
-    y = (ys - K[1, 2]) / K[1, 1] * zz
-    flat_depth = depth.reshape(-1)
-    flat_depth[idx] = zz
-    fx = xyz.reshape(-1, 3)
-    fx[idx, 0], fx[idx, 1], fx[idx, 2] = x, y, zz
-    n_cam = md.face_normals[p] @ T[:3, :3].T.astype(np.float32)
-    pts = fx[idx]
+    pose = np.concatenate([np.full(len(t[0]), i, np.int64) for i, t in parts])
+    p, bu, bv, zz, ys, xs = (np.concatenate([t[k] for _, t in parts]) for k in range(6))
+    zz = zz.astype(np.float32)
+    K = Ks[pose]
+    x = ((xs - K[:, 0, 2]) / K[:, 0, 0] * zz).astype(np.float32)
+    y = ((ys - K[:, 1, 2]) / K[:, 1, 1] * zz).astype(np.float32)
+    pts = np.stack([x, y, zz], axis=1)
+    R = T[:, :3, :3].astype(np.float32)
+    n_cam = np.einsum("nij,nj->ni", R[pose], md.face_normals[p])
     facing = np.einsum("ij,ij->i", n_cam, pts) / np.sqrt(np.einsum("ij,ij->i", pts, pts))
     n_cam *= np.where(facing > 0, -1.0, 1.0).astype(np.float32)[:, None]
-    nrm.reshape(-1, 3)[idx] = n_cam
-    mask.reshape(-1)[idx] = True
-    col = _albedo(md, p, bu[idx], bv[idx])
+    depth[pose, ys, xs] = zz
+    xyz[pose, ys, xs] = pts
+    nrm[pose, ys, xs] = n_cam
+    mask[pose, ys, xs] = True
+    col = _albedo(md, p, bu.astype(np.float32), bv.astype(np.float32))
     if shade:
         col *= (0.45 + 0.55 * np.abs(facing)).astype(np.float32)[:, None]
-    rgb.reshape(-1, 3)[idx] = np.clip(col, 0, 255).astype(np.uint8)
+    rgb[pose, ys, xs] = np.clip(col, 0, 255).astype(np.uint8)
 
 
 def _albedo(md: _MeshData, p: np.ndarray, bu: np.ndarray, bv: np.ndarray) -> np.ndarray:

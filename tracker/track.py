@@ -31,7 +31,9 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class TrackerConfig:
     refine_iters: int = 2
-    use_refiner: bool = True
+    # off by default: the shipped refiner did not converge in its CPU training budget and measurably
+    # hurts (models/MODEL_CARD.md); the polish (ICP + photometric) carries the stage
+    use_refiner: bool = False
     use_icp: bool = True
     use_colour: bool = True        # texture-flow correspondences inside the ICP polish
     icp_iterations: int = 8

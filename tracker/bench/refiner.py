@@ -48,7 +48,7 @@ def run(args) -> int:
     objects = [(n, textured_ycb(n, seed=7)) for n in HELDOUT_YCB[: args.objects]]
     objects += [(f"{k}_{HELDOUT_SEED0 + i}", textured_shape(k, HELDOUT_SEED0 + i))
                 for i, k in enumerate(("bottle", "superquadric", "blob"))]
-    methods = ("stage", "refiner_only", "icp", "stage_wide", "icp_wide")
+    methods = ("stage", "refiner_only", "icp", "refiner_stage", "stage_wide", "icp_wide")
     errs = {m: [] for m in methods}
     per = {m: {} for m in methods}
     stage_ms = []
@@ -63,14 +63,16 @@ def run(args) -> int:
             for m in methods:
                 T0 = inits["w" if m.endswith("wide") else "n"]
                 t = time.perf_counter()
-                if m.startswith("stage"):
-                    T = refiner.refine(model, sc.rgb, sc.depth, sc.K, T0, iterations=args.iters)
-                    T = icp(model, sc.depth, sc.K, T, renderer=renderer).T
+                if m in ("stage", "stage_wide"):  # the tracker's shipped stage: ICP with the photometric term
+                    T = icp(model, sc.depth, sc.K, T0, renderer=renderer, rgb=sc.rgb).T
                     if m == "stage":
                         stage_ms.append((time.perf_counter() - t) * 1e3)
+                elif m == "refiner_stage":
+                    T = refiner.refine(model, sc.rgb, sc.depth, sc.K, T0, iterations=args.iters)
+                    T = icp(model, sc.depth, sc.K, T, renderer=renderer, rgb=sc.rgb).T
                 elif m == "refiner_only":
                     T = refiner.refine(model, sc.rgb, sc.depth, sc.K, T0, iterations=5)
-                else:
+                else:  # plain point-to-plane ICP, depth only
                     T = icp(model, sc.depth, sc.K, T0, renderer=renderer).T
                 e = _errors(T, sc.T_gt)
                 errs[m].append(e)
@@ -79,6 +81,7 @@ def run(args) -> int:
         "heldout": _summary(errs["stage"], per["stage"]),
         "refiner_only": _summary(errs["refiner_only"], per["refiner_only"]),
         "icp": _summary(errs["icp"], per["icp"]),
+        "refiner_then_polish": _summary(errs["refiner_stage"], per["refiner_stage"]),
         "heldout_wide": _summary(errs["stage_wide"], per["stage_wide"]),
         "icp_wide": _summary(errs["icp_wide"], per["icp_wide"]),
         "stage_ms_per_hypothesis": latency(stage_ms),
@@ -99,7 +102,9 @@ def run(args) -> int:
         results["lmo_real"] = lmo(args.lmo, refiner, renderer, args.iters, rng)
     cfg = {"model": str(refiner.path), "S": S, "cases_per_object": args.cases, "objects": [n for n, _ in objects],
            "occlusion_range": [0.2, 0.4], "occlusion_mean": float(np.mean(occl)), "init": "15 deg / 0.1 diameter",
-           "init_wide": "30 deg / 0.2 diameter", "stage": f"refiner x{args.iters} + point-to-plane ICP",
+           "init_wide": "30 deg / 0.2 diameter",
+           "stage": "shipped: point-to-plane ICP + photometric term (refiner off, see MODEL_CARD)",
+           "refiner_then_polish": f"refiner x{args.iters} then the same polish",
            "threads": refiner.session.get_session_options().intra_op_num_threads}
     emit("refiner", cfg, results, args.json_path)
     return 0
@@ -121,7 +126,7 @@ def lmo(path: str, refiner, renderer, iters: int, rng) -> dict:
         T_gt = frame.gt[name]
         model = ObjectModel(name, load_mesh(root / "models" / f"{name}.ply", units="mm"))
         pts = model.sample_points(2000)
-        vals, icp_vals = [], []
+        vals, icp_vals, ref_vals = [], [], []
         for k in range(5):
             axis = rng.normal(size=3)
             axis /= np.linalg.norm(axis)
@@ -131,9 +136,12 @@ def lmo(path: str, refiner, renderer, iters: int, rng) -> dict:
             T0 = T_gt.copy()
             T0[:3, :3] = rotvec_to_mat(axis * np.radians(10)) @ T_gt[:3, :3]
             T0[:3, 3] = T_gt[:3, 3] + d * 0.015
-            T = refiner.refine(model, frame.rgb, frame.depth, frame.intrinsics.K, T0, iterations=iters)
-            T = icp(model, frame.depth, frame.intrinsics.K, T, renderer=renderer).T
+            T = icp(model, frame.depth, frame.intrinsics.K, T0, renderer=renderer, rgb=frame.rgb).T
+            T_r = refiner.refine(model, frame.rgb, frame.depth, frame.intrinsics.K, T0, iterations=iters)
+            T_r = icp(model, frame.depth, frame.intrinsics.K, T_r, renderer=renderer, rgb=frame.rgb).T
+            ref_vals.append(add(T_r, T_gt, pts) * 1000)
             vals.append(add(T, T_gt, pts) * 1000)
             icp_vals.append(add(icp(model, frame.depth, frame.intrinsics.K, T0, renderer=renderer).T, T_gt, pts) * 1000)
-        out[str(oid)] = {"add_mm": float(np.median(vals)), "icp_add_mm": float(np.median(icp_vals))}
+        out[str(oid)] = {"add_mm": float(np.median(vals)), "icp_add_mm": float(np.median(icp_vals)),
+                         "refiner_then_polish_add_mm": float(np.median(ref_vals))}
     return out

@@ -7,8 +7,8 @@ Inside the crop the rendered object is compared with the observation pixel by pi
 - normals: observed normals (from depth gradients) agree with rendered ones;
 - colour: zero-mean normalised cross-correlation of intensity over consistent pixels (light-invariant).
 - separation: just outside the silhouette, the observed surface does not continue at the same depth.
-confidence = depth_ratio * visibility * (0.2 + 0.15 normal + 0.65 colour') * (0.4 + 0.6 separation),
-with colour' = clip((ncc - 0.1) / 0.5, 0, 1) on the rendered albedo, blended towards a neutral 0.6
+confidence = depth_ratio * visibility * (0.2 + 0.15 normal + 0.65 colour') * (0.3 + 0.7 separation'),
+with separation' = clip((separation - 0.5) / 0.4, 0, 1), colour' = clip((ncc - 0.3) / 0.5, 0, 1) on the rendered albedo, blended towards a neutral 0.6
 as the model's texture (grey-level spread) vanishes.
 """
 from __future__ import annotations
@@ -28,7 +28,7 @@ class ScoreConfig:
     crop_scale: float = 1.3
     tau_frac: float = 0.03      # depth tolerance as a fraction of the diameter
     tau_min_m: float = 0.006
-    full_visibility: float = 0.35  # consistent fraction of the silhouette that earns full visibility
+    full_visibility: float = 0.5   # consistent fraction of the silhouette that earns full visibility
 
 
 @dataclass(frozen=True)
@@ -107,6 +107,7 @@ def _score_one(r_depth, r_nrm, r_rgb, r_mask, o_xyz, o_rgb, o_valid, tau, cfg: S
         separation = 1.0 - float(cont.mean())
     else:
         separation = 1.0
-    colour_f = texture * float(np.clip((colour - 0.1) / 0.5, 0.0, 1.0)) + (1.0 - texture) * 0.6
-    conf = depth_ratio * visibility * (0.2 + 0.15 * normal + 0.65 * colour_f) * (0.4 + 0.6 * separation)
+    colour_f = texture * float(np.clip((colour - 0.3) / 0.5, 0.0, 1.0)) + (1.0 - texture) * 0.6
+    sep_f = float(np.clip((separation - 0.5) / 0.4, 0.0, 1.0))
+    conf = depth_ratio * visibility * (0.2 + 0.15 * normal + 0.65 * colour_f) * (0.3 + 0.7 * sep_f)
     return Score(float(conf), float(depth_ratio), float(visibility), normal, colour, n_ren, n_con, separation)

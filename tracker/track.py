@@ -40,14 +40,14 @@ class TrackerConfig:
     soft_conf: float = 0.35        # below for M frames -> LOST
     hard_conf: float = 0.15        # below once -> LOST
     lost_frames: int = 3           # M
-    reacquire_conf: float = 0.55
+    reacquire_conf: float = 0.7
     min_visible_in_image: float = 0.25
-    local_hypotheses: int = 8
-    local_rot_deg: float = 25.0
-    local_trans_frac: float = 0.25
+    local_hypotheses: int = 10
+    local_rot_deg: float = 40.0
+    local_trans_frac: float = 0.5
     global_every: int = 3          # frames between global searches while LOST
-    global_grid: int = 12          # candidate centres per image axis
-    global_keep: int = 6
+    global_keep: int = 3
+    global_viewpoints: int = 8
     velocity_damping: float = 0.9
     seed: int = 0
 
@@ -81,6 +81,7 @@ class Tracker:
         self.stats = TrackerStats()
         self._rng = np.random.default_rng(cfg.seed)
         self._icp_cfg = IcpConfig(iterations=cfg.icp_iterations)
+        self._quick_icp = IcpConfig(iterations=5, max_points=300, S=48)
 
     # ---------------------------------------------------------------- public
     def init(self, T_cam_obj: np.ndarray, stamp_ns: int = 0) -> None:
@@ -211,6 +212,12 @@ class Tracker:
             t = time.perf_counter()
             H = self.refiner.refine(self.model, rgb, depth, K, H, iterations=cfg.refine_iters)
             stages["refine"] = stages.get("refine", 0.0) + (time.perf_counter() - t) * 1e3
+        if cfg.use_icp:
+            # a quick polish first: hypotheses tens of degrees off all score near zero unpolished
+            t = time.perf_counter()
+            H = np.stack([icp(self.model, depth, K, h, self._quick_icp, self.renderer,
+                              rgb=rgb if cfg.use_colour else None).T for h in H])
+            stages["icp"] = stages.get("icp", 0.0) + (time.perf_counter() - t) * 1e3
         sc = self._score(rgb, depth, K, H, stages)
         k = int(np.argmax(sc))
         T = H[k]
@@ -229,31 +236,43 @@ class Tracker:
         return T, conf
 
     def _global_hypotheses(self, rgb, depth, K, stages) -> list[np.ndarray]:
-        """Centres on a grid over the valid depth, last good rotation (and turns of it), triaged by score."""
+        """Object-sized surfaces anywhere in the depth image (support plane removed, split at depth
+        jumps), nearest to the last position first; at each, the registration's viewpoint set (the
+        object may have turned arbitrarily while lost) and turns of the last good rotation."""
+        import cv2
+        from tracker.anchor import viewpoint_rotations
+        from tracker.masks import MaskError, _surface_without_plane
         h, w = depth.shape
-        g = self.cfg.global_grid
-        xs = np.linspace(w * 0.05, w * 0.95, g).astype(int)
-        ys = np.linspace(h * 0.05, h * 0.95, max(2, int(g * h / w))).astype(int)
-        Kinv = np.linalg.inv(K)
-        R = self.T[:3, :3]
-        cands = []
-        for y in ys:
-            for x in xs:
-                z = depth[y, x]
-                if z <= 0:
-                    continue
-                c = (Kinv @ np.array([x, y, 1.0])) * (z + self.model.radius * 0.5)
-                cands.append(make_T(R, c))
-        if not cands:
+        try:
+            allowed = _surface_without_plane(depth, K, np.ones((h, w), bool), seed=self._lost_for)
+        except MaskError:
             return []
-        C = np.stack(cands)
-        sc = self._score(rgb, depth, K, C, stages)
-        keep = np.argsort(-sc)[: self.cfg.global_keep]
+        c0 = self.T[:3, 3]
+        z0 = max(float(c0[2]), 0.1)
+        u0 = K[0, 0] * c0[0] / z0 + K[0, 2]
+        v0 = K[1, 1] * c0[1] / z0 + K[1, 2]
+        n, lab, stats, cent = cv2.connectedComponentsWithStats(allowed.astype(np.uint8), connectivity=4)
+        cands = []
+        for k in range(1, n):
+            ys, xs = np.nonzero(lab == k) if stats[k, cv2.CC_STAT_AREA] >= 30 else ((), ())
+            if len(xs) < 30:
+                continue
+            z = float(np.median(depth[ys, xs]))
+            expect = np.pi * (0.5 * self.model.diameter * K[0, 0] / z) ** 2
+            area = stats[k, cv2.CC_STAT_AREA]
+            if not (0.08 * expect <= area <= 2.0 * expect):
+                continue
+            cu, cv_ = cent[k]
+            c = (np.linalg.inv(K) @ np.array([cu, cv_, 1.0])) * (z + self.model.radius * 0.5)
+            cands.append((np.hypot(cu - u0, cv_ - v0), c))
+        cands.sort(key=lambda t: t[0])
+        R = self.T[:3, :3]
+        views = viewpoint_rotations(self.cfg.global_viewpoints, 2)
         out = []
-        for k in keep:
-            for a in (0.0, np.pi / 2, np.pi, 3 * np.pi / 2):
-                ray = C[k, :3, 3] / np.linalg.norm(C[k, :3, 3])
-                out.append(make_T(rotvec_to_mat(ray * a) @ R, C[k, :3, 3]))
+        for _, c in cands[: self.cfg.global_keep]:
+            ray = c / np.linalg.norm(c)
+            out += [make_T(rotvec_to_mat(ray * a) @ R, c) for a in (0.0, np.pi / 2, np.pi, 3 * np.pi / 2)]
+            out += [make_T(Rv, c) for Rv in views]
         return out
 
     def _mask_hypotheses(self, depth, K, mask) -> list[np.ndarray]:

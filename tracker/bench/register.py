@@ -83,10 +83,11 @@ def run(args) -> int:
     for name, mesh in objs:
         gt_model = ObjectModel(name, mesh)
         gt_pts = gt_model.sample_points(1500)
+        gt_ext = np.sort(trimesh.bounds.oriented_bounds(mesh.vertices)[1])
         d = gt_model.diameter
         for c in range(args.cases):
             sc = make_scene(mesh, rng, renderer, occlusion=(0.0, 0.15))
-            o_n, true_scale = damage(mesh, rng)
+            o_n, _ = damage(mesh, rng)
             path = tmp / f"{name}_{c}.glb"
             o_n.export(str(path))
             for v, cfg in variants.items():
@@ -97,8 +98,9 @@ def run(args) -> int:
                 est_pts = _posed(reg.model.sample_points(1500), reg.T_cam_obj)
                 gt_posed = _posed(gt_pts, sc.T_gt)
                 s = stats[v]
-                # per-axis size error in O_N's frame (the normalisation may reorder nothing: same frame)
-                s["size"].append(float(np.median(np.abs(reg.scale / true_scale - 1))))
+                # per-axis size error: oriented-box extents of the registered model against the GT's
+                ext = np.sort(trimesh.bounds.oriented_bounds(reg.model.mesh.vertices)[1])
+                s["size"].append(float(np.median(np.abs(ext / gt_ext - 1))))
                 s["adds_ok"].append(_adds_between(est_pts, gt_posed) < 0.1 * d)
                 s["chamfer"].append(_chamfer(est_pts, gt_posed) * 1000)
                 s["time"].append(dt)

@@ -183,6 +183,7 @@ class Pipeline:
         self.model: ObjectModel | None = None
         self.tracker: Tracker | None = None
         self._gt_points = None
+        self._model_in_gt = np.eye(4)
 
     def _open(self):
         from tracker.sim import open_source
@@ -326,9 +327,13 @@ class Pipeline:
         if gt is not None:
             if self._gt_points is None:
                 self._gt_points = self.model.sample_points(1000)
+                # a mesh: or depth model has its own frame: tie it to the GT object's frame once, at the
+                # first scored frame (the anchor), so later errors measure the tracking
+                self._model_in_gt = np.linalg.inv(gt) @ est.T_cam_obj
             from tracker.eval.metrics import add, adds
-            st.add_m.append(add(est.T_cam_obj, gt, self._gt_points))
-            st.adds_m.append(adds(est.T_cam_obj, gt, self._gt_points))
+            gt_model = gt @ self._model_in_gt
+            st.add_m.append(add(est.T_cam_obj, gt_model, self._gt_points))
+            st.adds_m.append(adds(est.T_cam_obj, gt_model, self._gt_points))
 
     def status(self, final: bool = False) -> dict:
         st = self.stats
@@ -340,6 +345,10 @@ class Pipeline:
 
     def _progress(self, total, est: PoseEstimate) -> None:
         st = self.stats
+        if not sys.stderr.isatty():  # logs and CI: one line per 10% (or per 100 frames when live)
+            step = max(1, (total or 1000) // 10)
+            if st.frames % step:
+                return
         lat = np.median(st.latencies_ms[-30:])
         if total:
             n = 30
@@ -349,7 +358,7 @@ class Pipeline:
         else:
             line = "\r"
         line += f"{st.fps():5.1f} fps  {lat:5.1f} ms  conf {est.confidence:.2f}  {est.state.value:<8}  drops {st.dropped}"
-        sys.stderr.write(line)
+        sys.stderr.write(line if sys.stderr.isatty() else line.lstrip("\r") + "\n")
         sys.stderr.flush()
 
 

@@ -55,7 +55,7 @@ class SimSpec:
     @classmethod
     def parse(cls, text: str) -> "SimSpec":
         if not text or text == "demo":
-            return cls(profile="mixed", frames=150, occluders=1, full_occlusion=20)
+            return cls(object="shape:blob:5", profile="mixed", frames=150, occluders=1, full_occlusion=20)
         kw: dict = {}
         types = {f.name: f.type for f in fields(cls)}
         for part in text.split(","):

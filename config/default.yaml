@@ -17,7 +17,7 @@ tracker:
   refine_iters: 2
   use_colour: true                # photometric term in the ICP polish
   use_icp: true
-  soft_conf: 0.35
+  soft_conf: 0.25
   hard_conf: 0.15
   lost_frames: 3
   reacquire_conf: 0.7

@@ -187,11 +187,11 @@ class Aligner:
             T = self.refiner.refine(model, rgb, depth, K, T, iterations=iters)
         return T
 
-    def polish(self, model, depth, K, T: np.ndarray, mask=None, quick: bool = False) -> np.ndarray:
+    def polish(self, model, depth, K, T: np.ndarray, mask=None, quick: bool = False, rgb=None) -> np.ndarray:
         if not self.use_icp:
             return T
         cfg = IcpConfig(iterations=5, max_points=300, S=48) if quick else IcpConfig()
-        return np.stack([icp(model, depth, K, t, cfg, self.renderer, obs_mask=mask).T for t in T])
+        return np.stack([icp(model, depth, K, t, cfg, self.renderer, obs_mask=mask, rgb=rgb).T for t in T])
 
     def score(self, model, rgb, depth, K, T: np.ndarray, mask=None) -> np.ndarray:
         sc = np.array([s.confidence for s in score_poses(model, rgb, depth, K, T, ScoreConfig(), self.renderer)])
@@ -228,7 +228,7 @@ class Aligner:
             axes = rng.normal(size=(n, 3))
             axes /= np.linalg.norm(axes, axis=1, keepdims=True)
             H = np.stack([make_T(rotvec_to_mat(a * np.radians(step)) @ T[:3, :3], T[:3, 3]) for a in axes])
-            H = self.polish(model, depth, K, H, mask)
+            H = self.polish(model, depth, K, H, mask, rgb=rgb)
             sc = self.score(model, rgb, depth, K, H, mask)
             k = int(np.argmax(sc))
             if sc[k] > s:

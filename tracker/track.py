@@ -37,10 +37,11 @@ class TrackerConfig:
     use_icp: bool = True
     use_colour: bool = True        # texture-flow correspondences inside the ICP polish
     icp_iterations: int = 8
-    soft_conf: float = 0.35        # below for M frames -> LOST
+    soft_conf: float = 0.25        # below for M frames -> LOST
     hard_conf: float = 0.15        # below once -> LOST
     lost_frames: int = 3           # M
     reacquire_conf: float = 0.7
+    local_search_conf: float = 0.35  # below re-acquisition but above this: a colour-aware rotation search
     min_visible_in_image: float = 0.25
     local_hypotheses: int = 10
     local_rot_deg: float = 40.0
@@ -225,6 +226,13 @@ class Tracker:
             return self.T, float(sc[k])
         T = self._refine(rgb, depth, K, T, stages) if cfg.use_icp else T
         conf = float(self._score(rgb, depth, K, T[None], stages)[0])
+        if cfg.reacquire_conf > conf >= cfg.local_search_conf and cfg.use_icp:
+            # plausible but not convincing (e.g. a can turned about its axis): let colour decide
+            from tracker.anchor import Aligner
+            t = time.perf_counter()
+            T, conf = Aligner(self.refiner, self.renderer).local_search(self.model, rgb, depth, K, T, conf,
+                                                                        n=8, seed=self._lost_for)
+            stages["local_search"] = (time.perf_counter() - t) * 1e3
         if conf >= cfg.reacquire_conf:
             self.stats.recoveries += 1
             self._low = 0

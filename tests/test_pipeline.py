@@ -117,3 +117,21 @@ def test_default_config_loads():
     assert cfg.sinks.zenoh and cfg.source.startswith("synthetic:")
     with pytest.raises(ValueError, match="unknown keys"):
         load_config(None, {"tracker": {"warp_speed": 9}})
+
+
+def test_poses_reach_a_zenoh_subscriber(short_sequence, tmp_path):
+    import socket
+    from tracker.client import PoseClient
+    from tracker.zenoh_config import ZenohSettings
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cfg = _cfg(short_sequence, tmp_path, object="blob")
+    cfg = replace(cfg, sinks=replace(cfg.sinks, zenoh=True, zenoh_port=port, tracker_id="pipetest"))
+    with PoseClient(prefix="any6d/pipetest", settings=ZenohSettings.loopback(port)) as client:
+        time.sleep(0.5)
+        st = Pipeline(cfg).run()
+        got = list(client.poses(timeout=3.0, count=st.frames))
+    assert st.frames == 24
+    assert len(got) >= 20 and {p.object for p in got} == {"blob"}
+    assert all(len(p.orientation) == 4 for p in got)

@@ -394,6 +394,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bop-csv", help="also write BOP results CSV here")
     p.add_argument("--tum", help="also write a TUM trajectory here")
     p.add_argument("--no-progress", action="store_true")
+    from tracker.zenoh_config import add_zenoh_arguments
+    add_zenoh_arguments(p, short="mel")  # -c is not taken: --config is the pipeline's YAML
 
 
 def config_from_args(args) -> PipelineConfig:
@@ -413,6 +415,12 @@ def config_from_args(args) -> PipelineConfig:
         cfg = replace(cfg, save_model=str(o / "model"))
     if args.no_zenoh:
         sinks = replace(sinks, zenoh=False)
+    if getattr(args, "mode", None) or getattr(args, "connect", None) or getattr(args, "listen", None) \
+            or getattr(args, "zenoh_config", None) or getattr(args, "zenoh_port", 7447) != 7447:
+        sinks = replace(sinks, zenoh_mode=args.mode or sinks.zenoh_mode,
+                        zenoh_connect=tuple(args.connect) or sinks.zenoh_connect,
+                        zenoh_listen=tuple(args.listen) or sinks.zenoh_listen,
+                        zenoh_config=args.zenoh_config or sinks.zenoh_config, zenoh_port=args.zenoh_port)
     if args.no_video:
         sinks = replace(sinks, video=None)
     if args.bop_csv:

@@ -101,3 +101,16 @@ def test_bad_frames_are_counted_not_fatal(short_sequence):
     for f in frames[3:]:
         est = tr.step(f)
     assert est.state == TrackState.TRACKING and est.confidence > 0.3
+
+
+def test_point_to_plane_with_extra_rows_recovers_a_known_twist():
+    from tracker.geometry import rotvec_to_mat
+    from tracker.icp import point_to_plane_step
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(200, 3))
+    n = rng.normal(size=(200, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    w_true, tau = np.array([0.01, -0.02, 0.015]), np.array([0.003, 0.001, -0.002])
+    q = p @ rotvec_to_mat(w_true).T + tau
+    xi = point_to_plane_step(p, q, n, np.ones(len(p)))
+    assert np.allclose(xi[:3], w_true, atol=1e-3) and np.allclose(xi[3:], tau, atol=1e-3)

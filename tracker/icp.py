@@ -44,27 +44,16 @@ class IcpConfig:
 
 
 def point_to_plane_step(src: np.ndarray, dst: np.ndarray, normals: np.ndarray, w: np.ndarray,
-                        pairs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
                         rows: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Twist (rx, ry, rz, tx, ty, tz) minimising sum w ((R src + t - dst) . n)^2, linearised about identity.
 
-    pairs = (p, q, w) adds point-to-point terms sum w |R p + t - q|^2; rows = (J, r, w) adds any other
-    linearised residuals (the photometric ones)."""
+    rows = (J, r, w) adds other linearised residuals (the photometric ones) to the same normal equations."""
     a = np.cross(src, normals)
     J = np.concatenate([a, normals], axis=1)
     r = np.einsum("ij,ij->i", dst - src, normals)
     Jw = J * w[:, None]
     H = Jw.T @ J + 1e-9 * np.eye(6)
     g = Jw.T @ r
-    if pairs is not None and len(pairs[0]):
-        p, q, wc = pairs
-        for k in range(3):  # one row per coordinate of (q - p) - (w x p + tau)
-            Jk = np.zeros((len(p), 6))
-            Jk[:, :3] = np.cross(p, np.eye(3)[k])  # d(w x p)_k / dw = p x e_k
-            Jk[:, 3 + k] = 1.0
-            Jkw = Jk * wc[:, None]
-            H += Jkw.T @ Jk
-            g += Jkw.T @ (q[:, k] - p[:, k])
     if rows is not None:
         Jr, rr, wr = rows
         Jw2 = Jr * wr[:, None]
@@ -186,27 +175,16 @@ class IcpConfig:
 
 
 def point_to_plane_step(src: np.ndarray, dst: np.ndarray, normals: np.ndarray, w: np.ndarray,
-                        pairs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
                         rows: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Twist (rx, ry, rz, tx, ty, tz) minimising sum w ((R src + t - dst) . n)^2, linearised about identity.
 
-    pairs = (p, q, w) adds point-to-point terms sum w |R p + t - q|^2; rows = (J, r, w) adds any other
-    linearised residuals (the photometric ones)."""
+    rows = (J, r, w) adds other linearised residuals (the photometric ones) to the same normal equations."""
     a = np.cross(src, normals)
     J = np.concatenate([a, normals], axis=1)
     r = np.einsum("ij,ij->i", dst - src, normals)
     Jw = J * w[:, None]
     H = Jw.T @ J + 1e-9 * np.eye(6)
     g = Jw.T @ r
-    if pairs is not None and len(pairs[0]):
-        p, q, wc = pairs
-        for k in range(3):  # one row per coordinate of (q - p) - (w x p + tau)
-            Jk = np.zeros((len(p), 6))
-            Jk[:, :3] = np.cross(p, np.eye(3)[k])  # d(w x p)_k / dw = p x e_k
-            Jk[:, 3 + k] = 1.0
-            Jkw = Jk * wc[:, None]
-            H += Jkw.T @ Jk
-            g += Jkw.T @ (q[:, k] - p[:, k])
     if rows is not None:
         Jr, rr, wr = rows
         Jw2 = Jr * wr[:, None]

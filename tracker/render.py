@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import logging
 import os
-import threading
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -59,7 +58,6 @@ class _MeshData:
     face_uv: np.ndarray | None = None      # F,3,2: UVs gathered per face once, for one lookup per pixel
     face_colors: np.ndarray | None = None  # F,3,3
     scene: object | None = None
-    lock: threading.Lock | None = None
 
 
 def _mesh_data(mesh: trimesh.Trimesh) -> _MeshData:
@@ -92,7 +90,7 @@ def _mesh_data(mesh: trimesh.Trimesh) -> _MeshData:
     face_colors = vcolors[faces] if vcolors is not None else None
     return _MeshData(face_uv=face_uv, face_colors=face_colors, tris=tris, face_normals=fn.astype(np.float32), faces=faces, vcolors=vcolors, uv=uv,
                      texture=texture, base_color=base,
-                     corners=np.asarray(trimesh.bounds.corners(mesh.bounds), np.float64), lock=threading.Lock())
+                     corners=np.asarray(trimesh.bounds.corners(mesh.bounds), np.float64))
 
 
 def window_K(K: np.ndarray, window: Sequence[float], size: tuple[int, int]) -> np.ndarray:

@@ -23,12 +23,13 @@ net:
   width: 32
   rot_max: 0.7
   trans_max: 0.7
+  diff: true
 train:
   epochs: 30
-  batch: 64
+  batch: 32
   lr: 0.001
   weight_decay: 0.0001
-  max_minutes: 65
+  max_minutes: 35
   threads: 0
   val_fraction: 0.03
   seed: 0

@@ -32,6 +32,7 @@ class NetConfig:
     width: int = 32
     rot_max: float = 0.7     # rad
     trans_max: float = 0.7   # radii
+    diff: bool = True        # also feed observed - rendered, so misalignment is visible to the first layer
 
 
 class _Res(nn.Module):
@@ -57,7 +58,7 @@ class RefinerNet(nn.Module):
         self.cfg = cfg
         w = cfg.width
         chans = [w, 2 * w, 4 * w, 8 * w]
-        layers: list[nn.Module] = [_down(2 * cfg.C, chans[0]), _Res(chans[0])]
+        layers: list[nn.Module] = [_down((3 if cfg.diff else 2) * cfg.C, chans[0]), _Res(chans[0])]
         for a, b in zip(chans, chans[1:]):
             layers += [_down(a, b), _Res(b)]
         self.encoder = nn.Sequential(*layers)
@@ -67,7 +68,8 @@ class RefinerNet(nn.Module):
         self.trans = nn.Linear(256, 3)
 
     def forward(self, rendered, observed):
-        h = self.fc(self.encoder(torch.cat([rendered, observed], dim=1)))
+        x = [rendered, observed, observed - rendered] if self.cfg.diff else [rendered, observed]
+        h = self.fc(self.encoder(torch.cat(x, dim=1)))
         return torch.tanh(self.rot(h)) * self.cfg.rot_max, torch.tanh(self.trans(h)) * self.cfg.trans_max
 
 
@@ -133,8 +135,9 @@ class ShardData:
 
 
 def loss_fn(pred_r, pred_t, rot, trans, cfg: TrainConfig):
-    lr = F.smooth_l1_loss(pred_r, rot, beta=0.02, reduction="mean")
-    lt = F.smooth_l1_loss(pred_t, trans, beta=0.02, reduction="mean")
+    # smooth-L1 with a wide quadratic zone: plain L1 gradients taught the first runs only the median (zero)
+    lr = F.smooth_l1_loss(pred_r, rot, beta=0.2, reduction="mean") * 10
+    lt = F.smooth_l1_loss(pred_t, trans, beta=0.2, reduction="mean") * 10
     return cfg.rot_weight * lr + cfg.trans_weight * lt, lr, lt
 
 

@@ -3,7 +3,6 @@ import os
 
 os.environ.setdefault("DEPTHAI_TELEMETRY", "0")
 
-import numpy as np
 import pytest
 import trimesh
 

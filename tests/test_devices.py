@@ -1,6 +1,5 @@
 """Frames, recorder and replay readers: round trips and the bad inputs that must name their cause."""
 import json
-import shutil
 
 import cv2
 import numpy as np

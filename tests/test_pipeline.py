@@ -1,6 +1,5 @@
 """The pipeline end to end: registration on the first frame, tracking, pose logs, bad input, signals."""
 import json
-import os
 import shutil
 import signal
 import subprocess

@@ -6,10 +6,10 @@ import pytest
 import trimesh
 
 from devices import open_source
-from tracker.anchor import RegistrationError, coarse_alignment, proper_rotations, register
+from tracker.anchor import RegistrationError, proper_rotations, register
 from tracker.geometry import relative_pose
 from tracker.masks import MaskError, mask_from_bbox, mask_from_click
-from tracker.shape import CadShape, DepthShape, MeshShape, normalise
+from tracker.shape import CadShape, DepthShape, MeshShape
 
 
 @pytest.fixture(scope="module")

@@ -2,7 +2,6 @@ import numpy as np
 import pytest
 import trimesh
 
-from devices.frame import Intrinsics
 from tracker.geometry import make_T, rotvec_to_mat
 from tracker.meshes import textured_shape
 from tracker.render import HAVE_EMBREE, Renderer

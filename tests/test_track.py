@@ -78,7 +78,6 @@ def test_loss_is_detected_and_recovered(occlusion_sequence, caplog):
     visible_again = occ_stop
     back = [i for i in range(visible_again, visible_again + 10) if states[i].state == TrackState.TRACKING]
     assert back, "the tracker must re-acquire within 10 frames of reappearance"
-    T_gt = {i: None for i in back}
     with open_source(f"replay:{occlusion_sequence}:{back[0]}:{back[0] + 1}") as src:
         gt = next(iter(src)).gt[name]
     assert np.linalg.norm(states[back[0]].T_cam_obj[:3, 3] - gt[:3, 3]) < 0.1 * model.diameter

@@ -24,9 +24,8 @@ import numpy as np
 import trimesh
 
 from tracker.crop import crop_windows
-from tracker.geometry import backproject, inv_T, make_T, relative_pose, rotvec_to_mat
+from tracker.geometry import backproject, make_T, relative_pose, rotvec_to_mat
 from tracker.icp import IcpConfig, icp
-from tracker.masks import MaskError
 from tracker.object_model import MeshError, ObjectModel
 from tracker.refiner import Refiner
 from tracker.render import Renderer, default_renderer

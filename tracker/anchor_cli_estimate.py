@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
 
 from tracker.anchor_cli import _refiner, add_mask_arguments, load_frame, pose_json, resolve_mask
 

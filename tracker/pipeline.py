@@ -224,7 +224,6 @@ class Pipeline:
 
     def run(self) -> RunStats:
         cfg = self.cfg
-        st = self.stats
         if cfg.model:
             self.model = ObjectModel.load(cfg.model)
             if cfg.object:

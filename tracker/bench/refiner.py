@@ -1,7 +1,6 @@
 """Refiner accuracy and latency on held-out meshes: the stage (refiner then ICP), each part alone, wide inits, real LM-O."""
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -116,7 +115,6 @@ def lmo(path: str, refiner, renderer, iters: int, rng) -> dict:
     from tracker.eval.metrics import add
     from tracker.icp import icp
     from tracker.object_model import ObjectModel, load_mesh
-    from tracker.bench._scenes import perturb
     root = Path(path)
     with open_source(f"replay:{root}") as src:
         frame = next(iter(src))

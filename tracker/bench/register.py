@@ -3,7 +3,6 @@ large viewpoint changes (ADD / ADD-S AUC), the paper's ablations, timing, and th
 from __future__ import annotations
 
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -57,7 +56,7 @@ def _chamfer(a: np.ndarray, b: np.ndarray) -> float:
 def run(args) -> int:
     from tracker.anchor import RegisterConfig, estimate, register
     from tracker.bench._scenes import make_scene
-    from tracker.geometry import inv_T, look_at, make_T, rotvec_to_mat
+    from tracker.geometry import inv_T, make_T, rotvec_to_mat
     from tracker.meshes import HELDOUT_SEED0, HELDOUT_YCB, textured_shape, textured_ycb
     from tracker.object_model import ObjectModel
     from tracker.refiner import Refiner
@@ -144,7 +143,6 @@ def run(args) -> int:
 def dexycb(root: Path, refiner) -> dict:
     """The real DexYCB frame: size and chamfer against the GT points for mesh: and depth shapes."""
     import cv2
-    import yaml
     from devices.formats import read_xyz
     from tracker.anchor import register
     from tracker.shape import DepthShape, MeshShape

@@ -6,7 +6,6 @@ import json
 import os
 import resource
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -102,7 +101,7 @@ class IcpTracker:
 
 
 def run(args) -> int:
-    from tracker.pipeline import Pipeline, PipelineConfig, SinkConfig, summary
+    from tracker.pipeline import Pipeline, PipelineConfig, SinkConfig
     from tracker.refiner import Refiner
     from tracker.sim import resolve
     from tracker.track import Tracker, TrackerConfig
@@ -141,7 +140,6 @@ def run(args) -> int:
     rss0 = _rss_mb()
     pipe = Pipeline(cfg, refiner=refiner)
     st = pipe.run()
-    summ = summary(st)
     stages = {k: latency(v) for k, v in st.stages_ms.items()}
     results["speed"] = {"latency_ms": latency(st.latencies_ms[1:]), "rss_mb": _rss_mb(), "rss_mb_before": rss0,
                         "stages_ms": {k: {"p50": v["p50"], "p99": v["p99"]} for k, v in stages.items()},

@@ -17,7 +17,7 @@ import numpy as np
 
 from devices.frame import Intrinsics
 from tracker.crop import crop_windows, make_input
-from tracker.geometry import look_at, make_T, random_rotation
+from tracker.geometry import make_T, random_rotation
 from tracker.meshes import HELDOUT_SEED0, SHAPES, apply_texture, procedural_shape, random_texture, training_ycb
 from tracker.refiner import target_update
 from tracker.render import Renderer, window_K
@@ -107,9 +107,6 @@ def make_pair(rng: np.random.Generator, mesh, others, renderer: Renderer, cfg: S
         reach = rng.uniform(0.35, 0.9) * diam * zo / z_obj
         c = T_gt[:3, 3] * zo / z_obj + reach * np.array([np.cos(ang), np.sin(ang), 0])
         layers.append(layer(occ, make_T(random_rotation(rng), c)))
-    depth, rgb, nrm, who = composite(layers)
-    if len(layers) > 1:
-        visible = (who == 0).sum() / max(layers[0].mask.sum(), 1)
     light = rng.normal(size=3)
     light[2] = abs(light[2]) + 0.5
     light = np.append(-light / np.linalg.norm(light), rng.uniform(0.3, 1.0))

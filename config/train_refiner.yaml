@@ -33,6 +33,8 @@ train:
   threads: 0
   val_fraction: 0.03
   seed: 0
+  loss_beta: 0.2
+  loss_scale: 10.0
 out:
   model: models/refiner.onnx
   card: models/MODEL_CARD.md

@@ -113,6 +113,8 @@ class TrainConfig:
     trans_weight: float = 1.0
     val_fraction: float = 0.03
     seed: int = 0
+    loss_beta: float = 0.2    # smooth-L1 quadratic zone (the shipped checkpoint used 0.02)
+    loss_scale: float = 10.0  # (the shipped checkpoint used 1)
 
 
 class ShardData:
@@ -135,8 +137,8 @@ class ShardData:
 
 def loss_fn(pred_r, pred_t, rot, trans, cfg: TrainConfig):
     # smooth-L1 with a wide quadratic zone: plain L1 gradients taught the first runs only the median (zero)
-    lr = F.smooth_l1_loss(pred_r, rot, beta=0.2, reduction="mean") * 10
-    lt = F.smooth_l1_loss(pred_t, trans, beta=0.2, reduction="mean") * 10
+    lr = F.smooth_l1_loss(pred_r, rot, beta=cfg.loss_beta, reduction="mean") * cfg.loss_scale
+    lt = F.smooth_l1_loss(pred_t, trans, beta=cfg.loss_beta, reduction="mean") * cfg.loss_scale
     return cfg.rot_weight * lr + cfg.trans_weight * lt, lr, lt
 
 

@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 import trimesh
 
-from tracker.crop import crop_windows
+from tracker.crop import crop_image, crop_windows
 from tracker.geometry import backproject, make_T, relative_pose, rotvec_to_mat
 from tracker.icp import IcpConfig, icp
 from tracker.object_model import MeshError, ObjectModel
@@ -165,9 +165,8 @@ def mask_iou(model: ObjectModel, T: np.ndarray, mask: np.ndarray, K: np.ndarray,
     ren = renderer.render(model.mesh, T, K, window=win, size=(S, S), image_size=(mask.shape[1], mask.shape[0]))
     out = np.zeros(len(T))
     m8 = mask.astype(np.uint8)
-    for i, (x0, y0, w, h) in enumerate(win):
-        M = np.array([[w / S, 0, x0 - 0.5 + 0.5 * w / S], [0, h / S, y0 - 0.5 + 0.5 * h / S]])
-        obs = cv2.warpAffine(m8, M, (S, S), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP) > 0
+    for i in range(len(win)):
+        obs = crop_image(m8, win[i], S) > 0
         r = ren.mask[i]
         out[i] = (r & obs).sum() / max((r | obs).sum(), 1)
     return out

@@ -26,29 +26,22 @@ def crop_windows(T: np.ndarray, K: np.ndarray, diameter: float, scale: float = C
 
 def crop_observed(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, windows: np.ndarray, S: int):
     """Observed crops: rgb N,S,S,3 uint8, xyz N,S,S,3 float32 (camera frame), valid N,S,S bool."""
-    n = len(windows)
-    rgb_c = np.zeros((n, S, S, 3), np.uint8)
-    dep_c = np.zeros((n, S, S), np.float32)
-    for i, (x0, y0, w, h) in enumerate(windows):
-        a = w / S
-        M = np.array([[a, 0.0, x0 - 0.5 + 0.5 * a], [0.0, h / S, y0 - 0.5 + 0.5 * h / S]])
-        rgb_c[i] = cv2.warpAffine(rgb, M, (S, S), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                  borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        dep_c[i] = cv2.warpAffine(depth, M, (S, S), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
-                                  borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    Ks = np.stack([window_K(K, w, (S, S)) for w in windows])
-    xyz = depth_to_xyz(dep_c, Ks)
-    return rgb_c, xyz, dep_c > 0, Ks
+    rgb_c = np.stack([crop_image(rgb, w, S, cv2.INTER_LINEAR) for w in windows])
+    _, xyz, valid, Ks = crop_depth(depth, K, windows, S)
+    return rgb_c, xyz, valid, Ks
+
+
+def crop_image(img: np.ndarray, window, S: int, interpolation: int = cv2.INTER_NEAREST) -> np.ndarray:
+    """The image-space window (x0, y0, w, h) resampled to S x S (pixel centres as in window_K), 0 outside."""
+    x0, y0, w, h = window
+    M = np.array([[w / S, 0.0, x0 - 0.5 + 0.5 * w / S], [0.0, h / S, y0 - 0.5 + 0.5 * h / S]])
+    return cv2.warpAffine(img, M, (S, S), flags=interpolation | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
 def crop_depth(depth: np.ndarray, K: np.ndarray, windows: np.ndarray, S: int):
     """Depth-only crops: (None, xyz N,S,S,3, valid N,S,S, Ks) like crop_observed without colour."""
-    dep_c = np.zeros((len(windows), S, S), np.float32)
-    for i, (x0, y0, w, h) in enumerate(windows):
-        a = w / S
-        M = np.array([[a, 0.0, x0 - 0.5 + 0.5 * a], [0.0, h / S, y0 - 0.5 + 0.5 * h / S]])
-        dep_c[i] = cv2.warpAffine(depth, M, (S, S), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
-                                  borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    dep_c = np.stack([crop_image(depth, w, S) for w in windows]).astype(np.float32, copy=False)
     Ks = np.stack([window_K(K, w, (S, S)) for w in windows])
     return None, depth_to_xyz(dep_c, Ks), dep_c > 0, Ks
 

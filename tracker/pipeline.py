@@ -243,62 +243,61 @@ class Pipeline:
             if sinks is None:
                 sinks = make_sinks(cfg.sinks, [self.model.name] if self.model else ([cfg.object] if cfg.object else []))
             total = getattr(source, "length", None)
-            if True:
-                it = iter(source)
-                while not stop.event.is_set():
-                    try:
-                        frame = next(it)
-                    except StopIteration:
-                        break
-                    except SourceError as e:
-                        st.source_errors += 1
-                        log.error("source error, ending the stream: %s", e)
-                        break
-                    if intr is not None and frame.intrinsics != intr:
-                        st.intrinsics_changes += 1
-                        log.warning("frame %d: intrinsics changed (%s -> %s)", frame.index, intr, frame.intrinsics)
-                    intr = frame.intrinsics
-                    if self.tracker is None:
-                        if self.model is not None:
-                            self.tracker = Tracker(self.model, self._refiner_or_none(), cfg.tracker)
-                            if self.model.T_anchor is None:
-                                raise RegistrationError("the model has no anchor pose to start from")
-                            self.tracker.init(self.model.T_anchor, frame.stamp_ns)
-                        elif not self._register(frame):
-                            if st.register_failures >= cfg.register_retries:
-                                log.error("registration failed on %d frames; giving up", st.register_failures)
-                                break
-                            continue
-                        for s in sinks:
-                            if hasattr(s, "set_model"):
-                                s.set_model(self.model)
-                    if not np.isfinite(frame.depth).all() or not (frame.depth > 0).any():
-                        st.bad_frames += 1
-                        if st.bad_frames in (1, 10, 100) or st.bad_frames % 1000 == 0:
-                            log.warning("frame %d: depth is all zero or has NaN (%d such frames so far)",
-                                        frame.index, st.bad_frames)
-                    t0 = time.perf_counter()
-                    est = self.tracker.step(frame)
-                    t_track = time.perf_counter()
+            it = iter(source)
+            while not stop.event.is_set():
+                try:
+                    frame = next(it)
+                except StopIteration:
+                    break
+                except SourceError as e:
+                    st.source_errors += 1
+                    log.error("source error, ending the stream: %s", e)
+                    break
+                if intr is not None and frame.intrinsics != intr:
+                    st.intrinsics_changes += 1
+                    log.warning("frame %d: intrinsics changed (%s -> %s)", frame.index, intr, frame.intrinsics)
+                intr = frame.intrinsics
+                if self.tracker is None:
+                    if self.model is not None:
+                        self.tracker = Tracker(self.model, self._refiner_or_none(), cfg.tracker)
+                        if self.model.T_anchor is None:
+                            raise RegistrationError("the model has no anchor pose to start from")
+                        self.tracker.init(self.model.T_anchor, frame.stamp_ns)
+                    elif not self._register(frame):
+                        if st.register_failures >= cfg.register_retries:
+                            log.error("registration failed on %d frames; giving up", st.register_failures)
+                            break
+                        continue
                     for s in sinks:
-                        s.write(est, frame)
-                    io_ms = (time.perf_counter() - t_track) * 1e3
-                    lat = (time.perf_counter() - t0) * 1e3
-                    est_stages = dict(est.stages_ms)
-                    est_stages["io"] = io_ms
-                    self._account(est, frame, lat, est_stages)
-                    st.dropped = getattr(source, "dropped", 0)
-                    now = time.monotonic()
-                    if now - last_status > 1.0:
-                        status = self.status()
-                        for s in sinks:
-                            s.update_status(status)
-                        last_status = now
-                    if cfg.progress:
-                        self._progress(total, est)
-                    if cfg.max_frames and st.frames >= cfg.max_frames:
-                        break
-                st.interrupted = stop.event.is_set()
+                        if hasattr(s, "set_model"):
+                            s.set_model(self.model)
+                t0 = time.perf_counter()
+                est = self.tracker.step(frame)
+                if self.tracker.stats.bad_frames != st.bad_frames:
+                    st.bad_frames = self.tracker.stats.bad_frames
+                    if st.bad_frames in (1, 10, 100) or st.bad_frames % 1000 == 0:
+                        log.warning("frame %d: depth is all zero or has NaN (%d such frames so far)",
+                                    frame.index, st.bad_frames)
+                t_track = time.perf_counter()
+                for s in sinks:
+                    s.write(est, frame)
+                io_ms = (time.perf_counter() - t_track) * 1e3
+                lat = (time.perf_counter() - t0) * 1e3
+                est_stages = dict(est.stages_ms)
+                est_stages["io"] = io_ms
+                self._account(est, frame, lat, est_stages)
+                st.dropped = getattr(source, "dropped", 0)
+                now = time.monotonic()
+                if now - last_status > 1.0:
+                    status = self.status()
+                    for s in sinks:
+                        s.update_status(status)
+                    last_status = now
+                if cfg.progress:
+                    self._progress(total, est)
+                if cfg.max_frames and st.frames >= cfg.max_frames:
+                    break
+            st.interrupted = stop.event.is_set()
         finally:
             if cfg.progress:
                 sys.stderr.write("\n")

@@ -97,13 +97,15 @@ class Tracker:
         self.stats.frames += 1
         stages: dict[str, float] = {}
         depth = frame.depth
-        bad = not np.isfinite(depth).all()
-        if bad:
+        has_nan = not np.isfinite(depth).all()
+        if has_nan:
             depth = np.where(np.isfinite(depth), depth, 0).astype(np.float32)
+        empty = not (depth > 0).any()
+        if has_nan or empty:  # counted here once; the pipeline reports the count
+            self.stats.bad_frames += 1
         if self.T is None:
             return self._estimate(frame, None, 0.0, t0, stages)
-        if not (depth > 0).any():
-            self.stats.bad_frames += 1
+        if empty:
             log.debug("frame %d: no valid depth", frame.index)
             self._low_confidence(frame, "frame without valid depth")
             return self._estimate(frame, self.T, 0.0, t0, stages)

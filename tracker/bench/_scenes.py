@@ -81,13 +81,17 @@ def make_scene(mesh, rng: np.random.Generator, renderer: Renderer, occlusion: tu
     raise RuntimeError("could not place the object with the requested occlusion")
 
 
-def perturb(rng: np.random.Generator, T: np.ndarray, rot_deg: float, trans_m: float) -> np.ndarray:
-    """T with a rotation error uniform in [0, rot_deg] and a translation error uniform in [0, trans_m]."""
+def perturb(rng: np.random.Generator, T: np.ndarray, rot_deg: float, trans_m: float,
+            exact: bool = False) -> np.ndarray:
+    """T with a rotation error uniform in [0, rot_deg] and a translation error uniform in [0, trans_m]
+    (exactly rot_deg and trans_m with exact=True), about random axes and directions."""
     axis = rng.normal(size=3)
     axis /= np.linalg.norm(axis)
     d = rng.normal(size=3)
     d /= np.linalg.norm(d)
     out = T.copy()
-    out[:3, :3] = rotvec_to_mat(axis * np.radians(rng.uniform(0, rot_deg))) @ T[:3, :3]
-    out[:3, 3] = T[:3, 3] + d * rng.uniform(0, trans_m)
+    a = rot_deg if exact else rng.uniform(0, rot_deg)
+    m = trans_m if exact else rng.uniform(0, trans_m)
+    out[:3, :3] = rotvec_to_mat(axis * np.radians(a)) @ T[:3, :3]
+    out[:3, 3] = T[:3, 3] + d * m
     return out

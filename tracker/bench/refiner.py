@@ -112,6 +112,7 @@ def run(args) -> int:
 def lmo(path: str, refiner, renderer, iters: int, rng) -> dict:
     """ADD after the stage on the real LM-O frame, from 10 deg / 15 mm off the ground truth."""
     from devices import open_source
+    from tracker.bench._scenes import perturb
     from tracker.eval.metrics import add
     from tracker.icp import icp
     from tracker.object_model import ObjectModel, load_mesh
@@ -126,14 +127,7 @@ def lmo(path: str, refiner, renderer, iters: int, rng) -> dict:
         pts = model.sample_points(2000)
         vals, icp_vals, ref_vals = [], [], []
         for k in range(5):
-            axis = rng.normal(size=3)
-            axis /= np.linalg.norm(axis)
-            d = rng.normal(size=3)
-            d /= np.linalg.norm(d)
-            from tracker.geometry import rotvec_to_mat
-            T0 = T_gt.copy()
-            T0[:3, :3] = rotvec_to_mat(axis * np.radians(10)) @ T_gt[:3, :3]
-            T0[:3, 3] = T_gt[:3, 3] + d * 0.015
+            T0 = perturb(rng, T_gt, 10.0, 0.015, exact=True)
             T = icp(model, frame.depth, frame.intrinsics.K, T0, renderer=renderer, rgb=frame.rgb).T
             T_r = refiner.refine(model, frame.rgb, frame.depth, frame.intrinsics.K, T0, iterations=iters)
             T_r = icp(model, frame.depth, frame.intrinsics.K, T_r, renderer=renderer, rgb=frame.rgb).T

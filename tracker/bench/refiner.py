@@ -47,7 +47,8 @@ def run(args) -> int:
     objects = [(n, textured_ycb(n, seed=7)) for n in HELDOUT_YCB[: args.objects]]
     objects += [(f"{k}_{HELDOUT_SEED0 + i}", textured_shape(k, HELDOUT_SEED0 + i))
                 for i, k in enumerate(("bottle", "superquadric", "blob"))]
-    methods = ("stage", "refiner_only", "icp", "refiner_stage", "stage_wide", "icp_wide")
+    # stage = what the tracker runs: the refiner, then the polish (ICP with the photometric term)
+    methods = ("stage", "refiner_only", "icp", "polish", "stage_wide", "icp_wide", "polish_wide")
     errs = {m: [] for m in methods}
     per = {m: {} for m in methods}
     stage_ms = []
@@ -62,13 +63,13 @@ def run(args) -> int:
             for m in methods:
                 T0 = inits["w" if m.endswith("wide") else "n"]
                 t = time.perf_counter()
-                if m in ("stage", "stage_wide"):  # the tracker's shipped stage: ICP with the photometric term
-                    T = icp(model, sc.depth, sc.K, T0, renderer=renderer, rgb=sc.rgb).T
-                    if m == "stage":
-                        stage_ms.append((time.perf_counter() - t) * 1e3)
-                elif m == "refiner_stage":
+                if m.startswith("stage"):
                     T = refiner.refine(model, sc.rgb, sc.depth, sc.K, T0, iterations=args.iters)
                     T = icp(model, sc.depth, sc.K, T, renderer=renderer, rgb=sc.rgb).T
+                    if m == "stage":
+                        stage_ms.append((time.perf_counter() - t) * 1e3)
+                elif m.startswith("polish"):
+                    T = icp(model, sc.depth, sc.K, T0, renderer=renderer, rgb=sc.rgb).T
                 elif m == "refiner_only":
                     T = refiner.refine(model, sc.rgb, sc.depth, sc.K, T0, iterations=5)
                 else:  # plain point-to-plane ICP, depth only
@@ -80,9 +81,10 @@ def run(args) -> int:
         "heldout": _summary(errs["stage"], per["stage"]),
         "refiner_only": _summary(errs["refiner_only"], per["refiner_only"]),
         "icp": _summary(errs["icp"], per["icp"]),
-        "refiner_then_polish": _summary(errs["refiner_stage"], per["refiner_stage"]),
+        "polish_only": _summary(errs["polish"], per["polish"]),
         "heldout_wide": _summary(errs["stage_wide"], per["stage_wide"]),
         "icp_wide": _summary(errs["icp_wide"], per["icp_wide"]),
+        "polish_only_wide": _summary(errs["polish_wide"], per["polish_wide"]),
         "stage_ms_per_hypothesis": latency(stage_ms),
     }
     # network latency at batch 1 and 32 on the configured threads
@@ -102,15 +104,15 @@ def run(args) -> int:
     cfg = {"model": str(refiner.path), "S": S, "cases_per_object": args.cases, "objects": [n for n, _ in objects],
            "occlusion_range": [0.2, 0.4], "occlusion_mean": float(np.mean(occl)), "init": "15 deg / 0.1 diameter",
            "init_wide": "30 deg / 0.2 diameter",
-           "stage": "shipped: point-to-plane ICP + photometric term (refiner off, see MODEL_CARD)",
-           "refiner_then_polish": f"refiner x{args.iters} then the same polish",
+           "stage": f"refiner x{args.iters}, then the polish (point-to-plane ICP + photometric term)",
+           "polish_only": "the polish alone", "refiner_only": "refiner x5",
            "threads": refiner.session.get_session_options().intra_op_num_threads}
     emit("refiner", cfg, results, args.json_path)
     return 0
 
 
 def lmo(path: str, refiner, renderer, iters: int, rng) -> dict:
-    """ADD after the stage on the real LM-O frame, from 10 deg / 15 mm off the ground truth."""
+    """ADD on the real LM-O frame from 10 deg / 15 mm off the ground truth: the stage, the polish alone, ICP."""
     from devices import open_source
     from tracker.bench._scenes import perturb
     from tracker.eval.metrics import add
@@ -134,6 +136,6 @@ def lmo(path: str, refiner, renderer, iters: int, rng) -> dict:
             ref_vals.append(add(T_r, T_gt, pts) * 1000)
             vals.append(add(T, T_gt, pts) * 1000)
             icp_vals.append(add(icp(model, frame.depth, frame.intrinsics.K, T0, renderer=renderer).T, T_gt, pts) * 1000)
-        out[str(oid)] = {"add_mm": float(np.median(vals)), "icp_add_mm": float(np.median(icp_vals)),
-                         "refiner_then_polish_add_mm": float(np.median(ref_vals))}
+        out[str(oid)] = {"add_mm": float(np.median(ref_vals)), "icp_add_mm": float(np.median(icp_vals)),
+                         "polish_only_add_mm": float(np.median(vals))}
     return out

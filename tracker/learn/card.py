@@ -25,6 +25,10 @@ def write_card(path: Path, info: dict, bench_tables: str | None = None) -> None:
     old_tables = ""
     if bench_tables is None and path.is_file() and BENCH_MARK in path.read_text():
         old_tables = path.read_text().split(BENCH_MARK, 1)[1]
+    geo = n.get("geo", False)
+    geo_text = (", and derived channels (both validity masks, their overlap, the XYZ residual where both "
+                "crops have a point, pixel coordinates)") if geo else ""
+    cin = (3 if n.get("diff", True) else 2) * n["C"] + (8 if geo else 0)
     text = f"""# any6d refiner — model card
 
 `models/refiner.onnx` predicts the pose update that aligns a rendering of the object at a pose
@@ -46,9 +50,11 @@ hypothesis with the observed RGB-D crop. It runs on the CPU with onnxruntime; to
   applied as t ← t + translation · radius.
 
 ## Architecture
-Early fusion of both crops (12 channels), a residual CNN of four stride-2 stages (widths {n['width']},
-{2 * n['width']}, {4 * n['width']}, {8 * n['width']}, one residual block each, batch norm folded at export), a
-flattened 4 x 4 map into a 256-unit layer, two tanh-bounded linear heads.
+Early fusion inside the graph: both crops, their difference{geo_text}, stacked into
+{cin} channels; a residual CNN of four stride-2 stages (widths {n['width']}, {2 * n['width']}, {4 * n['width']},
+{8 * n['width']}, one residual block each, batch norm folded at export), a flattened 4 x 4 map into a
+256-unit layer, two linear heads that start at zero (no update), scaled by {n.get('rot_unit', 0.1)} rad and
+{n.get('trans_unit', 0.05)} radii and softly bounded by tanh.
 Parameters: {info['params']:,}. Cost: {info['gmac']:.3f} GMAC per pair.
 
 ## Training
@@ -57,10 +63,12 @@ Parameters: {info['params']:,}. Cost: {info['gmac']:.3f} GMAC per pair.
   (`tracker/meshes.py`), each with random procedural textures; tilted textured background planes,
   distractor objects, occluders in front (p = {info['synth']['p_occluder']}), random light and colour gain,
   stereo-like depth noise (σ ∝ z², edge and grazing holes, disparity quantisation). Perturbations:
-  half small (≤ {info['synth']['small_rot_deg']}°, ≤ {info['synth']['small_trans_frac']} × diameter), half coarse
-  (≤ {info['synth']['large_rot_deg']}°, ≤ {info['synth']['large_trans_frac']} × diameter).
+  {info['synth']['p_small']:.0%} small (≤ {info['synth']['small_rot_deg']}°, ≤ {info['synth']['small_trans_frac']} × diameter),
+  the rest coarse (≤ {info['synth']['large_rot_deg']}°, ≤ {info['synth']['large_trans_frac']} × diameter), angle and offset
+  uniform up to those bounds.
 - Rendering the shards took {info['synth_minutes']:.1f} min; training {info['train_minutes']:.1f} min,
-  {info['steps']} steps of batch {t['batch']}, AdamW, one-cycle LR {t['lr']}, smooth-L1 loss.
+  {info['steps']} steps of batch {t['batch']}, AdamW, cosine LR {t['lr']} with warm-up,
+  smooth-L1 loss (β = {t.get('loss_beta', 1.0)}) on the unit-scaled updates.
 - Machine: {info['machine']['cpus']} CPU cores ({info['machine']['arch']}), torch {info['machine']['torch']},
   device {info['machine']['device']} (no GPU).
 - Reproduce: `any6d train refiner --config config/train_refiner.yaml`.

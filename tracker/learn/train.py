@@ -32,6 +32,10 @@ class NetConfig:
     rot_max: float = 0.7     # rad
     trans_max: float = 0.7   # radii
     diff: bool = True        # also feed observed - rendered, so misalignment is visible to the first layer
+    geo: bool = True         # derived channels: masks, masked XYZ residual, pixel coordinates
+    solver: bool = False     # add a weighted point-to-plane step whose per-pixel weights the CNN predicts
+    rot_unit: float = 0.1    # rad: typical update size; heads and loss work in these units
+    trans_unit: float = 0.05  # radii
 
 
 class _Res(nn.Module):
@@ -57,7 +61,8 @@ class RefinerNet(nn.Module):
         self.cfg = cfg
         w = cfg.width
         chans = [w, 2 * w, 4 * w, 8 * w]
-        layers: list[nn.Module] = [_down((3 if cfg.diff else 2) * cfg.C, chans[0]), _Res(chans[0])]
+        cin = (3 if cfg.diff else 2) * cfg.C + (8 if cfg.geo else 0)
+        layers: list[nn.Module] = [_down(cin, chans[0]), _Res(chans[0])]
         for a, b in zip(chans, chans[1:]):
             layers += [_down(a, b), _Res(b)]
         self.encoder = nn.Sequential(*layers)
@@ -65,11 +70,99 @@ class RefinerNet(nn.Module):
         self.fc = nn.Sequential(nn.Flatten(), nn.Linear(chans[-1] * side * side, 256), nn.ReLU())
         self.rot = nn.Linear(256, 3)
         self.trans = nn.Linear(256, 3)
+        for head in (self.rot, self.trans):  # start from "no update": large initial outputs kill the ReLUs
+            nn.init.zeros_(head.weight)
+            nn.init.zeros_(head.bias)
+        if cfg.solver:  # full-resolution per-pixel weights for the least-squares step
+            self.weights = nn.Sequential(nn.Conv2d(cin, 16, 3, padding=1), nn.ReLU(),
+                                         nn.Conv2d(16, 16, 3, padding=1), nn.ReLU(), nn.Conv2d(16, 1, 1))
 
     def forward(self, rendered, observed):
         x = [rendered, observed, observed - rendered] if self.cfg.diff else [rendered, observed]
-        h = self.fc(self.encoder(torch.cat(x, dim=1)))
-        return torch.tanh(self.rot(h)) * self.cfg.rot_max, torch.tanh(self.trans(h)) * self.cfg.trans_max
+        if self.cfg.geo:
+            x += self._geo(rendered, observed)
+        x = torch.cat(x, dim=1)
+        h = self.fc(self.encoder(x))
+        c = self.cfg
+        rot, trans = self.rot(h) * c.rot_unit, self.trans(h) * c.trans_unit
+        if c.solver:
+            w_rot, w_trans = point_to_plane_step(rendered[:, 3:6], observed[:, 3:6], torch.sigmoid(self.weights(x)))
+            rot, trans = rot + w_rot, trans + w_trans
+        # softly bounded: unchanged for small updates, never beyond the max
+        return torch.tanh(rot / c.rot_max) * c.rot_max, torch.tanh(trans / c.trans_max) * c.trans_max
+
+
+    def _geo(self, rendered, observed):
+        # where both crops have a point, their XYZ difference is the residual a point-to-plane step
+        # linearises; pixel coordinates let the convolutions tell where in the crop a residual sits
+        xr, xo = rendered[:, 3:6], observed[:, 3:6]
+        mr = (xr.abs().sum(1, keepdim=True) > 0).to(xr.dtype)
+        mo = (xo.abs().sum(1, keepdim=True) > 0).to(xo.dtype)
+        both = mr * mo
+        S = rendered.shape[-1]
+        g = (torch.arange(S, dtype=xr.dtype) + 0.5) / S * 2 - 1
+        u = g.view(1, 1, 1, S).expand(rendered.shape[0], 1, S, S)
+        v = g.view(1, 1, S, 1).expand(rendered.shape[0], 1, S, S)
+        return [mr, mo, both, (xo - xr) * both, u, v]
+
+
+def point_to_plane_step(p, q, w, damping: float = 1e-3):
+    """One Gauss-Newton step of weighted point-to-plane alignment between pixel-aligned point maps.
+
+    p, q: N,3,S,S rendered and observed points (radii, relative to the hypothesis centre, 0 = none);
+    w: N,1,S,S weights in [0, 1]. Returns (omega, v) with q ~ p + omega x p + v, i.e. the camera-frame
+    rotation about the hypothesis centre and the translation in radii. Normals come from the rendered
+    map's finite differences; their sign cancels in the normal equations.
+    """
+    mp = (p.abs().sum(1, keepdim=True) > 0).to(p.dtype)
+    mq = (q.abs().sum(1, keepdim=True) > 0).to(q.dtype)
+    dx = p[:, :, 1:-1, 2:] - p[:, :, 1:-1, :-2]
+    dy = p[:, :, 2:, 1:-1] - p[:, :, :-2, 1:-1]
+    ok = mp[:, :, 1:-1, 1:-1] * mp[:, :, 1:-1, 2:] * mp[:, :, 1:-1, :-2] * mp[:, :, 2:, 1:-1] * mp[:, :, :-2, 1:-1]
+    n = torch.cross(dx, dy, dim=1)
+    n = n / (torch.linalg.vector_norm(n, dim=1, keepdim=True) + 1e-6)
+    pc, qc = p[:, :, 1:-1, 1:-1], q[:, :, 1:-1, 1:-1]
+    wc = w[:, :, 1:-1, 1:-1] * ok * mq[:, :, 1:-1, 1:-1]
+    # a step is only trusted where neighbouring rendered points are close (no silhouette edges)
+    wc = wc * (torch.linalg.vector_norm(dx, dim=1, keepdim=True) < 0.2).to(p.dtype) \
+        * (torch.linalg.vector_norm(dy, dim=1, keepdim=True) < 0.2).to(p.dtype)
+    J = torch.cat([torch.cross(pc, n, dim=1), n], dim=1).flatten(2)       # N,6,P
+    r = (n * (qc - pc)).sum(1, keepdim=True).flatten(2)                   # N,1,P
+    wf = wc.flatten(2)
+    A = torch.einsum("nip,njp->nij", J * wf, J)
+    b = torch.einsum("nip,np->ni", J * wf, r[:, 0])
+    A = A + damping * (A.diagonal(dim1=1, dim2=2).sum(1) / 6 + 1e-3)[:, None, None] * torch.eye(6, dtype=p.dtype)
+    x = _solve_spd6(A, b)
+    return x[:, :3], x[:, 3:]
+
+
+def _solve_spd6(A, b):
+    """Batched solve of small SPD systems by an unrolled Cholesky (exports to plain ONNX ops)."""
+    k = A.shape[-1]
+    L = [[None] * k for _ in range(k)]
+    for j in range(k):
+        s = A[:, j, j]
+        for m in range(j):
+            s = s - L[j][m] * L[j][m]
+        L[j][j] = torch.sqrt(torch.clamp(s, min=1e-12))
+        for i in range(j + 1, k):
+            s = A[:, i, j]
+            for m in range(j):
+                s = s - L[i][m] * L[j][m]
+            L[i][j] = s / L[j][j]
+    y = [None] * k
+    for i in range(k):
+        s = b[:, i]
+        for m in range(i):
+            s = s - L[i][m] * y[m]
+        y[i] = s / L[i][i]
+    x = [None] * k
+    for i in reversed(range(k)):
+        s = y[i]
+        for m in range(i + 1, k):
+            s = s - L[m][i] * x[m]
+        x[i] = s / L[i][i]
+    return torch.stack(x, dim=1)
 
 
 def macs(net: RefinerNet) -> int:
@@ -113,19 +206,32 @@ class TrainConfig:
     trans_weight: float = 1.0
     val_fraction: float = 0.03
     seed: int = 0
-    loss_beta: float = 0.2    # smooth-L1 quadratic zone (the shipped checkpoint used 0.02)
-    loss_scale: float = 10.0  # (the shipped checkpoint used 1)
+    loss_beta: float = 1.0    # smooth-L1 quadratic zone, in units of NetConfig.rot_unit / trans_unit
 
 
 class ShardData:
     """All shards loaded into memory as float16; batches are cast to float32 on the fly."""
 
     def __init__(self, paths: list[Path]):
-        parts = [np.load(p) for p in paths]
-        self.rendered = np.concatenate([p["rendered"] for p in parts])
-        self.observed = np.concatenate([p["observed"] for p in parts])
-        self.rot = np.concatenate([p["rot"] for p in parts])
-        self.trans = np.concatenate([p["trans"] for p in parts])
+        if not paths:
+            raise ValueError("no training shards")
+        sizes = []
+        for p in paths:
+            with np.load(p) as z:
+                sizes.append(len(z["rot"]))
+                shape = z["rendered"].shape[1:]
+        n = sum(sizes)
+        # filled shard by shard: concatenating would hold every pair twice at peak
+        self.rendered = np.empty((n,) + shape, np.float16)
+        self.observed = np.empty((n,) + shape, np.float16)
+        self.rot = np.empty((n, 3), np.float32)
+        self.trans = np.empty((n, 3), np.float32)
+        k = 0
+        for p, m in zip(paths, sizes):
+            with np.load(p) as z:
+                for name in ("rendered", "observed", "rot", "trans"):
+                    getattr(self, name)[k:k + m] = z[name]
+            k += m
 
     def __len__(self) -> int:
         return len(self.rot)
@@ -135,10 +241,10 @@ class ShardData:
         return f(self.rendered), f(self.observed), f(self.rot), f(self.trans)
 
 
-def loss_fn(pred_r, pred_t, rot, trans, cfg: TrainConfig):
-    # smooth-L1 with a wide quadratic zone: plain L1 gradients taught the first runs only the median (zero)
-    lr = F.smooth_l1_loss(pred_r, rot, beta=cfg.loss_beta, reduction="mean") * cfg.loss_scale
-    lt = F.smooth_l1_loss(pred_t, trans, beta=cfg.loss_beta, reduction="mean") * cfg.loss_scale
+def loss_fn(pred_r, pred_t, rot, trans, cfg: TrainConfig, net_cfg: NetConfig = NetConfig()):
+    # in unit-scaled coordinates, so rotation and translation weigh alike whatever their magnitudes
+    lr = F.smooth_l1_loss(pred_r / net_cfg.rot_unit, rot / net_cfg.rot_unit, beta=cfg.loss_beta)
+    lt = F.smooth_l1_loss(pred_t / net_cfg.trans_unit, trans / net_cfg.trans_unit, beta=cfg.loss_beta)
     return cfg.rot_weight * lr + cfg.trans_weight * lt, lr, lt
 
 
@@ -171,7 +277,7 @@ def train(net: RefinerNet, data: ShardData, cfg: TrainConfig, log_path: Path | N
             for g in opt.param_groups:
                 g["lr"] = _lr(cfg.lr, progress)
             pr, pt = net(r, o)
-            loss, _, _ = loss_fn(pr, pt, rot, tr, cfg)
+            loss, _, _ = loss_fn(pr, pt, rot, tr, cfg, net.cfg)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

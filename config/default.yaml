@@ -13,7 +13,7 @@ threads: 0                        # 0 = all cores
 max_frames: null
 save_model: out/model
 tracker:
-  use_refiner: false             # the shipped refiner does not yet help (see models/MODEL_CARD.md)
+  use_refiner: true              # recovery hypotheses and low-scoring frames (models/MODEL_CARD.md)
   refine_iters: 2
   use_colour: true                # photometric term in the ICP polish
   use_icp: true

@@ -8,8 +8,6 @@ import pytest
 from tracker.refiner import DEFAULT_MODEL, Refiner, RefinerError
 
 
-@pytest.mark.xfail(strict=False, reason="the shipped refiner did not converge within its CPU training budget "
-                   "(models/MODEL_CARD.md); the tracker ships with it switched off")
 def test_shipped_model_reduces_error():
     from tracker.bench._scenes import make_scene, perturb
     from tracker.geometry import rotation_error_deg

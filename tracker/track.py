@@ -31,9 +31,12 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class TrackerConfig:
     refine_iters: int = 2
-    # off by default: the shipped refiner did not converge in its CPU training budget and measurably
-    # hurts (models/MODEL_CARD.md); the polish (ICP + photometric) carries the stage
-    use_refiner: bool = False
+    use_refiner: bool = True
+    # per frame the polish runs alone while it is believed; the refiner (wider basin, ~4 ms per
+    # iteration) reruns the stage from the prediction when the polish scores below retry_conf, and
+    # always refines the recovery hypotheses
+    refiner_every_frame: bool = False
+    retry_conf: float = 0.6
     use_icp: bool = True
     use_colour: bool = True        # texture-flow correspondences inside the ICP polish
     icp_iterations: int = 8
@@ -60,6 +63,7 @@ class TrackerStats:
     losses: int = 0
     recoveries: int = 0
     global_searches: int = 0
+    refiner_retries: int = 0
     state_changes: list = field(default_factory=list)
 
 
@@ -124,8 +128,8 @@ class Tracker:
         xi = np.concatenate([mat_to_rotvec(delta[:3, :3]), delta[:3, 3]]) * self.cfg.velocity_damping
         return make_T(rotvec_to_mat(xi[:3]), xi[3:]) @ self.T
 
-    def _refine(self, rgb, depth, K, T, stages) -> np.ndarray:
-        if self.refiner is not None and self.cfg.refine_iters > 0:
+    def _refine(self, rgb, depth, K, T, stages, net: bool = True) -> np.ndarray:
+        if net and self.refiner is not None and self.cfg.refine_iters > 0:
             t = time.perf_counter()
             before = dict(self.refiner.timings)
             T = self.refiner.refine(self.model, rgb, depth, K, T, iterations=self.cfg.refine_iters)
@@ -158,8 +162,14 @@ class Tracker:
         if self._in_image(T_pred, frame) < self.cfg.min_visible_in_image:
             self._go_lost(frame, "object left the image")
             return T_pred, 0.0
-        T = self._refine(rgb, depth, K, T_pred, stages)
+        T = self._refine(rgb, depth, K, T_pred, stages, net=self.cfg.refiner_every_frame)
         conf = float(self._score(rgb, depth, K, T[None], stages)[0])
+        if self.refiner is not None and not self.cfg.refiner_every_frame and conf < self.cfg.retry_conf:
+            self.stats.refiner_retries += 1
+            T2 = self._refine(rgb, depth, K, T_pred, stages)
+            conf2 = float(self._score(rgb, depth, K, T2[None], stages)[0])
+            if conf2 > conf:
+                T, conf = T2, conf2
         if conf < self.cfg.hard_conf:
             self._go_lost(frame, f"confidence {conf:.2f} below {self.cfg.hard_conf}")
             return T, conf

@@ -20,7 +20,7 @@ def add_arguments(p) -> None:
     p.add_argument("--objects", type=int, default=len(OBJECTS))
     p.add_argument("--soak", action="store_true", help="also run 10,000 looped frames through the pipeline")
     p.add_argument("--soak-frames", type=int, default=10_000)
-    p.add_argument("--with-refiner", action="store_true", help="put the ONNX refiner in the stage (off by default)")
+    p.add_argument("--no-refiner", action="store_true", help="track without the ONNX refiner (and skip the ablation)")
 
 
 def spec_for(name: str, frames: int, seed: int) -> str:
@@ -105,9 +105,12 @@ def run(args) -> int:
     from tracker.refiner import Refiner
     from tracker.sim import resolve
     from tracker.track import Tracker, TrackerConfig
-    refiner = Refiner() if args.with_refiner else None
+    refiner = None if args.no_refiner else Refiner()
     tcfg = TrackerConfig(use_refiner=refiner is not None)
     results: dict = {"accuracy": {"per_object": {}}, "peer_icp": {"per_object": {}}}
+    if refiner is not None:
+        results["ablation_no_refiner"] = {"per_object": {}}
+    abl_all = {"add": [], "adds": []}
     recs = []
     for i, name in enumerate(OBJECTS[: args.objects]):
         recs.append(resolve(spec_for(name, args.frames, seed=100 + i)))
@@ -121,12 +124,19 @@ def run(args) -> int:
         model_p, rows_p, _ = track_sequence(rec, IcpTracker)
         sp = score_rows(rows_p, model_p, meta)
         results["peer_icp"]["per_object"][model.name] = sp
-        for acc, rr in ((ours_all, rows), (icp_all, rows_p)):
+        pairs = [(ours_all, rows), (icp_all, rows_p)]
+        if refiner is not None:
+            _, rows_a, _ = track_sequence(rec, lambda m: Tracker(m, None, TrackerConfig(use_refiner=False)))
+            results["ablation_no_refiner"]["per_object"][model.name] = score_rows(rows_a, model, meta)
+            pairs.append((abl_all, rows_a))
+        for acc, rr in pairs:
             seen = [r for r in rr if r["visible_px"] >= 200]
             acc["add"] += [r["add"] if r["state"] == "TRACKING" else np.inf for r in seen]
             acc["adds"] += [r["adds"] if r["state"] == "TRACKING" else np.inf for r in seen]
     from tracker.eval.metrics import auc_vocap
-    for key, acc in (("accuracy", ours_all), ("peer_icp", icp_all)):
+    for key, acc in (("accuracy", ours_all), ("peer_icp", icp_all), ("ablation_no_refiner", abl_all)):
+        if key not in results:
+            continue
         per = results[key]["per_object"]
         results[key]["add_auc"] = float(auc_vocap(acc["add"]))
         results[key]["adds_auc"] = float(auc_vocap(acc["adds"]))

@@ -29,10 +29,14 @@ def write_card(path: Path, info: dict, bench_tables: str | None = None) -> None:
     geo_text = (", and derived channels (both validity masks, their overlap, the XYZ residual where both "
                 "crops have a point, pixel coordinates)") if geo else ""
     cin = (3 if n.get("diff", True) else 2) * n["C"] + (8 if geo else 0)
+    synth_text = (f"{info['synth_minutes']:.1f} min" if info["synth_minutes"] >= 0.05 else
+                  "no time in this run (they were cached by an earlier one)")
     text = f"""# any6d refiner — model card
 
 `models/refiner.onnx` predicts the pose update that aligns a rendering of the object at a pose
 hypothesis with the observed RGB-D crop. It runs on the CPU with onnxruntime; torch is only for training.
+The tracker uses it (`tracker.use_refiner: true`) for recovery hypotheses and to rerun a frame whose
+polish scored low; registration can use it (`register.use_refiner`).
 
 ## Input contract (checked by `tracker/refiner.py` at load)
 
@@ -66,11 +70,11 @@ Parameters: {info['params']:,}. Cost: {info['gmac']:.3f} GMAC per pair.
   {info['synth']['p_small']:.0%} small (≤ {info['synth']['small_rot_deg']}°, ≤ {info['synth']['small_trans_frac']} × diameter),
   the rest coarse (≤ {info['synth']['large_rot_deg']}°, ≤ {info['synth']['large_trans_frac']} × diameter), angle and offset
   uniform up to those bounds.
-- Rendering the shards took {info['synth_minutes']:.1f} min; training {info['train_minutes']:.1f} min,
+- Rendering the shards took {synth_text}; training {info['train_minutes']:.1f} min,
   {info['steps']} steps of batch {t['batch']}, AdamW, cosine LR {t['lr']} with warm-up,
   smooth-L1 loss (β = {t.get('loss_beta', 1.0)}) on the unit-scaled updates.
 - Machine: {info['machine']['cpus']} CPU cores ({info['machine']['arch']}), torch {info['machine']['torch']},
-  device {info['machine']['device']} (no GPU).
+  device {info['machine']['device']}{' (' + info['machine']['gpu'] + ')' if info['machine'].get('gpu') else ' (no GPU)'}.
 - Reproduce: `any6d train refiner --config config/train_refiner.yaml`.
 
 ### Learning curve (validation: median residual after one step, on held-back pairs)

@@ -62,12 +62,16 @@ def run(args) -> int:
     curve_path = out.with_suffix(".curve.json")
     import torch
 
+    from tracker.learn.train import pick_device
+    device = pick_device(tcfg.device)
+    gpu = torch.cuda.get_device_name(device) if device.type == "cuda" else None
+
     def describe(curve, minutes, steps):
         return {"net": asdict(net_cfg), "synth": asdict(synth), "train": asdict(tcfg), "samples": len(data),
                 "synth_minutes": synth_min, "train_minutes": minutes, "steps": steps, "curve": curve,
                 "gmac": macs(net) / 1e9, "params": int(sum(p.numel() for p in net.parameters())),
                 "machine": {"cpus": os.cpu_count(), "arch": platform.machine(), "torch": torch.__version__,
-                            "device": "cpu"}}
+                            "device": device.type, "gpu": gpu}}
 
     def checkpoint(net_, curve):  # every epoch is a usable model, so an interrupted run still ships one
         export_onnx(net_, out)

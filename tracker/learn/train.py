@@ -100,7 +100,7 @@ class RefinerNet(nn.Module):
         mo = (xo.abs().sum(1, keepdim=True) > 0).to(xo.dtype)
         both = mr * mo
         S = rendered.shape[-1]
-        g = (torch.arange(S, dtype=xr.dtype) + 0.5) / S * 2 - 1
+        g = (torch.arange(S, dtype=xr.dtype, device=xr.device) + 0.5) / S * 2 - 1
         u = g.view(1, 1, 1, S).expand(rendered.shape[0], 1, S, S)
         v = g.view(1, 1, S, 1).expand(rendered.shape[0], 1, S, S)
         return [mr, mo, both, (xo - xr) * both, u, v]
@@ -131,7 +131,7 @@ def point_to_plane_step(p, q, w, damping: float = 1e-3):
     wf = wc.flatten(2)
     A = torch.einsum("nip,njp->nij", J * wf, J)
     b = torch.einsum("nip,np->ni", J * wf, r[:, 0])
-    A = A + damping * (A.diagonal(dim1=1, dim2=2).sum(1) / 6 + 1e-3)[:, None, None] * torch.eye(6, dtype=p.dtype)
+    A = A + damping * (A.diagonal(dim1=1, dim2=2).sum(1) / 6 + 1e-3)[:, None, None] * torch.eye(6, dtype=p.dtype, device=p.device)
     x = _solve_spd6(A, b)
     return x[:, :3], x[:, 3:]
 
@@ -202,6 +202,7 @@ class TrainConfig:
     weight_decay: float = 1e-4
     max_minutes: float = 60.0
     threads: int = 0
+    device: str = "auto"       # auto: CUDA when torch sees a GPU, else the CPU
     rot_weight: float = 1.0
     trans_weight: float = 1.0
     val_fraction: float = 0.03
@@ -256,6 +257,8 @@ def train(net: RefinerNet, data: ShardData, cfg: TrainConfig, log_path: Path | N
     torch.manual_seed(cfg.seed)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    dev = pick_device(cfg.device)
+    net.to(dev)
     rng = np.random.default_rng(cfg.seed)
     n = len(data)
     perm = rng.permutation(n)
@@ -271,7 +274,7 @@ def train(net: RefinerNet, data: ShardData, cfg: TrainConfig, log_path: Path | N
         order = rng.permutation(tr_idx)
         run_l, run_n = 0.0, 0
         for b in range(steps_per_epoch):
-            r, o, rot, tr = data.batch(order[b * cfg.batch:(b + 1) * cfg.batch])
+            r, o, rot, tr = (x.to(dev, non_blocking=True) for x in data.batch(order[b * cfg.batch:(b + 1) * cfg.batch]))
             # progress is whichever budget runs out first, so a time-limited run still anneals fully
             progress = max(step / max(total_steps, 1), (time.time() - t0) / 60 / cfg.max_minutes)
             for g in opt.param_groups:
@@ -300,8 +303,14 @@ def train(net: RefinerNet, data: ShardData, cfg: TrainConfig, log_path: Path | N
             net.train()
         if stop:
             break
-    return {"curve": curve, "steps": step, "minutes": (time.time() - t0) / 60, "samples": n,
+    return {"curve": curve, "steps": step, "minutes": (time.time() - t0) / 60, "samples": n, "device": str(dev),
             "train_samples": int(len(tr_idx))}
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
 
 
 def _lr(peak: float, progress: float, warmup: float = 0.03) -> float:
@@ -316,11 +325,12 @@ def evaluate(net: RefinerNet, data: ShardData, idx: np.ndarray) -> dict:
     errs_r, errs_t, init_r = [], [], []
     with torch.no_grad():
         for b in range(0, len(idx), 256):
-            r, o, rot, tr = data.batch(idx[b:b + 256])
+            dev = next(net.parameters()).device
+            r, o, rot, tr = (x.to(dev) for x in data.batch(idx[b:b + 256]))
             pr, pt = net(r, o)
-            errs_r.append(torch.linalg.norm(pr - rot, dim=1).numpy())
-            errs_t.append(torch.linalg.norm(pt - tr, dim=1).numpy())
-            init_r.append(torch.linalg.norm(rot, dim=1).numpy())
+            errs_r.append(torch.linalg.norm(pr - rot, dim=1).cpu().numpy())
+            errs_t.append(torch.linalg.norm(pt - tr, dim=1).cpu().numpy())
+            init_r.append(torch.linalg.norm(rot, dim=1).cpu().numpy())
     net.train()
     er, et = np.concatenate(errs_r), np.concatenate(errs_t)
     return {"val_rot_deg_median": float(np.degrees(np.median(er))), "val_trans_r_median": float(np.median(et)),
@@ -329,7 +339,8 @@ def evaluate(net: RefinerNet, data: ShardData, idx: np.ndarray) -> dict:
 
 def export_onnx(net: RefinerNet, path: Path, opset: int = 18) -> Path:
     """Single-file ONNX with a dynamic batch dimension."""
-    net = net.eval()
+    import copy
+    net = copy.deepcopy(net).cpu().eval()  # a trained-on-GPU net exports the same CPU graph
     S, C = net.cfg.S, net.cfg.C
     dummy = (torch.zeros(1, C, S, S), torch.zeros(1, C, S, S))
     path.parent.mkdir(parents=True, exist_ok=True)

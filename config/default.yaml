@@ -20,7 +20,7 @@ tracker:
   soft_conf: 0.25
   hard_conf: 0.15
   lost_frames: 3
-  reacquire_conf: 0.7
+  reacquire_conf: 0.75
 register:
   use_refiner: false
   coarse_keep: 4

@@ -43,7 +43,7 @@ class TrackerConfig:
     soft_conf: float = 0.25        # below for M frames -> LOST
     hard_conf: float = 0.15        # below once -> LOST
     lost_frames: int = 3           # M
-    reacquire_conf: float = 0.7
+    reacquire_conf: float = 0.75   # refined recovery hypotheses score higher: 0.7 let a wrong one in
     local_search_conf: float = 0.35  # below re-acquisition but above this: a colour-aware rotation search
     min_visible_in_image: float = 0.25
     local_hypotheses: int = 10

@@ -1,7 +1,8 @@
 """Frame-to-frame tracking with loss detection and recovery: INIT -> TRACKING <-> LOST.
 
-Each frame: predict with constant SE(3) velocity, refine with K ONNX refiner iterations, polish with
-point-to-plane ICP, and score with the absolute render-and-compare confidence. A frame below the
+Each frame: predict with constant SE(3) velocity, polish with point-to-plane ICP (plus a photometric
+term) and score with the absolute render-and-compare confidence; a frame that scores low is rerun as
+the full stage (K ONNX refiner iterations, then the polish) and keeps the better pose. A frame below the
 hard threshold, or M frames below the soft one, or the object leaving the image, means LOST; a LOST
 tracker searches locally around the last good pose, and periodically globally over the image (or
 from a mask the caller supplies), and only returns to TRACKING when a pose scores above the

@@ -22,7 +22,7 @@ tracker:
   lost_frames: 3
   reacquire_conf: 0.75
 register:
-  use_refiner: false
+  use_refiner: false             # measured: it lowers anchor accuracy (models/MODEL_CARD.md)
   coarse_keep: 4
   size_samples: 12
 sinks:

@@ -54,7 +54,7 @@ class RegisterConfig:
     size_rounds: int = 2
     use_axis_alignment: bool = True
     use_size_refinement: bool = True
-    use_refiner: bool = False      # on: the refiner also refines registration hypotheses (not benchmarked yet)
+    use_refiner: bool = False      # measured: on, anchor ADD-S success fell 100% -> 45% (MODEL_CARD.md)
     use_icp: bool = True
     seed: int = 0
 

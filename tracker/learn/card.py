@@ -36,7 +36,8 @@ def write_card(path: Path, info: dict, bench_tables: str | None = None) -> None:
 `models/refiner.onnx` predicts the pose update that aligns a rendering of the object at a pose
 hypothesis with the observed RGB-D crop. It runs on the CPU with onnxruntime; torch is only for training.
 The tracker uses it (`tracker.use_refiner: true`) for recovery hypotheses and to rerun a frame whose
-polish scored low; registration can use it (`register.use_refiner`).
+polish scored low. Registration does not (`register.use_refiner: false`): with it, anchor ADD-S success
+fell from 100% to 45% in `any6d bench register --with-refiner` (coarse hypotheses on stretched meshes).
 
 ## Input contract (checked by `tracker/refiner.py` at load)
 

@@ -1,8 +1,9 @@
 """The refiner network, its training loop on cached shards, and ONNX export.
 
-Early fusion: rendered and observed crops (6 channels each) are stacked and encoded by a small
-residual CNN; a flattened 4x4 feature map keeps the spatial layout the translation needs. Heads are
-bounded with tanh: rotation in radians, translation in object radii.
+Early fusion: rendered and observed crops (6 channels each), their difference and a few channels
+derived from them in the graph are stacked and encoded by a small residual CNN; a flattened 4x4
+feature map keeps the spatial layout the translation needs. The heads start at zero (no update), work
+in typical-update units and are softly bounded with tanh: rotation in radians, translation in radii.
 """
 from __future__ import annotations
 
@@ -33,7 +34,6 @@ class NetConfig:
     trans_max: float = 0.7   # radii
     diff: bool = True        # also feed observed - rendered, so misalignment is visible to the first layer
     geo: bool = True         # derived channels: masks, masked XYZ residual, pixel coordinates
-    solver: bool = False     # add a weighted point-to-plane step whose per-pixel weights the CNN predicts
     rot_unit: float = 0.1    # rad: typical update size; heads and loss work in these units
     trans_unit: float = 0.05  # radii
 
@@ -73,9 +73,6 @@ class RefinerNet(nn.Module):
         for head in (self.rot, self.trans):  # start from "no update": large initial outputs kill the ReLUs
             nn.init.zeros_(head.weight)
             nn.init.zeros_(head.bias)
-        if cfg.solver:  # full-resolution per-pixel weights for the least-squares step
-            self.weights = nn.Sequential(nn.Conv2d(cin, 16, 3, padding=1), nn.ReLU(),
-                                         nn.Conv2d(16, 16, 3, padding=1), nn.ReLU(), nn.Conv2d(16, 1, 1))
 
     def forward(self, rendered, observed):
         x = [rendered, observed, observed - rendered] if self.cfg.diff else [rendered, observed]
@@ -85,12 +82,8 @@ class RefinerNet(nn.Module):
         h = self.fc(self.encoder(x))
         c = self.cfg
         rot, trans = self.rot(h) * c.rot_unit, self.trans(h) * c.trans_unit
-        if c.solver:
-            w_rot, w_trans = point_to_plane_step(rendered[:, 3:6], observed[:, 3:6], torch.sigmoid(self.weights(x)))
-            rot, trans = rot + w_rot, trans + w_trans
         # softly bounded: unchanged for small updates, never beyond the max
         return torch.tanh(rot / c.rot_max) * c.rot_max, torch.tanh(trans / c.trans_max) * c.trans_max
-
 
     def _geo(self, rendered, observed):
         # where both crops have a point, their XYZ difference is the residual a point-to-plane step
@@ -104,65 +97,6 @@ class RefinerNet(nn.Module):
         u = g.view(1, 1, 1, S).expand(rendered.shape[0], 1, S, S)
         v = g.view(1, 1, S, 1).expand(rendered.shape[0], 1, S, S)
         return [mr, mo, both, (xo - xr) * both, u, v]
-
-
-def point_to_plane_step(p, q, w, damping: float = 1e-3):
-    """One Gauss-Newton step of weighted point-to-plane alignment between pixel-aligned point maps.
-
-    p, q: N,3,S,S rendered and observed points (radii, relative to the hypothesis centre, 0 = none);
-    w: N,1,S,S weights in [0, 1]. Returns (omega, v) with q ~ p + omega x p + v, i.e. the camera-frame
-    rotation about the hypothesis centre and the translation in radii. Normals come from the rendered
-    map's finite differences; their sign cancels in the normal equations.
-    """
-    mp = (p.abs().sum(1, keepdim=True) > 0).to(p.dtype)
-    mq = (q.abs().sum(1, keepdim=True) > 0).to(q.dtype)
-    dx = p[:, :, 1:-1, 2:] - p[:, :, 1:-1, :-2]
-    dy = p[:, :, 2:, 1:-1] - p[:, :, :-2, 1:-1]
-    ok = mp[:, :, 1:-1, 1:-1] * mp[:, :, 1:-1, 2:] * mp[:, :, 1:-1, :-2] * mp[:, :, 2:, 1:-1] * mp[:, :, :-2, 1:-1]
-    n = torch.cross(dx, dy, dim=1)
-    n = n / (torch.linalg.vector_norm(n, dim=1, keepdim=True) + 1e-6)
-    pc, qc = p[:, :, 1:-1, 1:-1], q[:, :, 1:-1, 1:-1]
-    wc = w[:, :, 1:-1, 1:-1] * ok * mq[:, :, 1:-1, 1:-1]
-    # a step is only trusted where neighbouring rendered points are close (no silhouette edges)
-    wc = wc * (torch.linalg.vector_norm(dx, dim=1, keepdim=True) < 0.2).to(p.dtype) \
-        * (torch.linalg.vector_norm(dy, dim=1, keepdim=True) < 0.2).to(p.dtype)
-    J = torch.cat([torch.cross(pc, n, dim=1), n], dim=1).flatten(2)       # N,6,P
-    r = (n * (qc - pc)).sum(1, keepdim=True).flatten(2)                   # N,1,P
-    wf = wc.flatten(2)
-    A = torch.einsum("nip,njp->nij", J * wf, J)
-    b = torch.einsum("nip,np->ni", J * wf, r[:, 0])
-    A = A + damping * (A.diagonal(dim1=1, dim2=2).sum(1) / 6 + 1e-3)[:, None, None] * torch.eye(6, dtype=p.dtype, device=p.device)
-    x = _solve_spd6(A, b)
-    return x[:, :3], x[:, 3:]
-
-
-def _solve_spd6(A, b):
-    """Batched solve of small SPD systems by an unrolled Cholesky (exports to plain ONNX ops)."""
-    k = A.shape[-1]
-    L = [[None] * k for _ in range(k)]
-    for j in range(k):
-        s = A[:, j, j]
-        for m in range(j):
-            s = s - L[j][m] * L[j][m]
-        L[j][j] = torch.sqrt(torch.clamp(s, min=1e-12))
-        for i in range(j + 1, k):
-            s = A[:, i, j]
-            for m in range(j):
-                s = s - L[i][m] * L[j][m]
-            L[i][j] = s / L[j][j]
-    y = [None] * k
-    for i in range(k):
-        s = b[:, i]
-        for m in range(i):
-            s = s - L[i][m] * y[m]
-        y[i] = s / L[i][i]
-    x = [None] * k
-    for i in reversed(range(k)):
-        s = y[i]
-        for m in range(i + 1, k):
-            s = s - L[m][i] * x[m]
-        x[i] = s / L[i][i]
-    return torch.stack(x, dim=1)
 
 
 def macs(net: RefinerNet) -> int:

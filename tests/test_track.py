@@ -117,6 +117,7 @@ def test_point_to_plane_with_extra_rows_recovers_a_known_twist():
 
 def test_refiner_retry_pulls_in_a_coarse_prediction(box_sequence):
     from tracker.bench._scenes import perturb
+    from tracker.eval.metrics import add
     name, model = _model(box_sequence)
     tr = Tracker(model, _refiner(), TrackerConfig(use_refiner=True, retry_conf=1.01))  # always retry
     with open_source(f"replay:{box_sequence}:0:2") as src:
@@ -124,8 +125,5 @@ def test_refiner_retry_pulls_in_a_coarse_prediction(box_sequence):
     rng = np.random.default_rng(3)
     tr.init(perturb(rng, f1.gt[name], 15.0, 0.1 * model.diameter, exact=True), f0.stamp_ns)
     est = tr.step(f1)
-    pts = model.sample_points(500)
-    T, G = est.T_cam_obj, f1.gt[name]
-    add = np.linalg.norm((pts @ T[:3, :3].T + T[:3, 3]) - (pts @ G[:3, :3].T + G[:3, 3]), axis=1).mean()
     assert tr.stats.refiner_retries == 1
-    assert add < 0.05 * model.diameter
+    assert add(est.T_cam_obj, f1.gt[name], model.sample_points(500)) < 0.05 * model.diameter

@@ -5,7 +5,7 @@ import json
 from pathlib import Path
 
 from tracker.crop import XYZ_CLIP
-from tracker.learn.train import INPUTS, OUTPUTS
+from tracker.learn.train import INPUTS, OUTPUTS, NetConfig, in_channels
 
 BENCH_MARK = "<!-- bench tables -->"
 
@@ -28,7 +28,7 @@ def write_card(path: Path, info: dict, bench_tables: str | None = None) -> None:
     geo = n.get("geo", False)
     geo_text = (", and derived channels (both validity masks, their overlap, the XYZ residual where both "
                 "crops have a point, pixel coordinates)") if geo else ""
-    cin = (3 if n.get("diff", True) else 2) * n["C"] + (8 if geo else 0)
+    cin = in_channels(NetConfig(**n))
     synth_text = (f"{info['synth_minutes']:.1f} min" if info["synth_minutes"] >= 0.05 else
                   "no time in this run (they were cached by an earlier one)")
     text = f"""# any6d refiner — model card

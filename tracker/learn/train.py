@@ -38,6 +38,11 @@ class NetConfig:
     trans_unit: float = 0.05  # radii
 
 
+def in_channels(cfg: NetConfig) -> int:
+    """Channels the encoder sees: both crops, their difference, and 8 derived ones (see _geo)."""
+    return (3 if cfg.diff else 2) * cfg.C + (8 if cfg.geo else 0)
+
+
 class _Res(nn.Module):
     def __init__(self, c: int):
         super().__init__()
@@ -61,7 +66,7 @@ class RefinerNet(nn.Module):
         self.cfg = cfg
         w = cfg.width
         chans = [w, 2 * w, 4 * w, 8 * w]
-        cin = (3 if cfg.diff else 2) * cfg.C + (8 if cfg.geo else 0)
+        cin = in_channels(cfg)
         layers: list[nn.Module] = [_down(cin, chans[0]), _Res(chans[0])]
         for a, b in zip(chans, chans[1:]):
             layers += [_down(a, b), _Res(b)]
@@ -151,10 +156,11 @@ class ShardData:
         if not paths:
             raise ValueError("no training shards")
         sizes = []
-        for p in paths:
+        for p in paths:  # the pair count only: reading "rot" does not load the image arrays
             with np.load(p) as z:
                 sizes.append(len(z["rot"]))
-                shape = z["rendered"].shape[1:]
+        with np.load(paths[0]) as z:
+            shape = z["rendered"].shape[1:]
         n = sum(sizes)
         # filled shard by shard: concatenating would hold every pair twice at peak
         self.rendered = np.empty((n,) + shape, np.float16)
@@ -257,9 +263,9 @@ def evaluate(net: RefinerNet, data: ShardData, idx: np.ndarray) -> dict:
     """Median residual after one network step on held-back pairs, versus the initial error."""
     net.eval()
     errs_r, errs_t, init_r = [], [], []
+    dev = next(net.parameters()).device
     with torch.no_grad():
         for b in range(0, len(idx), 256):
-            dev = next(net.parameters()).device
             r, o, rot, tr = (x.to(dev) for x in data.batch(idx[b:b + 256]))
             pr, pt = net(r, o)
             errs_r.append(torch.linalg.norm(pr - rot, dim=1).cpu().numpy())

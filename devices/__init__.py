@@ -1,5 +1,5 @@
 """Frame sources: live cameras and recorded streams. Knows nothing of tracking."""
 from devices.frame import Frame, Intrinsics, FrameError
-from devices.base import Source, SourceError, open_source
+from devices.base import BadFrameError, Source, SourceError, open_source
 
-__all__ = ["Frame", "Intrinsics", "FrameError", "Source", "SourceError", "open_source"]
+__all__ = ["Frame", "Intrinsics", "FrameError", "Source", "SourceError", "BadFrameError", "open_source"]

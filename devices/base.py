@@ -1,14 +1,28 @@
 """The Source protocol every frame producer follows, and open_source(spec) to pick one."""
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Callable, Iterator, Mapping, Protocol, runtime_checkable
 
 from devices.frame import Frame, Intrinsics
 
+_log = logging.getLogger("devices")
+
 
 class SourceError(RuntimeError):
     """A source cannot produce frames: unreadable input, a missing device, a broken recording."""
+
+
+class BadFrameError(SourceError):
+    """One recorded frame cannot be read (missing, cut short, corrupt); the stream can go on without it.
+
+    `where` names the frame: a file path, or BAG:TOPIC@STAMP for a bag message.
+    """
+
+    def __init__(self, where: str, reason: str):
+        super().__init__(f"{where}: {reason}")
+        self.where = where
 
 
 @runtime_checkable
@@ -34,9 +48,25 @@ class SourceBase:
     #: known frame count, or None for live streams
     length: int | None = None
 
+    #: how many bad-frame paths are kept for the run summary and status
+    KEEP_BAD_PATHS = 5
+
     def __init__(self) -> None:
         self._closed = False
         self.dropped = 0
+        #: unreadable input frames skipped, and the first few of their paths
+        self.bad_frames = 0
+        self.bad_frame_paths: list[str] = []
+        #: set by replays whose recording ends before it should (interrupted recording)
+        self.truncated = False
+
+    def skip_bad(self, err: BadFrameError) -> None:
+        """Count and log one unreadable frame; the caller goes on with the next one."""
+        self.bad_frames += 1
+        if len(self.bad_frame_paths) < self.KEEP_BAD_PATHS:
+            self.bad_frame_paths.append(err.where)
+        if self.bad_frames <= 20 or self.bad_frames % 100 == 0:
+            _log.warning("skipping an unreadable frame (%d so far): %s", self.bad_frames, err)
 
     def __enter__(self):
         return self
@@ -53,7 +83,7 @@ class SourceBase:
 
 def open_source(spec: str, *, realtime: bool = False,
                 resolvers: Mapping[str, Callable[[str], str | Path]] | None = None, **options) -> Source:
-    """Open a source from a spec: "oak", "oak:CONFIG.yaml", "replay:PATH" or "<scheme>:ARG".
+    """Open a source from a spec: "oak", "oak:CONFIG.yaml", "replay:PATH", "rosbag:PATH" or "<scheme>:ARG".
 
     Other schemes (e.g. "synthetic") are looked up in `resolvers`, which turn the argument into a
     recording path to replay; the tracker injects the synthetic resolver so devices/ never imports it.
@@ -67,11 +97,20 @@ def open_source(spec: str, *, realtime: bool = False,
             raise SourceError("replay needs a path: replay:PATH[:start[:stop]]")
         from devices.replay import open_replay
         return open_replay(arg, realtime=realtime, **options)
+    if scheme == "rosbag":
+        if not arg:
+            raise SourceError("rosbag needs a path: rosbag:PATH[?rgb=TOPIC&depth=TOPIC&info=TOPIC]")
+        from devices.rosbag import open_rosbag
+        return open_rosbag(arg, realtime=realtime, **options)
     if resolvers and scheme in resolvers:
         from devices.replay import open_replay
         return open_replay(str(resolvers[scheme](arg)), realtime=realtime, **options)
     if Path(spec).exists():
+        from devices.rosbag import is_bag
+        if is_bag(Path(spec)):
+            from devices.rosbag import open_rosbag
+            return open_rosbag(spec, realtime=realtime, **options)
         from devices.replay import open_replay
         return open_replay(spec, realtime=realtime, **options)
-    known = ["oak", "replay"] + sorted(resolvers or ())
+    known = ["oak", "replay", "rosbag"] + sorted(resolvers or ())
     raise SourceError(f"unknown source spec {spec!r}: expected one of {', '.join(k + ':…' for k in known)}")

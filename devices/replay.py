@@ -2,7 +2,8 @@
 
 `open_replay(path)` detects the layout. Replay runs as fast as possible, or in real time: paced by
 stamp_ns, and dropping frames whose successor is already due, the way a live camera drops for a slow
-consumer. Unreadable input raises SourceError naming the file; it is never skipped silently.
+consumer. A frame whose files are missing, cut short or corrupt is counted in `bad_frames`, logged
+with its path and skipped; a recording that cannot be read at all raises SourceError naming the file.
 """
 from __future__ import annotations
 
@@ -12,13 +13,13 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator, Sequence
+from typing import Callable, Iterable, Iterator, Sequence, TypeVar
 
 import cv2
 import numpy as np
 
 from devices import formats
-from devices.base import SourceBase, SourceError
+from devices.base import BadFrameError, SourceBase, SourceError
 from devices.frame import Frame, FrameError, Intrinsics
 
 log = logging.getLogger(__name__)
@@ -27,12 +28,12 @@ DEFAULT_PERIOD_NS = 33_333_333  # layouts without stamps are replayed at 30 Hz
 
 
 def read_image(path: Path, kind: str) -> np.ndarray:
-    """Read an RGB (uint8 HxWx3), uint16 depth or mask PNG; SourceError names the file on failure."""
+    """Read an RGB (uint8 HxWx3), uint16 depth or mask PNG; BadFrameError names the file on failure."""
     if not path.is_file():
-        raise SourceError(f"{path}: {kind} image is missing")
+        raise BadFrameError(str(path), f"{kind} image is missing")
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise SourceError(f"{path}: {kind} image is corrupt or not an image")
+        raise BadFrameError(str(path), f"{kind} image is corrupt or not an image")
     if kind == "rgb":
         if img.ndim == 2:
             img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
@@ -44,7 +45,7 @@ def read_image(path: Path, kind: str) -> np.ndarray:
             img = (img / 257).astype(np.uint8) if img.dtype == np.uint16 else img.astype(np.uint8)
     elif kind == "depth":
         if img.ndim != 2 or img.dtype not in (np.uint16, np.uint8, np.float32):
-            raise SourceError(f"{path}: depth must be a single-channel 16-bit PNG, got {img.dtype} {img.shape}")
+            raise BadFrameError(str(path), f"depth must be a single-channel 16-bit PNG, got {img.dtype} {img.shape}")
     elif kind == "mask":
         if img.ndim == 3:
             img = img[..., :3].max(axis=2)
@@ -99,8 +100,8 @@ class ReplaySource(SourceBase):
         rgb = read_image(ref.rgb, "rgb")
         raw = read_image(ref.depth, "depth")
         if raw.shape[:2] != rgb.shape[:2]:
-            raise SourceError(f"{ref.depth}: depth is {raw.shape[1]}x{raw.shape[0]} but rgb {ref.rgb.name} is "
-                              f"{rgb.shape[1]}x{rgb.shape[0]}")
+            raise BadFrameError(str(ref.depth), f"depth is {raw.shape[1]}x{raw.shape[0]} but rgb {ref.rgb.name} is "
+                                f"{rgb.shape[1]}x{rgb.shape[0]}")
         depth = raw.astype(np.float32) if raw.dtype == np.float32 else raw.astype(np.float32) * ref.depth_scale_m
         mask = read_image(ref.mask, "mask") if ref.mask is not None and ref.mask.is_file() else None
         intr = self._intrinsics
@@ -114,25 +115,52 @@ class ReplaySource(SourceBase):
 
     def __iter__(self) -> Iterator[Frame]:
         while True:
-            yield from (self._paced() if self.realtime else (self.load(r) for r in self._refs))
+            refs = iter(self._refs)
+            if self.realtime:
+                refs = paced(refs, lambda r: r.stamp_ns, self._clock, self._sleep, self._on_drop,
+                             lambda: self._closed)
+            for ref in refs:
+                try:
+                    frame = self.load(ref)
+                except BadFrameError as e:
+                    self.skip_bad(e)
+                    continue
+                yield frame
             if not self.loop or self._closed:
                 return
 
-    def _paced(self) -> Iterator[Frame]:
-        t0, s0 = self._clock(), self._refs[0].stamp_ns
-        refs = self._refs
-        i = 0
-        while i < len(refs) and not self._closed:
-            due = t0 + (refs[i].stamp_ns - s0) * 1e-9
-            now = self._clock()
-            if now < due:
-                self._sleep(due - now)
-            elif i + 1 < len(refs) and now >= t0 + (refs[i + 1].stamp_ns - s0) * 1e-9:
-                self.dropped += 1  # the consumer is behind: this frame is already stale
-                i += 1
-                continue
-            yield self.load(refs[i])
-            i += 1
+    def _on_drop(self, _ref) -> None:
+        self.dropped += 1  # the consumer is behind: this frame is already stale
+
+
+T = TypeVar("T")
+
+
+def paced(items: Iterable[T], stamp_ns: Callable[[T], int], clock: Callable[[], float],
+          sleep: Callable[[float], None], on_drop: Callable[[T], None],
+          closed: Callable[[], bool] = lambda: False) -> Iterator[T]:
+    """Hand items over at the pace of their stamps, from a stream (one item of lookahead).
+
+    An item whose successor is already due when its turn comes is passed to `on_drop` instead: the
+    consumer is behind, and a live camera would have dropped it too.
+    """
+    it = iter(items)
+    cur = next(it, None)
+    if cur is None:
+        return
+    t0, s0 = clock(), stamp_ns(cur)
+    nxt = next(it, None)
+    while cur is not None and not closed():
+        due = t0 + (stamp_ns(cur) - s0) * 1e-9
+        now = clock()
+        if now < due:
+            sleep(due - now)
+        elif nxt is not None and now >= t0 + (stamp_ns(nxt) - s0) * 1e-9:
+            on_drop(cur)
+            cur, nxt = nxt, next(it, None)
+            continue
+        yield cur
+        cur, nxt = nxt, next(it, None)
 
 
 # ----------------------------------------------------------------------------------- layouts
@@ -158,7 +186,9 @@ def open_replay(spec: str, realtime: bool = False, loop: bool = False, **options
         raise SourceError(f"{root}: recording not found")
     layout = detect_layout(root)
     refs, intr = {"native": _native, "bop": _bop_scene, "bop-frame": _bop_frame, "ycbineoat": _ycbineoat}[layout](root)
-    return ReplaySource(root, layout, refs, intr, realtime=realtime, start=start, stop=stop, loop=loop, **options)
+    src = ReplaySource(root, layout, refs, intr, realtime=realtime, start=start, stop=stop, loop=loop, **options)
+    src.truncated = layout == "native" and _native_truncated(root, len(refs))
+    return src
 
 
 def _split_range(spec: str) -> tuple[str, int, int | None]:
@@ -201,12 +231,19 @@ def _native(root: Path) -> tuple[list[FrameRef], Intrinsics]:
         mask = root / "masks" / name
         refs.append(FrameRef(i, stamp, root / "rgb" / name, root / "depth" / name,
                              mask if mask.is_file() else None, gt.get(i), None, scale))
-    expected = meta.get("frame_count")
-    if meta.get("complete") is False or (expected is not None and expected > len(refs)) or complete != text:
+    if _native_truncated(root, len(refs)):
         log.warning("%s: recording is truncated (interrupted?); replaying its %d complete frames", root, len(refs))
     if refs and not refs[-1].rgb.is_file() and meta.get("complete") is False:
         refs.pop()  # the last row of an interrupted recording may point at files still being renamed
     return refs, intr
+
+
+def _native_truncated(root: Path, rows: int) -> bool:
+    """An interrupted recording: not marked complete, fewer rows than its frame_count, or a cut last row."""
+    meta = json.loads((root / "meta.json").read_text())
+    text = (root / "frames.csv").read_text()
+    expected = meta.get("frame_count")
+    return meta.get("complete") is False or (expected is not None and expected > rows) or not text.endswith("\n")
 
 
 def _bop_scene(root: Path) -> tuple[list[FrameRef], Intrinsics]:
@@ -224,8 +261,19 @@ def _bop_scene(root: Path) -> tuple[list[FrameRef], Intrinsics]:
                              scale * 1e-3))
     if not refs:
         raise SourceError(f"{root / 'scene_camera.json'}: lists no images")
-    first = read_image(refs[0].rgb, "rgb")
+    first = _first_readable(refs)
     return refs, Intrinsics.from_K(refs[0].K, first.shape[1], first.shape[0])
+
+
+def _first_readable(refs: Sequence[FrameRef]) -> np.ndarray:
+    """The first RGB image that reads, for the image size (a bad first frame is skipped later, not fatal)."""
+    err = None
+    for ref in refs[:50]:
+        try:
+            return read_image(ref.rgb, "rgb")
+        except BadFrameError as e:
+            err = err or e
+    raise SourceError(f"none of the first {min(len(refs), 50)} RGB images can be read ({err})")
 
 
 def _find_image(d: Path, im_id: int) -> Path:
@@ -264,5 +312,5 @@ def _ycbineoat(root: Path) -> tuple[list[FrameRef], Intrinsics]:
         gt = {"object": poses[p.stem]} if p.stem in poses else None
         refs.append(FrameRef(i, i * DEFAULT_PERIOD_NS, p, root / "depth" / f"{p.stem}.png",
                              mask if mask.is_file() else None, gt, None, 1e-3))
-    first = read_image(rgbs[0], "rgb")
+    first = _first_readable(refs)
     return refs, Intrinsics.from_K(K, first.shape[1], first.shape[0])

@@ -1,4 +1,5 @@
-"""`any6d record`: copy any source (a live OAK, a BOP scene, a recording) into a native recording.
+"""`any6d record`: copy any source (a live OAK, a BOP scene, a recording, a bag) into a native recording,
+or with `--format bag` into a ROS 2 bag (MCAP by default; topics in devices/bag_recorder.py).
 
 The first SIGINT or SIGTERM stops after the frame in hand, leaving a complete recording; a second
 SIGINT aborts at once (the recording still reads up to its last complete frame).
@@ -43,8 +44,14 @@ def _positive_float(text: str) -> float:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--source", required=True,
-                        help='"oak", "oak:CONFIG.yaml", "replay:PATH" (native, BOP scene or YCBInEOAT) or a path')
-    parser.add_argument("--out", required=True, type=Path, help="new recording directory")
+                        help='"oak", "oak:CONFIG.yaml", "replay:PATH" (native, BOP scene or YCBInEOAT), '
+                             '"rosbag:PATH" or a path')
+    parser.add_argument("--out", required=True, type=Path, help="new recording (or bag) directory")
+    parser.add_argument("--format", choices=["native", "bag"], default="native",
+                        help="native recording (PNG files) or a ROS 2 bag (default: native)")
+    parser.add_argument("--bag-storage", choices=["mcap", "sqlite3"], default="mcap", help="bag storage (default mcap)")
+    parser.add_argument("--bag-compressed", action="store_true",
+                        help="bag images as CompressedImage: jpeg colour, compressedDepth png depth")
     limit = parser.add_mutually_exclusive_group()
     limit.add_argument("--frames", type=_positive_int, help="stop after N frames")
     limit.add_argument("--seconds", type=_positive_float, help="stop after S seconds")
@@ -84,8 +91,19 @@ class _StopRequest:
             signal.signal(sig, handler)
 
 
+def make_recorder(fmt: str = "native", storage: str = "mcap", compressed: bool = False):
+    """A function (out_dir, intrinsics, device, overwrite) -> recorder for the chosen output format."""
+    if fmt == "native":
+        return Recorder
+    from devices.bag_recorder import BagRecorder
+
+    def bag(out_dir, intrinsics, device=None, overwrite=False):
+        return BagRecorder(out_dir, intrinsics, device, overwrite=overwrite, storage=storage, compressed=compressed)
+    return bag
+
+
 def record_source(source, out_dir: Path, *, max_frames: int | None = None, max_seconds: float | None = None,
-                  overwrite: bool = False) -> RecordResult:
+                  overwrite: bool = False, recorder=Recorder) -> RecordResult:
     """Write `source`'s frames to `out_dir` until it ends, a limit is hit or a stop signal arrives."""
     t0 = time.monotonic()
     last_report = t0
@@ -96,7 +114,7 @@ def record_source(source, out_dir: Path, *, max_frames: int | None = None, max_s
             for frame in source:
                 if rec is None:
                     info = source.describe() if hasattr(source, "describe") else {}
-                    rec = Recorder(out_dir, frame.intrinsics, info, overwrite=overwrite)
+                    rec = recorder(out_dir, frame.intrinsics, info, overwrite=overwrite)
                 rec.write(frame)
                 now = time.monotonic()
                 if stop.signal_name:
@@ -135,7 +153,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         with source:
             result = record_source(source, args.out, max_frames=args.frames, max_seconds=args.seconds,
-                                   overwrite=args.overwrite)
+                                   overwrite=args.overwrite,
+                                   recorder=make_recorder(args.format, args.bag_storage, args.bag_compressed))
     except SourceError as e:
         written = _frames_on_disk(args.out)
         if written:
@@ -151,6 +170,9 @@ def run(args: argparse.Namespace) -> int:
     log.info("recorded %d frames in %.1f s (%.1f fps) to %s; stopped by %s; %d frames dropped by the source",
              result.frames, result.seconds, result.frames / max(result.seconds, 1e-9), args.out,
              result.stopped_by, dropped)
+    if getattr(source, "bad_frames", 0):
+        log.warning("%d unreadable source frames were skipped (first: %s)", source.bad_frames,
+                    ", ".join(source.bad_frame_paths))
     return 0
 
 

@@ -149,7 +149,12 @@ class RosbagSource(SourceBase):
             self._reader = Reader(path)
             self._reader.open()
         except Exception as e:  # rosbags raises its own errors, and yaml / sqlite / mcap ones under them
-            raise SourceError(f"{path}: cannot open the bag ({type(e).__name__}: {e})") from None
+            hint = ""
+            if "end magic" in str(e) or "footer" in str(e).lower():
+                hint = "; the MCAP file has no end (an interrupted recording?): `mcap recover` can rebuild it"
+            elif "malformed" in str(e):
+                hint = "; the sqlite3 file is damaged"
+            raise SourceError(f"{path}: cannot open the bag ({type(e).__name__}: {e}){hint}") from None
         self._open = True
         self.realtime, self.loop = realtime, loop
         self._clock, self._sleep = clock, sleep

@@ -108,25 +108,42 @@ def _native(tmp_path, intr, n=3):
     return root
 
 
-def test_missing_png_is_named(tmp_path, intr):
+def test_missing_png_is_counted_named_and_skipped(tmp_path, intr, caplog):
     root = _native(tmp_path, intr)
     (root / "depth" / "000001.png").unlink()
-    with open_source(f"replay:{root}") as src, pytest.raises(SourceError, match=r"000001\.png.*missing"):
-        list(src)
+    with open_source(f"replay:{root}") as src:
+        assert [f.index for f in src] == [0, 2]
+    assert src.bad_frames == 1 and src.bad_frame_paths == [str(root / "depth" / "000001.png")]
+    assert "000001.png: depth image is missing" in caplog.text
 
 
-def test_corrupt_png_is_named(tmp_path, intr):
-    root = _native(tmp_path, intr)
+def test_corrupt_png_is_counted_named_and_skipped(tmp_path, intr, caplog):
+    root = _native(tmp_path, intr, n=5)
     (root / "rgb" / "000002.png").write_bytes(b"not a png at all")
-    with open_source(f"replay:{root}") as src, pytest.raises(SourceError, match=r"000002\.png.*corrupt"):
-        list(src)
+    good = (root / "depth" / "000003.png").read_bytes()
+    (root / "depth" / "000003.png").write_bytes(good[: len(good) // 3])  # cut short
+    with open_source(f"replay:{root}") as src:
+        assert [f.index for f in src] == [0, 1, 4]
+    assert src.bad_frames == 2 and [p.rsplit("/", 2)[-2:] for p in src.bad_frame_paths] == \
+        [["rgb", "000002.png"], ["depth", "000003.png"]]
+    assert caplog.text.count("000002.png") == 1  # logged once
 
 
-def test_depth_rgb_size_mismatch(tmp_path, intr):
+def test_depth_rgb_size_mismatch_is_a_bad_frame(tmp_path, intr):
     root = _native(tmp_path, intr)
     cv2.imwrite(str(root / "depth" / "000000.png"), np.zeros((10, 10), np.uint16))
-    with open_source(f"replay:{root}") as src, pytest.raises(SourceError, match=r"000000\.png.*10x10.*64x48"):
-        next(iter(src))
+    with open_source(f"replay:{root}") as src:
+        assert [f.index for f in src] == [1, 2]
+    assert src.bad_frames == 1
+
+
+def test_realtime_replay_skips_bad_frames_too(tmp_path, intr):
+    root = _native(tmp_path, intr, n=4)
+    (root / "rgb" / "000001.png").write_bytes(b"")
+    clock = {"t": 0.0}
+    src = open_source(f"replay:{root}", realtime=True, clock=lambda: clock["t"],
+                      sleep=lambda s: clock.__setitem__("t", clock["t"] + s))
+    assert [f.index for f in src] == [0, 2, 3] and src.bad_frames == 1 and src.dropped == 0
 
 
 def test_non_monotonic_stamps(tmp_path, intr):

@@ -60,7 +60,8 @@ def test_bad_frames_truncation_and_absent_object(short_sequence, tmp_path):
     (rec / "meta.json").write_text(json.dumps(meta))
     st = Pipeline(_cfg(rec, tmp_path / "out")).run()
     assert st.register_failures == 1          # counted, then registered on the next frame
-    assert st.bad_frames == 2
+    assert st.bad_depth_frames == 2 and st.bad_frames == 0
+    assert st.ended_early == "the recording is truncated"
     assert st.frames == 17                    # 18 complete frames, the first used only for the failed anchor
     assert len(read_pose_log(tmp_path / "out" / "poses.jsonl")) == 17
 

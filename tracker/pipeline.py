@@ -98,7 +98,10 @@ def load_config(path: str | Path | None, overrides: dict[str, Any] | None = None
 class RunStats:
     frames: int = 0
     dropped: int = 0
-    bad_frames: int = 0
+    bad_frames: int = 0               # unreadable input frames the source skipped (missing, cut short, corrupt)
+    bad_frame_paths: list = field(default_factory=list)  # the first few of them
+    bad_depth_frames: int = 0         # readable frames whose depth was all zero or NaN (the tracker's count)
+    ended_early: str | None = None    # why the stream stopped before its end (source error, truncated recording)
     intrinsics_changes: int = 0
     register_failures: int = 0
     source_errors: int = 0
@@ -248,9 +251,12 @@ class Pipeline:
                 try:
                     frame = next(it)
                 except StopIteration:
+                    if getattr(source, "truncated", False):
+                        st.ended_early = "the recording is truncated"
                     break
                 except SourceError as e:
                     st.source_errors += 1
+                    st.ended_early = f"source error: {e}"
                     log.error("source error, ending the stream: %s", e)
                     break
                 if intr is not None and frame.intrinsics != intr:
@@ -273,11 +279,11 @@ class Pipeline:
                             s.set_model(self.model)
                 t0 = time.perf_counter()
                 est = self.tracker.step(frame)
-                if self.tracker.stats.bad_frames != st.bad_frames:
-                    st.bad_frames = self.tracker.stats.bad_frames
-                    if st.bad_frames in (1, 10, 100) or st.bad_frames % 1000 == 0:
+                if self.tracker.stats.bad_frames != st.bad_depth_frames:
+                    st.bad_depth_frames = self.tracker.stats.bad_frames
+                    if st.bad_depth_frames in (1, 10, 100) or st.bad_depth_frames % 1000 == 0:
                         log.warning("frame %d: depth is all zero or has NaN (%d such frames so far)",
-                                    frame.index, st.bad_frames)
+                                    frame.index, st.bad_depth_frames)
                 t_track = time.perf_counter()
                 for s in sinks:
                     s.write(est, frame)
@@ -286,7 +292,7 @@ class Pipeline:
                 est_stages = dict(est.stages_ms)
                 est_stages["io"] = io_ms
                 self._account(est, frame, lat, est_stages)
-                st.dropped = getattr(source, "dropped", 0)
+                self._source_counts(source)
                 now = time.monotonic()
                 if now - last_status > 1.0:
                     status = self.status()
@@ -299,6 +305,8 @@ class Pipeline:
                     break
             st.interrupted = stop.event.is_set()
         finally:
+            if source is not None:
+                self._source_counts(source)
             if cfg.progress:
                 sys.stderr.write("\n")
             for s in sinks or []:
@@ -310,6 +318,12 @@ class Pipeline:
             if source is not None and self._source is None:
                 source.close()
         return st
+
+    def _source_counts(self, source) -> None:
+        st = self.stats
+        st.dropped = getattr(source, "dropped", 0)
+        st.bad_frames = getattr(source, "bad_frames", 0)
+        st.bad_frame_paths = list(getattr(source, "bad_frame_paths", ()))
 
     def _account(self, est: PoseEstimate, frame, lat_ms: float, stages: dict) -> None:
         st = self.stats
@@ -337,7 +351,8 @@ class Pipeline:
         st = self.stats
         lat = st.latencies_ms[-100:]
         return {"state": self.tracker.state.value if self.tracker else "INIT", "fps": st.fps(), "frames": st.frames,
-                "drops": st.dropped, "bad_frames": st.bad_frames, "latency_ms": float(np.median(lat)) if lat else None,
+                "drops": st.dropped, "bad_frames": st.bad_frames, "bad_frame_paths": st.bad_frame_paths,
+                "bad_depth_frames": st.bad_depth_frames, "ended_early": st.ended_early, "latency_ms": float(np.median(lat)) if lat else None,
                 "device": self.cfg.source, "model": self.model.name if self.model else None,
                 "uptime_s": time.monotonic() - st.started, "final": final}
 
@@ -365,7 +380,8 @@ def summary(st: RunStats) -> dict:
     lat = np.asarray(st.latencies_ms) if st.latencies_ms else np.zeros(1)
     out = {"frames": st.frames, "fps": round(st.fps(), 2), "latency_ms_p50": round(float(np.percentile(lat, 50)), 2),
            "latency_ms_p99": round(float(np.percentile(lat, 99)), 2), "states": st.states, "dropped": st.dropped,
-           "bad_frames": st.bad_frames, "register_failures": st.register_failures,
+           "bad_frames": st.bad_frames, "bad_frame_paths": st.bad_frame_paths, "bad_depth_frames": st.bad_depth_frames,
+           "ended_early": st.ended_early, "register_failures": st.register_failures,
            "stages_ms_p50": {k: round(float(np.median(v)), 2) for k, v in st.stages_ms.items()}}
     if st.add_m:
         out["add_auc"] = round(float(auc_ycbv(np.asarray(st.add_m))), 2)
@@ -432,6 +448,13 @@ def run(args) -> int:
     cfg = config_from_args(args)
     if not cfg.model and not cfg.shape:
         raise SystemExit("any6d run: give --model DIR, or --shape (with --mask/--bbox/--click) to register")
-    st = Pipeline(cfg).run()
+    try:
+        st = Pipeline(cfg).run()
+    except SourceError as e:  # the source cannot be opened: a missing or unreadable recording, no camera
+        print(f"any6d run: {e}", file=sys.stderr)
+        return 2
     print(json.dumps(summary(st), indent=2))
+    if st.ended_early:
+        log.error("the stream ended early (%s)", st.ended_early)
+        return 1
     return 0 if st.frames > 0 else 1

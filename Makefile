@@ -30,7 +30,7 @@ test: $(VENV)/.testdeps
 
 bench: $(VENV)/.testdeps
 	mkdir -p out/bench
-	for w in render refiner register track zenoh; do $(VENV)/bin/any6d bench $$w --json out/bench/$$w.json || exit 1; done
+	for w in render refiner register track zenoh replay; do $(VENV)/bin/any6d bench $$w --json out/bench/$$w.json || exit 1; done
 
 clean:
 	rm -rf out .cache

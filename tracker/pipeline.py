@@ -392,7 +392,7 @@ def summary(st: RunStats) -> dict:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default="config/default.yaml", help="YAML config (command-line flags override it)")
-    p.add_argument("--source", help="oak | oak:CONFIG | replay:PATH | synthetic:SPEC")
+    p.add_argument("--source", help="oak | oak:CONFIG | replay:PATH | rosbag:PATH[?rgb=&depth=&info=] | synthetic:SPEC")
     p.add_argument("--object", help="object name used in poses and topics")
     p.add_argument("--model", help="a registered model directory (skips registration)")
     p.add_argument("--shape", help="mesh:PATH | cad:PATH | depth (register on the first frame)")

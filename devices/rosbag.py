@@ -205,7 +205,9 @@ class RosbagSource(SourceBase):
                               "image (record the driver's aligned depth, e.g. realsense align_depth:=true); "
                               "this replay does not guess the alignment")
         fr_rgb, fr_depth = self._frame_id(first[t.rgb]), self._frame_id(first[t.depth])
-        if fr_rgb and fr_depth and fr_rgb != fr_depth and not assume_aligned:
+        # realsense2_camera names its aligned depth's frame <ns>_aligned_depth_to_color_frame (TF: identity to colour)
+        aligned_name = "aligned_depth_to_" in fr_depth
+        if fr_rgb and fr_depth and fr_rgb != fr_depth and not aligned_name and not assume_aligned:
             raise SourceError(f"{self.path}: depth on {t.depth} is in frame {fr_depth!r} but colour on {t.rgb} is in "
                               f"{fr_rgb!r}: the depth is not aligned to the colour image (record the driver's aligned "
                               "depth, or add ?assume_aligned=1 if it is aligned and only its frame_id differs)")

@@ -212,6 +212,8 @@ def test_depth_not_aligned_is_a_named_error(tmp_path):
         open_source(f"rosbag:{bag}")
     got, _ = read(f"rosbag:{bag}?assume_aligned=1")
     assert len(got) == 3
+    bag = write_bag(tmp_path / "rs", rs_items(frames(3), depth_frame="camera_aligned_depth_to_color_frame"))
+    assert len(read(f"rosbag:{bag}")[0]) == 3  # realsense2_camera's own name for depth aligned to colour
 
 
 def test_bad_specs_and_broken_bags(tmp_path):

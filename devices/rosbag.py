@@ -12,7 +12,9 @@ Colour and depth are paired by header stamp within `tol_ms` (default 10 ms); mes
 partner are counted in `unpaired_rgb` / `unpaired_depth`. Depth at another size than colour, or in
 another frame_id, is not aligned to it: that is an error, never guessed. The bag is streamed message
 by message (a few messages are held for pairing), so memory does not grow with its size. A message
-that does not decode is counted in `bad_frames`, logged as BAG:TOPIC@STAMP and skipped.
+that does not decode is counted in `bad_frames`, logged as BAG:TOPIC@STAMP and skipped. An MCAP file
+left without its summary and footer by an interrupted recording is read front to back up to its last
+complete chunk (McapScan), and the source reports itself `truncated`.
 """
 from __future__ import annotations
 
@@ -61,8 +63,18 @@ def _rosbags():
 
 
 def is_bag(path: Path) -> bool:
-    """A ROS 2 bag directory or storage file."""
-    return (path.is_dir() and (path / "metadata.yaml").is_file()) or (path.is_file() and path.suffix in (".mcap", ".db3"))
+    """A ROS 2 bag directory (with metadata.yaml, or an interrupted one with only its storage file) or file."""
+    return _storage_file(path) is not None or (path.is_dir() and (path / "metadata.yaml").is_file())
+
+
+def _storage_file(path: Path) -> Path | None:
+    """The one .mcap / .db3 file of a bag (None for a multi-file bag, or no bag)."""
+    if path.is_file():
+        return path if path.suffix in (".mcap", ".db3") else None
+    if path.is_dir():
+        files = sorted(path.glob("*.mcap")) + sorted(path.glob("*.db3"))
+        return files[0] if len(files) == 1 else None
+    return None
 
 
 @dataclass(frozen=True)
@@ -145,16 +157,25 @@ class RosbagSource(SourceBase):
         if not is_bag(path):
             raise SourceError(f"{path}: not a ROS 2 bag (a directory with metadata.yaml, or a .mcap / .db3 file)")
         self.path = path
+        storage_file = _storage_file(path)
         try:
+            if path.is_dir() and not (path / "metadata.yaml").is_file():
+                raise _NoEnd("the bag directory has no metadata.yaml")
             self._reader = Reader(path)
             self._reader.open()
         except Exception as e:  # rosbags raises its own errors, and yaml / sqlite / mcap ones under them
-            hint = ""
-            if "end magic" in str(e) or "footer" in str(e).lower():
-                hint = "; the MCAP file has no end (an interrupted recording?): `mcap recover` can rebuild it"
-            elif "malformed" in str(e):
-                hint = "; the sqlite3 file is damaged"
-            raise SourceError(f"{path}: cannot open the bag ({type(e).__name__}: {e}){hint}") from None
+            if storage_file is not None and storage_file.suffix == ".mcap" and \
+                    (isinstance(e, _NoEnd) or "end magic" in str(e) or "footer" in str(e).lower()):
+                self._reader = McapScan(storage_file)  # an interrupted recording: read what is complete
+                self.truncated = True
+                if not any(c.msgcount for c in self._reader.connections):
+                    raise SourceError(f"{path}: the recording was interrupted ({e}) before its first complete "
+                                      "chunk: there is nothing to replay") from None
+                log.warning("%s: the recording was interrupted (%s); replaying its %d complete messages", path,
+                            e, sum(c.msgcount for c in self._reader.connections))
+            else:
+                hint = "; the sqlite3 file is damaged" if "malformed" in str(e) else ""
+                raise SourceError(f"{path}: cannot open the bag ({type(e).__name__}: {e}){hint}") from None
         self._open = True
         self.realtime, self.loop = realtime, loop
         self._clock, self._sleep = clock, sleep
@@ -496,6 +517,102 @@ def _compressed_depth(msg: Any) -> np.ndarray:
             d = np.where(img > 0, qa / (inv - qb), 0.0)
         return _clean_metres(d)
     return img.astype(np.float32) * np.float32(1e-3)
+
+
+class _NoEnd(Exception):
+    pass
+
+
+@dataclass
+class ScanConnection:
+    id: int
+    topic: str
+    msgtype: str
+    msgcount: int = 0
+
+
+class McapScan:
+    """Reads an MCAP file front to back, without its summary or footer, up to its last complete record.
+
+    Used for recordings that were interrupted (killed, power lost) before the writer closed them. It
+    offers the part of the rosbags Reader interface RosbagSource uses: connections, messages(), close().
+    """
+
+    MAGIC = b"\x89MCAP0\r\n"
+
+    def __init__(self, path: Path):
+        self.path = path
+        with path.open("rb") as f:
+            if f.read(8) != self.MAGIC:
+                raise SourceError(f"{path}: not an MCAP file (bad magic)")
+        self._schemas: dict[int, str] = {}
+        conns: dict[int, ScanConnection] = {}
+        for op, body in self._records():
+            if op == 0x03:
+                sid, name = struct.unpack_from("<H", body)[0], _mcap_str(body, 2)[0]
+                self._schemas[sid] = name
+            elif op == 0x04:
+                cid, sid = struct.unpack_from("<HH", body)
+                topic, _ = _mcap_str(body, 4)
+                conns[cid] = ScanConnection(cid, topic, self._schemas.get(sid, ""))
+            elif op == 0x05:
+                cid = struct.unpack_from("<H", body)[0]
+                if cid in conns:
+                    conns[cid].msgcount += 1
+        self.connections = list(conns.values())
+
+    def _records(self) -> Iterator[tuple[int, bytes]]:
+        """(opcode, body) of every complete record, with the records inside chunks in place of the chunks."""
+        with self.path.open("rb") as f:
+            f.seek(8)
+            while True:
+                head = f.read(9)
+                if len(head) < 9:
+                    return
+                op, n = struct.unpack("<BQ", head)
+                body = f.read(n)
+                if len(body) < n or op in (0x0F, 0x02):  # cut short; or data end / footer
+                    return
+                if op != 0x06:
+                    yield op, body
+                    continue
+                try:
+                    inner = _mcap_chunk(body)
+                except Exception as e:
+                    log.warning("%s: stopping at an unreadable chunk (%s)", self.path, e)
+                    return
+                k = 0
+                while k + 9 <= len(inner):
+                    iop, m = struct.unpack_from("<BQ", inner, k)
+                    yield iop, inner[k + 9:k + 9 + m]
+                    k += 9 + m
+
+    def messages(self, connections=()) -> Iterator[tuple[ScanConnection, int, bytes]]:
+        want = {c.id: c for c in (connections or self.connections)}
+        for op, body in self._records():
+            if op == 0x05:
+                cid, _, log_time, _ = struct.unpack_from("<HIQQ", body)
+                if cid in want:
+                    yield want[cid], log_time, body[22:]
+
+    def close(self) -> None:
+        pass
+
+
+def _mcap_str(buf: bytes, off: int) -> tuple[str, int]:
+    (n,) = struct.unpack_from("<I", buf, off)
+    return buf[off + 4:off + 4 + n].decode(), off + 4 + n
+
+
+def _mcap_chunk(body: bytes) -> bytes:
+    _, _, size, crc = struct.unpack_from("<QQQI", body)
+    compression, off = _mcap_str(body, 28)
+    (n,) = struct.unpack_from("<Q", body, off)
+    data = body[off + 8:off + 8 + n]
+    if len(data) < n:
+        raise ValueError("chunk cut short")
+    from rosbags.rosbag2.storage_mcap import decompress  # none, lz4 or zstd, with the CRC check
+    return decompress(data, compression, size, crc)
 
 
 def open_rosbag(spec: str, realtime: bool = False, loop: bool = False, **options) -> RosbagSource:

@@ -227,7 +227,7 @@ def test_bad_specs_and_broken_bags(tmp_path):
     bag = write_bag(tmp_path / "cut", rs_items(frames(20)))
     f = next(bag.glob("*.mcap"))
     f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
-    with pytest.raises(SourceError, match="cannot open the bag.*interrupted recording"):
+    with pytest.raises(SourceError, match="interrupted .* before its first complete chunk"):
         open_source(f"rosbag:{bag}")
     # a bare path to a bag directory or storage file works too
     bag = write_bag(tmp_path / "plain", rs_items(frames(2)))
@@ -250,3 +250,22 @@ def test_realtime_bag_replay_paces_and_drops(tmp_path):
         t0 = time.monotonic()
         assert len(list(src)) == 10
         assert 0.25 < time.monotonic() - t0 < 2.0
+
+
+@pytest.mark.parametrize("keep_metadata", [True, False])
+def test_an_interrupted_mcap_recording_replays_its_complete_part(tmp_path, keep_metadata):
+    from devices.bag_recorder import BagRecorder
+    big = Intrinsics(150.0, 150.0, 79.5, 59.5, 160, 120)
+    fs = list(frames(40, big))
+    bag = tmp_path / "b"
+    with BagRecorder(bag, big) as rec:  # ~96 kB a frame: several 1 MiB chunks
+        for f in fs:
+            rec.write(f)
+    f = next(bag.glob("*.mcap"))
+    f.write_bytes(f.read_bytes()[: int(f.stat().st_size * 0.6)])  # killed mid-write: no summary, no footer
+    if not keep_metadata:
+        (bag / "metadata.yaml").unlink()  # rosbag2 writes it on close
+    got, src = read(f"rosbag:{bag}")
+    assert src.truncated and 5 < len(got) < 40
+    assert [g.stamp_ns for g in got] == [f.stamp_ns for f in fs[: len(got)]]
+    np.testing.assert_array_equal(got[-1].rgb, fs[len(got) - 1].rgb)

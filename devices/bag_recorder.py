@@ -12,6 +12,7 @@ The message builders are public so tests can write bags with deliberate faults.
 """
 from __future__ import annotations
 
+import json
 import shutil
 import struct
 from pathlib import Path
@@ -113,8 +114,12 @@ class BagRecorder:
         self.intrinsics, self.compressed, self.storage = intrinsics, compressed, storage
         self.device = dict(device or {})
         self.msgs = Messages(ts)
-        self._w = Writer(self.root, version=9, storage_plugin=plugins[storage])
-        self._w.open()
+        try:
+            self._w = Writer(self.root, version=9, storage_plugin=plugins[storage])
+            self._w.open()
+        except Exception as e:  # rosbags' WriterError, or an OSError under it
+            raise SourceError(f"{self.root}: cannot create the bag ({type(e).__name__}: {e})") from None
+        self._w.set_custom_data("any6d.source", json.dumps(self.device, default=str))
         img_t, cmp_t = self.msgs.Image.__msgtype__, self.msgs.Compressed.__msgtype__
         if compressed:
             self._rgb = self._w.add_connection(RGB_TOPIC + "/compressed", cmp_t, typestore=ts)

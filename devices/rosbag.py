@@ -214,12 +214,10 @@ class RosbagSource(SourceBase):
         self.storage = "mcap" if any(p.suffix == ".mcap" for p in ([self.path] + list(self.path.glob("*.mcap")))) \
             else "sqlite3"
         # the first message of each topic: intrinsics, and the alignment check before any frame is made
-        first = {}
-        for topic in (t.info, t.rgb, t.depth):
-            first[topic] = self._first(topic, conns[topic])
+        first = {t.info: self._first(t.info, conns[t.info], None)}
         self._intrinsics = self._decode_info(first[t.info])
-        rgb = self._decode(first[t.rgb], "colour")
-        depth = self._decode(first[t.depth], "depth")
+        (first[t.rgb], rgb), (first[t.depth], depth) = (self._first(t.rgb, conns[t.rgb], "colour"),
+                                                        self._first(t.depth, conns[t.depth], "depth"))
         if depth.shape != rgb.shape[:2]:
             raise SourceError(f"{self.path}: depth on {t.depth} is {depth.shape[1]}x{depth.shape[0]} but colour on "
                               f"{t.rgb} is {rgb.shape[1]}x{rgb.shape[0]}: the depth is not aligned to the colour "
@@ -239,15 +237,27 @@ class RosbagSource(SourceBase):
         log.info("%s: %s storage, %s topics: colour %s, depth %s, info %s (%d colour messages)", self.path,
                  self.storage, t.driver, t.rgb, t.depth, t.info, self.length)
 
-    def _first(self, topic: str, conns) -> _Msg:
+    def _first(self, topic: str, conns, role: str | None):
+        """The first message of a topic; with a role, the first that decodes, and its image (a bad one is skipped)."""
         gen = self._reader.messages(connections=conns)
+        err = None
         try:
-            for c, _, raw in gen:
-                return _Msg(header_stamp_ns(raw), raw, topic, c.msgtype)
+            for k, (c, _, raw) in enumerate(gen):
+                m = _Msg(header_stamp_ns(raw), raw, topic, c.msgtype)
+                if role is None:
+                    return m
+                try:
+                    return m, self._decode(m, role)
+                except BadFrameError as e:
+                    err = err or e
+                    if k >= 50:
+                        break
         except Exception as e:
             raise SourceError(f"{self.path}: cannot read {topic} ({type(e).__name__}: {e})") from None
         finally:
             gen.close()
+        if err is not None:
+            raise SourceError(f"{self.path}: no readable {role} image at the start of {topic} ({err})")
         raise SourceError(f"{self.path}: topic {topic} has no messages")
 
     @property

@@ -269,3 +269,11 @@ def test_an_interrupted_mcap_recording_replays_its_complete_part(tmp_path, keep_
     assert src.truncated and 5 < len(got) < 40
     assert [g.stamp_ns for g in got] == [f.stamp_ns for f in fs[: len(got)]]
     np.testing.assert_array_equal(got[-1].rgb, fs[len(got) - 1].rgb)
+
+
+def test_a_corrupt_first_frame_does_not_stop_the_bag_opening(tmp_path):
+    fs = list(frames(4))
+    items = [(t, ty, s, d if not (t == RS[0] and s == fs[0].stamp_ns) else d[: len(d) // 2])  # cut short
+             for t, ty, s, d in rs_items(fs)]
+    got, src = read(f"rosbag:{write_bag(tmp_path / 'b', items)}")
+    assert [g.stamp_ns for g in got] == [f.stamp_ns for f in fs[1:]] and src.bad_frames == 1

@@ -94,10 +94,10 @@ def _bag(native: Path, out: Path, storage: str, compressed: bool, min_bytes: int
     return out, n
 
 
-def _memory(native: Path, tmp: Path, gb: float) -> dict:
+def _memory(native: Path, tmp: Path, gb: float, storage: str) -> dict:
     from devices import open_source
     t = time.perf_counter()
-    bag, n = _bag(native, tmp / "big", "mcap", False, int(gb * 2**30))
+    bag, n = _bag(native, tmp / "big", storage, False, int(gb * 2**30))
     write_s = time.perf_counter() - t
     size = sum(p.stat().st_size for p in bag.iterdir())
     rss0 = _rss_mb()
@@ -145,7 +145,8 @@ def run(args) -> int:
                 results[f"rosbag_{kind}_{storage}"] = r
                 shutil.rmtree(bag)
         if args.big_gb > 0:
-            results["rosbag_raw_mcap_1gb_memory"] = _memory(native, tmp, args.big_gb)
+            for storage in ("mcap", "sqlite3"):
+                results[f"rosbag_raw_{storage}_1gb_memory"] = _memory(native, tmp, args.big_gb, storage)
     cfg = {"width": 640, "height": 480, "distinct_frames": spec.frames, "min_seconds_per_case": args.seconds,
            "pinned_cpu": cpu, "opencv_threads": 1, "generate_s": gen_s, "big_gb": args.big_gb,
            "bag_images": {"raw": "Image rgb8 + 16UC1", "compressed": "CompressedImage jpeg q90 + compressedDepth png"},

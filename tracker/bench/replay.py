@@ -44,10 +44,11 @@ def _replay(spec: str, min_seconds: float) -> dict:
     from devices import open_source
     with open_source(spec) as src:  # warm pass: page cache, lazy imports
         n = sum(1 for _ in src)
-    lat, frames, t_total = [], 0, 0.0
+    lat, frames, t_total, cpu_total = [], 0, 0.0, 0.0
     while t_total < min_seconds:
         with open_source(spec) as src:
             it = iter(src)
+            c0 = time.process_time()
             t0 = time.perf_counter()
             while True:
                 t = time.perf_counter()
@@ -57,9 +58,12 @@ def _replay(spec: str, min_seconds: float) -> dict:
                 lat.append((time.perf_counter() - t) * 1e3)
                 frames += 1
             t_total += time.perf_counter() - t0
+            cpu_total += time.process_time() - c0
         if src.bad_frames:
             raise RuntimeError(f"{spec}: {src.bad_frames} bad frames in a bench replay")
-    return {"fps": frames / t_total, "latency_ms": latency(lat), "frames_per_pass": n, "frames_timed": frames}
+    # fps: wall clock on the pinned core; fps_cpu: per CPU-second of this process (what a free core would give)
+    return {"fps": frames / t_total, "fps_cpu": frames / max(cpu_total, 1e-9), "latency_ms": latency(lat),
+            "frames_per_pass": n, "frames_timed": frames, "cpu_fraction": cpu_total / t_total}
 
 
 def _bop(native: Path, out: Path) -> Path:
@@ -142,6 +146,7 @@ def run(args) -> int:
                 r["bag_mb"] = sum(p.stat().st_size for p in bag.iterdir()) / 2**20
                 r["target_fps"] = TARGET_FPS[kind]
                 r["meets_target"] = r["fps"] >= TARGET_FPS[kind]
+                r["meets_target_cpu"] = r["fps_cpu"] >= TARGET_FPS[kind]
                 results[f"rosbag_{kind}_{storage}"] = r
                 shutil.rmtree(bag)
         if args.big_gb > 0:

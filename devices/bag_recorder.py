@@ -140,7 +140,8 @@ class BagRecorder:
                               f"from the recording's {self.intrinsics}")
         s = int(frame.stamp_ns)
         if self._last_stamp is not None and s <= self._last_stamp:
-            raise SourceError(f"{self.root}: frame {frame.index} stamp {s} is not after the previous {self._last_stamp}")
+            raise SourceError(f"{self.root}: frame {frame.index} stamp {s} is not after the previous "
+                              f"{self._last_stamp}")
         m = self.msgs
         if self.compressed:
             rgb, depth = m.jpeg(frame.rgb, s), m.compressed_depth(frame.depth, s)

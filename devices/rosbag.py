@@ -118,7 +118,8 @@ def detect_topics(topics: dict[str, str]) -> BagTopics:
         for topic in topics:
             for rgb_suffix, depth_suffixes in ((rgb_rel, (depth_rel, depth_rel + "/compressedDepth")),
                                                (rgb_rel + "/compressed", (depth_rel + "/compressedDepth", depth_rel))):
-                if not topic.endswith(rgb_suffix) or (len(topic) > len(rgb_suffix) and topic[-len(rgb_suffix) - 1] != "/"):
+                at = len(topic) - len(rgb_suffix)
+                if not topic.endswith(rgb_suffix) or (at > 0 and topic[at - 1] != "/"):
                     continue
                 ns = topic[: len(topic) - len(rgb_suffix)]
                 depth = next((ns + d for d in depth_suffixes if ns + d in topics), None)
@@ -207,7 +208,8 @@ class RosbagSource(SourceBase):
                 raise SourceError(f"{self.path}: {'no camera info' if role == 'camera info' else 'no ' + role}: "
                                   f"topic {topic} has no messages")
             if types[topic] not in allowed:
-                raise SourceError(f"{self.path}: {role} topic {topic} is {types[topic]}, expected {' or '.join(allowed)}")
+                raise SourceError(f"{self.path}: {role} topic {topic} is {types[topic]}, "
+                                  f"expected {' or '.join(allowed)}")
         self._types = {t.rgb: types[t.rgb], t.depth: types[t.depth], t.info: CAMERA_INFO}
         self._conns = [c for topic in (t.rgb, t.depth, t.info) for c in conns[topic]]
         self.length = sum(c.msgcount for c in conns[t.rgb])

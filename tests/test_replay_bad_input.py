@@ -1,4 +1,4 @@
-"""`any6d run` on bad recordings: corrupt frames are skipped and reported, early ends and missing input exit non-zero."""
+"""`any6d run` on bad recordings: corrupt frames are skipped and reported; early ends, missing input exit non-0."""
 import json
 import subprocess
 import sys
@@ -22,7 +22,7 @@ def seq30(tmp_path_factory):
 
 
 def _ycbineoat(rec, out):
-    """The recording in the YCBInEOAT / FoundationPose layout: rgb/, depth/ (mm), masks/, cam_K.txt, annotated_poses/."""
+    """The recording in the YCBInEOAT layout: rgb/, depth/ (mm), masks/, cam_K.txt, annotated_poses/."""
     for d in ("rgb", "depth", "masks", "annotated_poses"):
         (out / d).mkdir(parents=True)
     with open_source(f"replay:{rec}") as src:

@@ -1,6 +1,5 @@
 """ROS 2 bag replay and recording: real bags written with the rosbags writer (MCAP and sqlite3), no ROS install."""
 import json
-import shutil
 
 import cv2
 import numpy as np
@@ -49,7 +48,8 @@ def rs_items(fs, rgb_enc="rgb8", depth="16UC1", topics=RS, info=True, depth_shif
         if rgb_enc == "jpeg":
             yield topics[0], CMP, s, m.jpeg(f.rgb, s)
         else:
-            img = {"rgb8": f.rgb, "bgr8": f.rgb[..., ::-1], "bgra8": np.dstack([f.rgb[..., ::-1], np.full(f.rgb.shape[:2], 255, np.uint8)]),
+            alpha = np.full(f.rgb.shape[:2], 255, np.uint8)
+            img = {"rgb8": f.rgb, "bgr8": f.rgb[..., ::-1], "bgra8": np.dstack([f.rgb[..., ::-1], alpha]),
                    "mono8": f.rgb[..., 1]}[rgb_enc]
             yield topics[0], IMG, s, m.image(img, rgb_enc, s)
         ds = s + depth_shift_ns
@@ -103,7 +103,8 @@ def test_any6d_run_on_a_bag_tracks_against_the_source_ground_truth(short_sequenc
     cfg = tmp_path / "c.yaml"
     cfg.write_text(json.dumps({"tracker": {"use_refiner": False}, "save_model": None}))
     out = tmp_path / "out"
-    rc = main(["run", "--config", str(cfg), "--source", f"rosbag:{bag}", "--shape", f"cad:{short_sequence / 'object.glb'}",
+    rc = main(["run", "--config", str(cfg), "--source", f"rosbag:{bag}",
+               "--shape", f"cad:{short_sequence / 'object.glb'}",
                "--mask", str(tmp_path / "mask.png"), "--no-zenoh", "--no-video", "--no-progress", "--out", str(out)])
     assert rc == 0
     from devices.formats import read_gt_jsonl
@@ -173,7 +174,8 @@ def test_corrupt_compressed_frame_is_counted_and_skipped(tmp_path, caplog):
     m = Messages()
     k = next(i for i, it in enumerate(items) if it[0] == RS[0] and it[2] == fs[3].stamp_ns)
     ok, jpg = cv2.imencode(".jpg", fs[3].rgb)
-    items[k] = (RS[0], CMP, fs[3].stamp_ns, m.compressed(jpg.tobytes()[:200], "rgb8; jpeg compressed bgr8", fs[3].stamp_ns))
+    cut = m.compressed(jpg.tobytes()[:200], "rgb8; jpeg compressed bgr8", fs[3].stamp_ns)
+    items[k] = (RS[0], CMP, fs[3].stamp_ns, cut)
     k = next(i for i, it in enumerate(items) if it[0] == RS[1] and it[2] == fs[6].stamp_ns)
     items[k] = (RS[1], CMP, fs[6].stamp_ns, m.compressed(b"\0" * 12 + b"\x89PNG broken", "16UC1; compressedDepth png",
                                                          fs[6].stamp_ns))

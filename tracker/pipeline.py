@@ -352,7 +352,8 @@ class Pipeline:
         lat = st.latencies_ms[-100:]
         return {"state": self.tracker.state.value if self.tracker else "INIT", "fps": st.fps(), "frames": st.frames,
                 "drops": st.dropped, "bad_frames": st.bad_frames, "bad_frame_paths": st.bad_frame_paths,
-                "bad_depth_frames": st.bad_depth_frames, "ended_early": st.ended_early, "latency_ms": float(np.median(lat)) if lat else None,
+                "bad_depth_frames": st.bad_depth_frames, "ended_early": st.ended_early,
+                "latency_ms": float(np.median(lat)) if lat else None,
                 "device": self.cfg.source, "model": self.model.name if self.model else None,
                 "uptime_s": time.monotonic() - st.started, "final": final}
 

@@ -9,8 +9,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 from tracker.bench.common import emit, latency
 
 TARGET_FPS = {"raw": 200.0, "compressed": 60.0}

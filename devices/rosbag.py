@@ -419,13 +419,13 @@ class RosbagSource(SourceBase):
             if self.realtime:
                 pairs = paced(pairs, lambda p: p[0].stamp_ns, self._clock, self._sleep, self._on_drop,
                               lambda: self._closed)
-            for c, d in pairs:
+            for c, d in pairs:  # index: the pair's place in the bag, so a skipped frame leaves a gap as in a replay
+                index += 1
                 try:
-                    frame = self._frame(c, d, index)
+                    frame = self._frame(c, d, index - 1)
                 except BadFrameError as e:
                     self.skip_bad(e)
                     continue
-                index += 1
                 yield frame
             if self.unpaired_rgb or self.unpaired_depth:
                 log.warning("%s: %d colour and %d depth messages had no partner within %.1f ms", self.path,

@@ -90,6 +90,11 @@ def test_record_bag_and_replay_it_matches_the_source(short_sequence, tmp_path, s
         else:
             np.testing.assert_array_equal(g.rgb, w.rgb)
         np.testing.assert_array_equal(g.depth, w.depth)
+    # and back: a bag records to the native format like any other source
+    assert main(["record", "--source", f"rosbag:{bag}", "--out", str(tmp_path / "native")]) == 0
+    back, _ = read(f"replay:{tmp_path / 'native'}")
+    assert [b.stamp_ns for b in back] == [w.stamp_ns for w in want]
+    np.testing.assert_array_equal(back[5].depth, want[5].depth)
 
 
 @pytest.mark.parametrize("storage, compressed", [("mcap", False), ("sqlite3", True)])
@@ -182,6 +187,7 @@ def test_corrupt_compressed_frame_is_counted_and_skipped(tmp_path, caplog):
     bag = write_bag(tmp_path / "b", items, storage="sqlite3")
     got, src = read(f"rosbag:{bag}")
     assert [g.stamp_ns for g in got] == [f.stamp_ns for i, f in enumerate(fs) if i not in (3, 6)]
+    assert [g.index for g in got] == [0, 1, 2, 4, 5, 7]
     assert src.bad_frames == 2
     assert src.bad_frame_paths == [f"{bag}:{RS[0]}@{fs[3].stamp_ns}", f"{bag}:{RS[1]}@{fs[6].stamp_ns}"]
     assert caplog.text.count(f"@{fs[3].stamp_ns}") == 1

@@ -93,3 +93,18 @@ def test_a_missing_recording_is_one_line_and_exit_2(tmp_path):
         assert p.returncode == 2
         lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
         assert len(lines) == 1 and "not found" in lines[0] and "Traceback" not in p.stderr
+
+
+def test_the_status_reports_bad_frames_with_their_paths(seq30, tmp_path):
+    from tracker.pipeline import Pipeline, PipelineConfig, SinkConfig
+    from tracker.track import TrackerConfig
+    y = _ycbineoat(seq30, tmp_path / "ycb")
+    _cut(y / "rgb" / "0003.png")
+    cfg = PipelineConfig(source=f"replay:{y}", shape=f"cad:{seq30 / 'object.glb'}", mask="recording", save_model=None,
+                         progress=False, max_frames=6, tracker=TrackerConfig(use_refiner=False),
+                         sinks=SinkConfig(pose_log=str(tmp_path / "p.jsonl"), video=None, zenoh=False))
+    p = Pipeline(cfg)
+    st = p.run()
+    status = p.status(final=True)
+    assert st.frames == 6 and status["bad_frames"] == 1 and status["bad_frame_paths"] == [str(y / "rgb" / "0003.png")]
+    assert status["ended_early"] is None

@@ -98,7 +98,8 @@ def test_record_bag_and_replay_it_matches_the_source(short_sequence, tmp_path, s
 
 
 @pytest.mark.parametrize("storage, compressed", [("mcap", False), ("sqlite3", True)])
-def test_any6d_run_on_a_bag_tracks_against_the_source_ground_truth(short_sequence, tmp_path, storage, compressed):
+def test_any6d_run_on_a_bag_tracks_against_the_source_ground_truth(short_sequence, tmp_path, storage, compressed,
+                                                                   capsys):
     bag = tmp_path / "bag"
     assert main(["record", "--source", f"replay:{short_sequence}", "--out", str(bag), "--format", "bag",
                  "--bag-storage", storage] + (["--bag-compressed"] if compressed else [])) == 0
@@ -112,6 +113,9 @@ def test_any6d_run_on_a_bag_tracks_against_the_source_ground_truth(short_sequenc
                "--shape", f"cad:{short_sequence / 'object.glb'}",
                "--mask", str(tmp_path / "mask.png"), "--no-zenoh", "--no-video", "--no-progress", "--out", str(out)])
     assert rc == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["frames"] == 24 and summary["bad_frames"] == 0
+    assert summary["unpaired"] == {"unpaired_rgb": 0, "unpaired_depth": 0}
     from devices.formats import read_gt_jsonl
     from tracker.sinks.posefile import read_pose_log
     gt = {stamp: next(iter(objs.values())) for _, stamp, objs in read_gt_jsonl(short_sequence / "gt.jsonl")}

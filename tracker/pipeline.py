@@ -102,6 +102,7 @@ class RunStats:
     bad_frame_paths: list = field(default_factory=list)  # the first few of them
     bad_depth_frames: int = 0         # readable frames whose depth was all zero or NaN (the tracker's count)
     ended_early: str | None = None    # why the stream stopped before its end (source error, truncated recording)
+    unpaired: dict = field(default_factory=dict)  # bag replays: colour / depth messages left without a partner
     intrinsics_changes: int = 0
     register_failures: int = 0
     source_errors: int = 0
@@ -324,6 +325,7 @@ class Pipeline:
         st.dropped = getattr(source, "dropped", 0)
         st.bad_frames = getattr(source, "bad_frames", 0)
         st.bad_frame_paths = list(getattr(source, "bad_frame_paths", ()))
+        st.unpaired = {k: getattr(source, k) for k in ("unpaired_rgb", "unpaired_depth") if hasattr(source, k)}
 
     def _account(self, est: PoseEstimate, frame, lat_ms: float, stages: dict) -> None:
         st = self.stats
@@ -384,6 +386,8 @@ def summary(st: RunStats) -> dict:
            "bad_frames": st.bad_frames, "bad_frame_paths": st.bad_frame_paths, "bad_depth_frames": st.bad_depth_frames,
            "ended_early": st.ended_early, "register_failures": st.register_failures,
            "stages_ms_p50": {k: round(float(np.median(v)), 2) for k, v in st.stages_ms.items()}}
+    if st.unpaired:
+        out["unpaired"] = st.unpaired
     if st.add_m:
         out["add_auc"] = round(float(auc_ycbv(np.asarray(st.add_m))), 2)
         out["adds_auc"] = round(float(auc_ycbv(np.asarray(st.adds_m))), 2)

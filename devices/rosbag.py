@@ -159,14 +159,17 @@ class RosbagSource(SourceBase):
             raise SourceError(f"{path}: not a ROS 2 bag (a directory with metadata.yaml, or a .mcap / .db3 file)")
         self.path = path
         storage_file = _storage_file(path)
+        target = path
+        if path.is_dir() and not (path / "metadata.yaml").is_file():
+            # rosbag2 writes metadata.yaml when it closes the bag: this recording was not closed
+            target, self.truncated = storage_file, True
+            log.warning("%s: no metadata.yaml (the recording was not closed); reading %s", path, storage_file.name)
         try:
-            if path.is_dir() and not (path / "metadata.yaml").is_file():
-                raise _NoEnd("the bag directory has no metadata.yaml")
-            self._reader = Reader(path)
+            self._reader = Reader(target)
             self._reader.open()
         except Exception as e:  # rosbags raises its own errors, and yaml / sqlite / mcap ones under them
             if storage_file is not None and storage_file.suffix == ".mcap" and \
-                    (isinstance(e, _NoEnd) or "end magic" in str(e) or "footer" in str(e).lower()):
+                    ("end magic" in str(e) or "footer" in str(e).lower()):
                 self._reader = McapScan(storage_file)  # an interrupted recording: read what is complete
                 self.truncated = True
                 if not any(c.msgcount for c in self._reader.connections):
@@ -529,10 +532,6 @@ def _compressed_depth(msg: Any) -> np.ndarray:
             d = np.where(img > 0, qa / (inv - qb), 0.0)
         return _clean_metres(d)
     return img.astype(np.float32) * np.float32(1e-3)
-
-
-class _NoEnd(Exception):
-    pass
 
 
 @dataclass

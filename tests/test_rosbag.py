@@ -289,3 +289,10 @@ def test_a_corrupt_first_frame_does_not_stop_the_bag_opening(tmp_path):
              for t, ty, s, d in rs_items(fs)]
     got, src = read(f"rosbag:{write_bag(tmp_path / 'b', items)}")
     assert [g.stamp_ns for g in got] == [f.stamp_ns for f in fs[1:]] and src.bad_frames == 1
+
+
+def test_an_unclosed_sqlite3_bag_without_metadata_still_replays(tmp_path):
+    bag = write_bag(tmp_path / "b", rs_items(frames(5)), storage="sqlite3")
+    (bag / "metadata.yaml").unlink()
+    got, src = read(f"rosbag:{bag}")
+    assert len(got) == 5 and src.truncated  # not closed by its recorder: the run reports an early end

@@ -30,8 +30,16 @@ from tracker.render import Renderer
 
 log = logging.getLogger(__name__)
 
-SIM_VERSION = 3
+SIM_VERSION = 4
 PROFILES = ("smooth", "fast", "exit", "occlusion", "mixed", "static")
+DIFFICULTIES = ("real", "easy")
+SENSOR_KEYS = ("shadow", "jitter", "axial", "smooth", "holes", "exposure", "wb", "vignette", "blur", "photons", "srgb")
+SCENE_KEYS = ("scene", "clutter", "hand", "gripper")
+EFFECT_KEYS = SENSOR_KEYS + SCENE_KEYS
+# the realistic defaults (tracker/sensor.py says what each one does)
+REAL_DEFAULTS = {"shadow": 0.06, "jitter": 0.5, "axial": 0.004, "smooth": 0.5, "holes": 0.01, "exposure": 0.2,
+                 "wb": 0.05, "vignette": 0.3, "blur": 0.8, "photons": 600.0, "srgb": 1.0,
+                 "scene": 1.0, "clutter": 3, "hand": 45, "gripper": 1}
 
 
 @dataclass(frozen=True)
@@ -51,6 +59,24 @@ class SimSpec:
     lighting: bool = True
     distance: float = 0.6       # mean object distance, m
     seed: int = 0
+    # realistic sensor and scene (difficulty=real, the default); None = the difficulty's strength, 0 = off.
+    # difficulty=easy is the simulator before these existed and reproduces its recordings exactly.
+    difficulty: str = "real"
+    shadow: float | None = None    # m, baseline of the projector / second camera
+    jitter: float | None = None    # px, lateral jitter of depth edges
+    axial: float | None = None     # 1/m, axial noise sigma = axial * z^2
+    smooth: float | None = None    # fraction of the axial noise that is spatially smooth
+    holes: float | None = None     # speckle fraction (also grazing holes)
+    exposure: float | None = None  # +- exposure drift
+    wb: float | None = None        # +- white-balance drift
+    vignette: float | None = None  # corner fall-off
+    blur: float | None = None      # px, optical blur sigma
+    photons: float | None = None   # electrons at white (Poisson-Gaussian noise); 0 = no noise
+    srgb: float | None = None      # 1: render linear, encode sRGB
+    scene: float | None = None     # 1: table under the object, background structure
+    clutter: int | None = None     # textured clutter objects on the table
+    hand: int | None = None        # frames a hand covers the object completely (the full occlusion)
+    gripper: int | None = None     # gripper sweeps across the view
 
     @classmethod
     def parse(cls, text: str) -> "SimSpec":
@@ -65,12 +91,19 @@ class SimSpec:
             key = key.strip()
             if not eq or key not in types:
                 raise ValueError(f"synthetic spec: bad item {part!r}; keys are {', '.join(types)}")
-            t = types[key]
-            kw[key] = (val.lower() in ("1", "true", "yes")) if t in ("bool", bool) else \
-                int(val) if t in ("int", int) else float(val) if t in ("float", float) else val
+            t = str(types[key]).replace(" | None", "")
+            try:
+                kw[key] = (val.lower() in ("1", "true", "yes")) if t == "bool" else \
+                    int(float(val)) if t == "int" else float(val) if t == "float" else val
+            except ValueError:
+                raise ValueError(f"synthetic spec: {key} needs a number, got {val!r}") from None
         spec = cls(**kw)
         if spec.profile not in PROFILES:
             raise ValueError(f"synthetic spec: unknown profile {spec.profile!r}; use one of {PROFILES}")
+        if spec.difficulty not in DIFFICULTIES:
+            raise ValueError(f"synthetic spec: unknown difficulty {spec.difficulty!r}; use one of {DIFFICULTIES}")
+        if spec.difficulty == "easy" and any(getattr(spec, k) is not None for k in EFFECT_KEYS):
+            raise ValueError("synthetic spec: sensor/scene effects need difficulty=real")
         if spec.frames < 1:
             raise ValueError("synthetic spec: frames must be at least 1")
         return spec
@@ -78,6 +111,26 @@ class SimSpec:
     def key(self) -> str:
         blob = json.dumps({"v": SIM_VERSION, **asdict(self)}, sort_keys=True)
         return hashlib.sha1(blob.encode()).hexdigest()[:12]
+
+    def effects(self) -> dict:
+        """Every effect's strength for this spec (all 0 for difficulty=easy), as written into meta.json."""
+        if self.difficulty == "easy":
+            return {k: 0 for k in EFFECT_KEYS}
+        out = {}
+        for k in EFFECT_KEYS:
+            v = getattr(self, k)
+            out[k] = REAL_DEFAULTS[k] if v is None else v
+        if not self.noise:  # noise=0 switches the whole sensor model off, as in easy
+            out.update({k: 0 for k in SENSOR_KEYS if k != "srgb"})
+        if not self.lighting:
+            out.update(exposure=0, wb=0)
+        return out
+
+    def sensor(self):
+        from tracker.sensor import SensorEffects
+        e = self.effects()
+        # disparity quantisation belongs to the axial (stereo matching) noise
+        return SensorEffects(quant=0.125 if e["axial"] else 0.0, **{k: float(e[k]) for k in SENSOR_KEYS})
 
     @property
     def intrinsics(self) -> Intrinsics:
@@ -286,6 +339,13 @@ def camera_rgb(rgb: np.ndarray, gain: np.ndarray, rng: np.random.Generator) -> n
 
 def generate(spec: SimSpec, out_dir: str | Path, renderer: Renderer | None = None, overwrite: bool = True) -> Path:
     """Render the sequence described by `spec` into a native recording at out_dir."""
+    if spec.difficulty == "easy":
+        return _generate_easy(spec, out_dir, renderer)
+    return _generate_real(spec, out_dir, renderer)
+
+
+def _generate_easy(spec: SimSpec, out_dir: str | Path, renderer: Renderer | None = None) -> Path:
+    """The simulator of SIM_VERSION 3, unchanged, so that its figures reproduce."""
     rng = np.random.default_rng(spec.seed)
     renderer = renderer or Renderer()
     intr = spec.intrinsics
@@ -333,6 +393,12 @@ def generate(spec: SimSpec, out_dir: str | Path, renderer: Renderer | None = Non
     meta = json.loads((tmp / "meta.json").read_text())
     meta["objects"] = {name: {"mesh": spec.object, "diameter_m": diameter, "extents_m": list(mesh.extents)}}
     meta["full_occlusion"] = [[e.start, e.stop] for e in occ_events if e.full]
+    meta["difficulty"] = "easy"
+    meta["effects"] = spec.effects()
+    return _finish(tmp, meta, mesh, out_dir)
+
+
+def _finish(tmp: Path, meta: dict, mesh, out_dir) -> Path:
     (tmp / "meta.json").write_text(json.dumps(meta, indent=2))
     mesh.export(str(tmp / "object.glb"))
     out = Path(out_dir)
@@ -341,6 +407,266 @@ def generate(spec: SimSpec, out_dir: str | Path, renderer: Renderer | None = Non
         shutil.rmtree(out)
     os.replace(tmp, out)
     return out
+
+
+# ------------------------------------------------------------------------------ the realistic scene
+
+def _rest_pose(mesh, up: np.ndarray, level: float, q: np.ndarray, yaw: float) -> np.ndarray:
+    """Pose that stands `mesh` (its local z up) on the plane up.x = level, under or over the point q."""
+    pitch_R = _plane_R(up)
+    R = pitch_R @ rotvec_to_mat([0.0, 0.0, yaw])
+    lowest = float((np.asarray(mesh.vertices) @ R.T @ up).min())
+    t = q + up * (level - float(up @ q) - lowest)
+    return make_T(R, t)
+
+
+def _plane_R(up: np.ndarray) -> np.ndarray:
+    """Rotation about the camera x axis that turns local z into `up` (up has no x component)."""
+    return rotvec_to_mat([np.arctan2(-up[1], up[2]), 0.0, 0.0])
+
+
+def _textured(m: trimesh.Trimesh, rng: np.random.Generator, size: int = 256) -> trimesh.Trimesh:
+    from tracker.meshes import apply_texture, random_texture
+    return apply_texture(m, random_texture(rng, size))
+
+
+@dataclass(frozen=True)
+class _Backdrop:
+    layer: Layer | None       # albedo in the sensor's working space
+    up: np.ndarray
+    level: float
+    info: dict
+
+
+def _backdrop(spec: SimSpec, rng: np.random.Generator, renderer: Renderer, poses: np.ndarray, radius: float,
+              fx) -> _Backdrop:
+    """Table under the object's path, textured clutter on it and a back wall with boxes: static, rendered once."""
+    from tracker.meshes import procedural_shape, SHAPES
+    from tracker.sensor import to_working
+    intr = spec.intrinsics
+    pitch = np.radians(rng.uniform(25, 45))
+    up = np.array([0.0, -np.cos(pitch), -np.sin(pitch)])
+    level = float((poses[:, :3, 3] @ up).min()) - radius - float(rng.uniform(0.0, 0.04))
+    fwd = np.array([0.0, -np.sin(pitch), np.cos(pitch)])   # horizontal, away from the camera
+    items = []
+    table = _textured(trimesh.creation.box(extents=(2.5, 2.5, 0.02)), rng, 1024)
+    centre = poses[:, :3, 3].mean(axis=0)
+    items.append((table, _rest_pose(table, up, level + 0.02, centre + fwd * 0.5, 0.0)))
+    wall_d = float(rng.uniform(1.4, 2.2))
+    wall = _textured(trimesh.creation.box(extents=(4.0, 3.0, 0.02)), rng, 512)
+    items.append((wall, make_T(_plane_R(-fwd), fwd * wall_d + up * (level + 1.0))))
+    for _ in range(int(rng.integers(2, 5))):  # structure at the back: boxes standing by the wall
+        b = _textured(trimesh.creation.box(extents=rng.uniform([0.15, 0.15, 0.15], [0.5, 0.4, 0.6])), rng)
+        q = fwd * (wall_d - rng.uniform(0.25, 0.6)) + np.array([rng.uniform(-0.8, 0.8), 0, 0])
+        items.append((b, _rest_pose(b, up, level, q, float(rng.uniform(0, np.pi)))))
+    placed = 0
+    for _ in range(40 * max(spec.effects()["clutter"], 0)):  # clutter beside the path, never through it
+        if placed >= spec.effects()["clutter"]:
+            break
+        kind = SHAPES[int(rng.integers(len(SHAPES)))]
+        m = _textured(procedural_shape(kind, np.random.default_rng(int(rng.integers(1 << 30))),
+                                       float(rng.uniform(0.05, 0.14))), rng)
+        q = centre + np.array([rng.choice([-1, 1]) * rng.uniform(0.1, 0.35), 0, 0]) + fwd * rng.uniform(-0.15, 0.3)
+        T = _rest_pose(m, up, level, q, float(rng.uniform(0, 2 * np.pi)))
+        rc = float(np.linalg.norm(m.extents)) / 2
+        if np.linalg.norm(poses[:, :3, 3] - T[:3, 3], axis=1).min() < radius + rc + 0.02:
+            continue
+        items.append((m, T))
+        placed += 1
+    layers = []
+    for m, T in items:
+        o = renderer.render(m, T, intr, shade=False)
+        layers.append(Layer(o.depth[0], o.rgb[0], o.normals[0], o.mask[0]))
+    depth, rgb, nrm, who = composite(layers)
+    layer = Layer(depth, to_working(rgb.astype(np.uint8), fx), nrm, who >= 0)
+    return _Backdrop(layer, up, level, {"table_pitch_deg": float(np.degrees(pitch)), "wall_m": wall_d,
+                                        "clutter": placed, "background_boxes": len(items) - 2 - placed})
+
+
+@dataclass(frozen=True)
+class _HandCover:
+    """A hand that slides in, covers the object completely for `hold` frames while it moves, and leaves."""
+
+    mesh: trimesh.Trimesh
+    start: int
+    hold: int
+    ramp: int
+    side: float
+    gap: float
+    wobble: np.ndarray
+
+    @property
+    def stop(self) -> int:
+        return self.start + self.hold + 2 * self.ramp
+
+    @property
+    def window(self) -> tuple[int, int]:
+        return self.start + self.ramp, self.start + self.ramp + self.hold
+
+    def pose(self, i: int, T_obj: np.ndarray, radius: float) -> np.ndarray | None:
+        if not (self.start <= i < self.stop):
+            return None
+        k = i - self.start
+        ramp = min(1.0, k / self.ramp, (self.stop - 1 - i) / self.ramp) if self.ramp else 1.0
+        c = T_obj[:3, 3]
+        z = max(c[2] - radius - self.gap, 0.2)
+        w = self.wobble * np.sin(0.3 * k + np.arange(2)) * radius * z / c[2]
+        x = c[0] * z / c[2] + w[0] + self.side * (1 - ramp) * 0.5
+        return make_T(rotvec_to_mat([0, 0, 0.2 * self.side]), [x, c[1] * z / c[2] + w[1], z])
+
+
+def _hand_cover(rng, n: int, length: int, poses: np.ndarray, radius: float) -> _HandCover | None:
+    ramp = 6
+    if length <= 0 or n < length + 2 * ramp + 20:
+        return None
+    start = int(min(0.4 * n, n - length - 2 * ramp - 30)) if n >= length + 2 * ramp + 30 else n - length - 2 * ramp - 20
+    gap = float(rng.uniform(0.1, 0.25))
+    # the palm (0.085 x 0.09 m) scaled to hide the object's silhouette with margin at every held frame
+    zc = poses[start:start + length + 2 * ramp, 2, 3]
+    zh = np.maximum(zc - radius - gap, 0.2)
+    need = 1.2 * radius * zh / (zc - radius) / 0.0425 + 0.3
+    m = hand_mesh(rng)
+    m.apply_scale(float(max(1.0, need.max())))
+    return _HandCover(m, start, length, ramp, float(rng.choice([-1, 1])), gap, rng.uniform(-0.15, 0.15, 2))
+
+
+@dataclass(frozen=True)
+class _Sweep:
+    """A robot gripper on its arm crossing the whole view in front of the object."""
+
+    mesh: trimesh.Trimesh
+    start: int
+    length: int
+    side: float
+    z: float
+    half_w: float
+
+    @property
+    def stop(self) -> int:
+        return self.start + self.length
+
+    def pose(self, i: int, T_obj: np.ndarray) -> np.ndarray | None:
+        if not (self.start <= i < self.stop):
+            return None
+        u = (i - self.start) / max(self.length - 1, 1)
+        c = T_obj[:3, 3]
+        x = -self.side * (self.half_w * self.z + 0.15) * (1 - 2 * u)
+        return make_T(rotvec_to_mat([0, 0, np.pi]), [x, c[1] * self.z / c[2] - 0.02, self.z])
+
+
+def arm_gripper_mesh(rng: np.random.Generator) -> trimesh.Trimesh:
+    """The parallel-jaw gripper with the end of an arm reaching up out of the image."""
+    g = gripper_mesh(rng)
+    arm = trimesh.creation.box(extents=(0.06, 0.7, 0.06))
+    arm.apply_translation([0, 0.37, 0])
+    c = np.asarray(g.visual.vertex_colors[0])
+    arm.visual = trimesh.visual.ColorVisuals(arm, vertex_colors=np.tile(np.clip(c * 1.3, 0, 255), (len(arm.vertices), 1))
+                                             .astype(np.uint8))
+    return trimesh.util.concatenate([g, arm])
+
+
+def _sweeps(rng, spec: SimSpec, n: int, busy: list[tuple[int, int]]) -> list[_Sweep]:
+    out = []
+    half_w = (spec.width / 2) / spec.fx
+    for _ in range(int(spec.effects()["gripper"])):
+        length = int(min(24, n))
+        for _try in range(20):
+            start = int(rng.integers(0, max(n - length, 0) + 1))
+            if all(start + length + 3 <= a or start >= b + 3 for a, b in busy):
+                break
+        busy.append((start, start + length))
+        out.append(_Sweep(arm_gripper_mesh(rng), start, length, float(rng.choice([-1, 1])),
+                          float(rng.uniform(0.25, 0.33)), half_w))
+    return out
+
+
+def _generate_real(spec: SimSpec, out_dir: str | Path, renderer: Renderer | None = None) -> Path:
+    """The realistic simulator: the scene of _backdrop, hand cover and gripper sweep, tracker/sensor.py's model."""
+    from tracker.sensor import camera_colour, drift, sensor_depth_real, to_working, vignetting
+    rng = np.random.default_rng(spec.seed)
+    renderer = renderer or Renderer()
+    intr = spec.intrinsics
+    eff = spec.effects()
+    fx = spec.sensor()
+    name, mesh = object_mesh(spec.object)
+    diameter = float(np.linalg.norm(mesh.extents))
+    radius = diameter / 2
+    poses = trajectory(spec, rng, diameter)
+    n = spec.frames
+    srng = np.random.default_rng([spec.seed, 1])  # scene pieces draw from their own stream
+    if eff["scene"]:
+        back = _backdrop(spec, srng, renderer, poses, radius, fx)
+    else:  # the easy simulator's tilted table behind the object
+        table = table_mesh(srng)
+        T_table = make_T(rotvec_to_mat([np.radians(srng.uniform(-25, -10)), 0, 0]), [0, 0.05, spec.distance + 0.25])
+        o = renderer.render(table, T_table, intr, shade=False)
+        back = _Backdrop(Layer(o.depth[0], to_working(o.rgb[0], fx), o.normals[0], o.mask[0]), np.zeros(3), 0.0,
+                         {"table_pitch_deg": None})
+    occ_events = _occluder_events(spec, srng, n) if not eff["hand"] else \
+        _occluder_events(SimSpec(**{**asdict(spec), "full_occlusion": 0}), srng, n)
+    cover = _hand_cover(srng, n, max(int(eff["hand"]), spec.full_occlusion), poses, radius) if eff["hand"] else None
+    if eff["hand"] and cover is None and spec.full_occlusion:
+        cover = _hand_cover(srng, n, spec.full_occlusion, poses, radius)
+    busy = [(cover.start, cover.stop)] if cover else []
+    sweeps = _sweeps(srng, spec, n, busy)
+    light0 = rng.normal(size=3)
+    light0[2] = abs(light0[2]) + 1.0
+    expo = drift(n, srng, spec.fps, eff["exposure"])[:, 0]
+    wb = drift(n, srng, spec.fps, eff["wb"], 3)
+    vig = vignetting(intr.width, intr.height, fx.vignette, intr.cx, intr.cy) if fx.vignette else None
+    rays = _unit_rays(intr)
+    base_gain = 0.75 if fx.srgb else 1.0  # auto-exposure targets mid-grey in linear light
+    tmp = Path(str(out_dir) + ".part")
+    if tmp.exists():
+        import shutil
+        shutil.rmtree(tmp)
+    with Recorder(tmp, intr, {"kind": "synthetic", "spec": asdict(spec), "object": name, "sim_version": SIM_VERSION},
+                  overwrite=True) as rec:
+        for i in range(n):
+            tt = i / spec.fps
+            if spec.lighting:
+                ang = 0.6 * np.sin(2 * np.pi * tt / 7.0)
+                ldir = rotvec_to_mat([0, ang, 0.3 * np.cos(2 * np.pi * tt / 11.0)]) @ light0
+                inten = 0.75 + 0.35 * np.sin(2 * np.pi * tt / 5.0 + 1.0)
+            else:
+                ldir, inten = light0, 0.8
+            ldir = -ldir / np.linalg.norm(ldir)
+            light = np.append(ldir, inten)
+            layers = [_working_layer(renderer, mesh, poses[i], intr, fx), back.layer]
+            for occ in occ_events:
+                T_occ = occ.pose(i, poses[i], diameter)
+                if T_occ is not None:
+                    layers.append(_working_layer(renderer, occ.mesh, T_occ, intr, fx))
+            extra = [(cover, cover.pose(i, poses[i], radius))] if cover else []
+            extra += [(sw, sw.pose(i, poses[i])) for sw in sweeps]
+            for ev, T_occ in extra:
+                if T_occ is not None:
+                    layers.append(_working_layer(renderer, ev.mesh, T_occ, intr, fx))
+            depth, rgb, nrm, who = composite([relight(L, light) for L in layers])
+            visible = who == 0
+            depth = sensor_depth_real(depth, nrm, rays, intr.fx, fx, rng)
+            gain = base_gain * expo[i] * wb[i]
+            img = camera_colour(rgb, fx, rng, gain, 1.0, vig)
+            rec.write(Frame(rgb=img, depth=depth, intrinsics=intr, stamp_ns=int(round(i * 1e9 / spec.fps)), index=i,
+                            mask=visible, gt={name: poses[i]}))
+    meta = json.loads((tmp / "meta.json").read_text())
+    meta["objects"] = {name: {"mesh": spec.object, "diameter_m": diameter, "extents_m": list(mesh.extents)}}
+    full = [list(e.window) for e in ([cover] if cover else [])] + [[e.start, e.stop] for e in occ_events if e.full]
+    meta["full_occlusion"] = full
+    meta["difficulty"] = "real"
+    meta["effects"] = {**eff, "hand": cover.hold if cover else 0, "clutter": back.info.get("clutter", 0),
+                       "gripper": len(sweeps)}
+    meta["sensor"] = asdict(fx)
+    meta["scene"] = {**back.info, "hand_window": list(cover.window) if cover else None,
+                     "gripper_windows": [[s.start, s.stop] for s in sweeps],
+                     "distance_m": [float(poses[:, 2, 3].min()), float(poses[:, 2, 3].max())]}
+    return _finish(tmp, meta, mesh, out_dir)
+
+
+def _working_layer(renderer: Renderer, mesh, T: np.ndarray, intr: Intrinsics, fx) -> Layer:
+    from tracker.sensor import to_working
+    o = renderer.render(mesh, T, intr, shade=False)
+    return Layer(o.depth[0], to_working(o.rgb[0], fx), o.normals[0], o.mask[0])
 
 
 @dataclass(frozen=True)

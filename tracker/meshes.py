@@ -122,3 +122,52 @@ HELDOUT_SEED0 = 10_000
 def training_ycb() -> list[str]:
     from tracker.object_model import ycb_names
     return [n for n in ycb_names() if n not in HELDOUT_YCB]
+
+
+# Shapes symmetric under 180-degree turns whose texture is not: only the texture tells the turns apart.
+SYMMETRIC = ("can", "box", "carton")
+
+
+def label_texture(rng: np.random.Generator, size: int = 256) -> np.ndarray:
+    """A packaging-like texture that breaks every symmetry of the shape: a band at one end, a logo and
+    text on one side only, small marks elsewhere."""
+    img = np.empty((size, size, 3), np.uint8)
+    base = rng.integers(30, 230, 3)
+    img[:] = base
+    band = tuple(int(x) for x in (255 - base + rng.integers(-30, 30, 3)).clip(0, 255))
+    cv2.rectangle(img, (0, int(size * 0.8)), (size - 1, size - 1), band, -1)     # one end only
+    logo = tuple(int(x) for x in rng.integers(0, 256, 3))
+    cx = int(rng.uniform(0.1, 0.4) * size)                                       # one side only
+    cv2.circle(img, (cx, int(size * 0.45)), int(size * rng.uniform(0.1, 0.16)), logo, -1)
+    word = "".join(chr(int(x)) for x in rng.integers(65, 91, 5))
+    cv2.putText(img, word, (int(size * 0.05), int(size * 0.7)), cv2.FONT_HERSHEY_SIMPLEX, size / 200,
+                tuple(int(x) for x in rng.integers(0, 256, 3)), max(1, size // 64))
+    for _ in range(int(rng.integers(2, 6))):
+        p = tuple(int(x) for x in rng.integers(0, size, 2))
+        cv2.circle(img, p, int(rng.integers(3, size // 16)), tuple(int(x) for x in rng.integers(0, 256, 3)), -1)
+    return np.clip(img + rng.normal(0, 6, img.shape), 0, 255).astype(np.uint8)
+
+
+def symmetric_shape(kind: str, rng: np.random.Generator, size_m: float = 0.12) -> trimesh.Trimesh:
+    """A can (cylinder), box or gable-top carton about size_m tall, centred at its box centre."""
+    if kind == "can":
+        h = size_m * rng.uniform(0.7, 1.1)
+        m = trimesh.creation.cylinder(radius=h * rng.uniform(0.3, 0.45), height=h, sections=48)
+    elif kind == "box":
+        s = size_m * np.sort(rng.uniform(0.35, 1.0, 3))[::-1] * [1.0, 0.8, 0.6]
+        m = trimesh.creation.box(extents=s[[1, 2, 0]]).subdivide().subdivide()
+    elif kind == "carton":
+        w, d, h = size_m * rng.uniform(0.3, 0.45), size_m * rng.uniform(0.3, 0.45), size_m * rng.uniform(0.8, 1.0)
+        roof = h * rng.uniform(0.12, 0.2)
+        body = np.array([[sx * w / 2, sy * d / 2, z] for sx in (-1, 1) for sy in (-1, 1) for z in (0, h)])
+        ridge = np.array([[sx * w / 2, 0.0, h + roof] for sx in (-1, 1)])
+        m = trimesh.convex.convex_hull(np.vstack([body, ridge])).subdivide().subdivide()
+    else:
+        raise ValueError(f"unknown symmetric shape {kind!r}; choose from {SYMMETRIC}")
+    m.vertices -= m.bounds.mean(axis=0)
+    return m
+
+
+def textured_symmetric(kind: str, seed: int, size_m: float = 0.12) -> trimesh.Trimesh:
+    rng = np.random.default_rng(seed)
+    return apply_texture(symmetric_shape(kind, rng, size_m), label_texture(rng))

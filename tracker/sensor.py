@@ -198,3 +198,43 @@ def sensor_depth_real(depth: np.ndarray, normals: np.ndarray, rays: np.ndarray, 
         speckle = rng.random(z.shape, dtype=np.float32) < fx.holes
         out[grazing | speckle] = 0
     return out
+
+
+# ---------------------------------------------------------------------------------------------- one image
+
+def unit_rays(K: np.ndarray, w: int, h: int) -> np.ndarray:
+    u, v = np.meshgrid((np.arange(w) - K[0, 2]) / K[0, 0], (np.arange(h) - K[1, 2]) / K[1, 1])
+    ray = np.dstack([u, v, np.ones_like(u)]).astype(np.float32)
+    return ray / np.linalg.norm(ray, axis=2, keepdims=True)
+
+
+def observe(depth: np.ndarray, rgb: np.ndarray, normals: np.ndarray, K: np.ndarray, fx: SensorEffects,
+            rng: np.random.Generator, gain, sensor_K: np.ndarray | None = None,
+            sensor_size: tuple[int, int] = (640, 480)) -> tuple[np.ndarray, np.ndarray]:
+    """A clean composite (depth, working-space colour, normals) as the sensor delivers it: (depth, uint8 RGB).
+
+    K: the image's intrinsics; sensor_K / sensor_size: the camera's, when the image is a crop resampled from
+    its frame (pixel-scale effects and the vignetting follow the camera)."""
+    h, w = depth.shape
+    sensor_K = K if sensor_K is None else sensor_K
+    scale = float(K[0, 0] / sensor_K[0, 0])
+    d = sensor_depth_real(depth, normals, unit_rays(K, w, h), float(K[0, 0]), fx, rng, float(sensor_K[0, 0]))
+    vig = None
+    if fx.vignette:
+        half = float(np.hypot(sensor_size[0] / 2, sensor_size[1] / 2)) * scale
+        vig = vignetting(w, h, fx.vignette, float(K[0, 2]), float(K[1, 2]), half)
+    return d, camera_colour(rgb, fx, rng, gain, scale, vig)
+
+
+def random_effects(rng: np.random.Generator) -> SensorEffects:
+    """Strengths drawn around the realistic defaults (training data): every effect on, varied."""
+    return SensorEffects(shadow=float(rng.choice([-1, 1]) * rng.uniform(0.04, 0.08)), jitter=float(rng.uniform(0.2, 0.8)),
+                         axial=float(rng.uniform(0.002, 0.006)), smooth=float(rng.uniform(0.3, 0.7)),
+                         holes=float(rng.uniform(0.003, 0.02)), vignette=float(rng.uniform(0.1, 0.4)),
+                         blur=float(rng.uniform(0.4, 1.2)), photons=float(rng.uniform(300, 1500)))
+
+
+def random_gain(rng: np.random.Generator, fx: SensorEffects, base: float = 0.75) -> np.ndarray:
+    """One frame's exposure x white balance, anywhere in the drift ranges of a sequence."""
+    return (base if fx.srgb else 1.0) * rng.uniform(1 - fx.exposure, 1 + fx.exposure) * \
+        rng.uniform(1 - fx.wb, 1 + fx.wb, 3)

@@ -1,14 +1,20 @@
 """Synthetic RGB-D sequences with ground truth, written as native recordings.
 
-A static camera watches a textured object move along a trajectory above a textured table, with hand- or
-gripper-like occluders, an optional full occlusion, partial exits from view, changing light and colour,
-and depth noise in the style of a stereo / structured-light sensor: sigma growing with z^2, holes at
-depth edges and on grazing surfaces, disparity quantisation. The demo, tests, benchmarks and training use
+A static camera watches a textured object move along a trajectory over a textured table with clutter and a
+back wall, with hand or gripper occluders, a hand that covers the object completely for a while, a gripper
+sweeping across, partial exits from view, changing light, exposure and white balance, and the sensor model
+of tracker/sensor.py (stereo shadow, ragged edges, z^2 noise, blur, Poisson-Gaussian noise, sRGB). The demo, tests, benchmarks and training use
 it; `synthetic:SPEC` source specs resolve here into a cached recording that devices/replay.py reads.
 
 SPEC is comma-separated key=value pairs, e.g.
     object=ycb:006_mustard_bottle,frames=300,profile=mixed,seed=3
-object: ycb:NAME | shape:KIND[:SEED] | a mesh path.  profile: smooth | fast | exit | occlusion | mixed.
+object: ycb:NAME | shape:KIND[:SEED] | sym:can|box|carton[:SEED] (shapes symmetric under 180-degree turns,
+asymmetric texture) | a mesh path.  profile: smooth | fast | exit | occlusion | mixed.
+
+difficulty: real (default) | easy. `easy` is the simulator of SIM_VERSION 3 and reproduces its recordings
+exactly. `real` adds a realistic sensor (tracker/sensor.py) and scene; each effect can be set or switched off
+from the spec (0 = off): shadow, jitter, axial, smooth, holes, exposure, wb, vignette, blur, photons, srgb
+(sensor), scene, clutter, hand, gripper (scene). Every strength is written into meta.json ("effects").
 """
 from __future__ import annotations
 
@@ -148,6 +154,11 @@ def object_mesh(spec: str) -> tuple[str, trimesh.Trimesh]:
         parts = spec.split(":")
         kind, seed = parts[1], int(parts[2]) if len(parts) > 2 else 0
         return f"{kind}_{seed}", textured_shape(kind, seed)
+    if spec.startswith("sym:"):  # 180-degree-symmetric shape, asymmetric texture: can | box | carton
+        from tracker.meshes import textured_symmetric
+        parts = spec.split(":")
+        kind, seed = parts[1], int(parts[2]) if len(parts) > 2 else 0
+        return f"sym_{kind}_{seed}", textured_symmetric(kind, seed)
     m = load_mesh(spec)
     if getattr(m.visual, "kind", None) is None:
         m = apply_texture(m, random_texture(np.random.default_rng(0)))

@@ -1,7 +1,8 @@
 """Single synthetic RGB-D frames for benchmarks: an object on a table with a controlled occlusion.
 
-Frames are rendered with the same sensor model as the synthetic sequences (tracker/sim.py), at full
-camera resolution, so the runtime crops them exactly as it crops a camera frame.
+Frames are rendered with the same sensor model as the synthetic sequences (tracker/sensor.py, the
+realistic one by default; effects=None gives the easy simulator's), at full camera resolution, so the
+runtime crops them exactly as it crops a camera frame.
 """
 from __future__ import annotations
 
@@ -12,7 +13,10 @@ import numpy as np
 from devices.frame import Intrinsics
 from tracker.geometry import make_T, random_rotation, rotvec_to_mat
 from tracker.render import Renderer
+from tracker.sensor import SensorEffects, observe, random_gain, to_working
 from tracker.sim import Layer, camera_rgb, composite, hand_mesh, relight, sensor_depth, table_mesh
+
+REAL = SensorEffects()
 
 
 @dataclass(frozen=True)
@@ -29,7 +33,8 @@ INTR = Intrinsics(600.0, 600.0, 319.5, 239.5, 640, 480)
 
 
 def make_scene(mesh, rng: np.random.Generator, renderer: Renderer, occlusion: tuple[float, float] = (0.2, 0.4),
-               intr: Intrinsics = INTR, tries: int = 30, T_gt: np.ndarray | None = None) -> Scene:
+               intr: Intrinsics = INTR, tries: int = 30, T_gt: np.ndarray | None = None,
+               effects: SensorEffects | None = REAL) -> Scene:
     """Render the mesh at a random (or given) pose with an occluder covering a fraction in `occlusion`."""
     diam = float(np.linalg.norm(mesh.extents))
     table = table_mesh(rng)
@@ -73,10 +78,16 @@ def make_scene(mesh, rng: np.random.Generator, renderer: Renderer, occlusion: tu
         light = rng.normal(size=3)
         light[2] = abs(light[2]) + 1.0
         light = np.append(-light / np.linalg.norm(light), rng.uniform(0.5, 1.0))
+        if effects is not None:  # linear albedo for the realistic sensor
+            layers = [Layer(L.depth, to_working(L.rgb, effects), L.normals, L.mask) for L in layers]
         lit = [relight(L, light) for L in layers]
         depth, rgb, nrm, who = composite(lit)
-        depth = sensor_depth(depth, nrm, intr, rng)
-        img = camera_rgb(rgb, rng.uniform(0.85, 1.15, 3), rng)
+        if effects is None:
+            depth = sensor_depth(depth, nrm, intr, rng)
+            img = camera_rgb(rgb, rng.uniform(0.85, 1.15, 3), rng)
+        else:
+            depth, img = observe(depth, rgb, nrm, intr.K, effects, rng, random_gain(rng, effects),
+                                 sensor_size=(intr.width, intr.height))
         return Scene(img, depth, intr.K, T, who == 0, occ_frac)
     raise RuntimeError("could not place the object with the requested occlusion")
 

@@ -21,11 +21,13 @@ def add_arguments(p) -> None:
     p.add_argument("--soak", action="store_true", help="also run 10,000 looped frames through the pipeline")
     p.add_argument("--soak-frames", type=int, default=10_000)
     p.add_argument("--no-refiner", action="store_true", help="track without the ONNX refiner (and skip the ablation)")
+    p.add_argument("--sim", default="", metavar="EXTRA",
+                   help="spec items appended to every sequence's synthetic spec, e.g. shadow=0 or difficulty=easy")
 
 
-def spec_for(name: str, frames: int, seed: int) -> str:
+def spec_for(name: str, frames: int, seed: int, extra: str = "") -> str:
     return (f"object=ycb:{name},frames={frames},profile=mixed,occluders=2,full_occlusion=30,seed={seed},"
-            f"distance=0.6")
+            f"distance=0.6" + (f",{extra.strip(',')}" if extra.strip(",") else ""))
 
 
 def _rss_mb() -> float:
@@ -113,7 +115,7 @@ def run(args) -> int:
     abl_all = {"add": [], "adds": []}
     recs = []
     for i, name in enumerate(OBJECTS[: args.objects]):
-        recs.append(resolve(spec_for(name, args.frames, seed=100 + i)))
+        recs.append(resolve(spec_for(name, args.frames, seed=100 + i, extra=args.sim)))
     ours_all, icp_all = {"add": [], "adds": []}, {"add": [], "adds": []}
     lat = []
     for rec in recs:

@@ -1,9 +1,12 @@
 """Training pairs for the refiner: rendered crop at a perturbed pose, observed crop at the true pose.
 
 Observed crops get what tracking and registration meet: background planes and distractors, occluders
-in front, light and colour changes, stereo-like depth noise with holes. Perturbations mix small
-inter-frame motions with larger coarse-registration errors. Shards are cached as .npz files so
-training epochs never pay for rendering again.
+in front, light and colour changes, and the realistic sensor of tracker/sensor.py (sim: real, the
+default; its strengths drawn around the simulator's defaults per pair: stereo shadow, ragged edges,
+z^2 noise with a smooth part, exposure / white balance, vignetting, blur, Poisson-Gaussian noise, sRGB),
+or the easy simulator's sensor (sim: easy) that the first model was trained on. Perturbations mix small
+inter-frame motions with larger coarse-registration errors. Shards are cached as .npz files, named by
+the simulator, so training epochs never pay for rendering again.
 """
 from __future__ import annotations
 
@@ -21,7 +24,8 @@ from tracker.geometry import make_T, random_rotation
 from tracker.meshes import HELDOUT_SEED0, SHAPES, apply_texture, procedural_shape, random_texture, training_ycb
 from tracker.refiner import target_update
 from tracker.render import Renderer, window_K
-from tracker.sim import Layer, camera_rgb, composite, relight, sensor_depth
+from tracker.sensor import observe, random_effects, random_gain, to_working
+from tracker.sim import SIM_VERSION, Layer, camera_rgb, composite, relight, sensor_depth
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +43,7 @@ class SynthConfig:
     max_occlusion: float = 0.45
     ycb_fraction: float = 0.5
     pool_size: int = 60
+    sim: str = "real"        # real: tracker/sensor.py's sensor model; easy: the SIM_VERSION 3 sensor
 
 
 def _mesh_pool(rng: np.random.Generator, cfg: SynthConfig):
@@ -110,10 +115,16 @@ def make_pair(rng: np.random.Generator, mesh, others, renderer: Renderer, cfg: S
     light = rng.normal(size=3)
     light[2] = abs(light[2]) + 0.5
     light = np.append(-light / np.linalg.norm(light), rng.uniform(0.3, 1.0))
-    lit = [relight(L, light) for L in layers]
-    depth, rgb, nrm, who = composite(lit)
-    depth = sensor_depth(depth, nrm, intr_w, rng, sigma_k=rng.uniform(0.001, 0.004), sensor_fx=K[0, 0])
-    obs_rgb = camera_rgb(rgb, rng.uniform(0.8, 1.2, 3), rng)
+    if cfg.sim == "easy":
+        lit = [relight(L, light) for L in layers]
+        depth, rgb, nrm, who = composite(lit)
+        depth = sensor_depth(depth, nrm, intr_w, rng, sigma_k=rng.uniform(0.001, 0.004), sensor_fx=K[0, 0])
+        obs_rgb = camera_rgb(rgb, rng.uniform(0.8, 1.2, 3), rng)
+    else:
+        fx = random_effects(rng)
+        lit = [relight(Layer(L.depth, to_working(L.rgb, fx), L.normals, L.mask), light) for L in layers]
+        depth, rgb, nrm, who = composite(lit)
+        depth, obs_rgb = observe(depth, rgb, nrm, Kw, fx, rng, random_gain(rng, fx), sensor_K=K)
     from tracker.crop import depth_to_xyz
     obs_xyz = depth_to_xyz(depth[None], Kw[None])[0]
     ren = renderer.render(mesh, T_hyp, Kw, image_size=(S, S))
@@ -162,12 +173,16 @@ def make_shard(args: tuple) -> str:
 def build_shards(out_dir: str | Path, n_samples: int, shard_size: int, seed: int, cfg: SynthConfig,
                  workers: int | None = None) -> list[Path]:
     """Make (or reuse) shards until n_samples pairs exist under out_dir."""
+    if cfg.sim not in ("real", "easy"):
+        raise ValueError(f"synth.sim must be real or easy, got {cfg.sim!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     n_shards = (n_samples + shard_size - 1) // shard_size
     todo, paths = [], []
     for k in range(n_shards):
-        p = out / f"shard_{seed}_{k:05d}_S{cfg.S}.npz"
+        # the easy simulator's shards keep their old names; realistic ones carry the simulator version
+        tag = "" if cfg.sim == "easy" else f"_sim{SIM_VERSION}"
+        p = out / f"shard_{seed}_{k:05d}_S{cfg.S}{tag}.npz"
         paths.append(p)
         if not p.is_file():
             todo.append((p, shard_size, seed * 100_003 + k, cfg))

@@ -28,8 +28,10 @@ def _refiner():
 
 @pytest.fixture(scope="module")
 def occlusion_sequence(tmp_path_factory):
+    # hand=0: the full occlusion is the board; re-acquisition after the realistic simulator's hand cover
+    # (recovered after 24 frames by this tracker) is issue 13's tracker part
     spec = SimSpec(object="shape:box:5", frames=60, width=320, height=240, fx=300.0, profile="smooth",
-                   occluders=0, full_occlusion=15, seed=4)
+                   occluders=0, full_occlusion=15, seed=4, hand=0)
     return generate(spec, tmp_path_factory.mktemp("occ") / "rec")
 
 

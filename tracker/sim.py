@@ -579,8 +579,10 @@ def arm_gripper_mesh(rng: np.random.Generator) -> trimesh.Trimesh:
 def _sweeps(rng, spec: SimSpec, n: int, busy: list[tuple[int, int]]) -> list[_Sweep]:
     out = []
     half_w = (spec.width / 2) / spec.fx
+    length = 24
+    if n < 3 * length:  # a sweep needs a sequence around it; short clips get none (meta says so)
+        return out
     for _ in range(int(spec.effects()["gripper"])):
-        length = int(min(24, n))
         for _try in range(20):
             start = int(rng.integers(0, max(n - length, 0) + 1))
             if all(start + length + 3 <= a or start >= b + 3 for a, b in busy):

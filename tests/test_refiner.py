@@ -69,3 +69,62 @@ def test_training_runs_and_export_agrees_with_torch(tmp_path):
         tr, tt = net.eval()(r, o)
     orr, ott = sess.run(None, {"rendered": r.numpy(), "observed": o.numpy()})
     assert np.allclose(orr, tr.numpy(), atol=1e-4) and np.allclose(ott, tt.numpy(), atol=1e-4)
+
+
+def test_training_resumes_from_its_checkpoint_exactly(tmp_path):
+    torch = pytest.importorskip("torch")
+    from tracker.learn.synth import SynthConfig, build_shards
+    from tracker.learn.train import NetConfig, RefinerNet, ShardData, TrainConfig, train
+    paths = build_shards(tmp_path / "shards", 40, 20, seed=5, cfg=SynthConfig(pool_size=3), workers=1)
+    data = ShardData(paths)
+    cfg = TrainConfig(epochs=3, batch=8, max_minutes=600, threads=1)
+
+    torch.manual_seed(0)
+    full = RefinerNet(NetConfig(width=8))
+    res_full = train(full, data, cfg, checkpoint=tmp_path / "a.pt")
+
+    class Stop(Exception):
+        pass
+
+    def interrupt(net, curve):
+        if len(curve) == 1:
+            raise Stop  # the run dies after its first epoch's checkpoint
+    torch.manual_seed(0)
+    part = RefinerNet(NetConfig(width=8))
+    with pytest.raises(Stop):
+        train(part, data, cfg, checkpoint=tmp_path / "b.pt", on_epoch=interrupt)
+    resumed = RefinerNet(NetConfig(width=8))  # fresh weights: everything must come from the checkpoint
+    res = train(resumed, data, cfg, checkpoint=tmp_path / "b.pt", resume=True)
+    assert [c["epoch"] for c in res["curve"]] == [1, 2, 3] and res["steps"] == res_full["steps"]
+    for (k, a), b in zip(full.state_dict().items(), resumed.state_dict().values()):
+        assert torch.equal(a, b), k
+    assert res["curve"][-1]["train_loss"] == res_full["curve"][-1]["train_loss"]
+    with pytest.raises(ValueError, match="other data or settings"):
+        train(RefinerNet(NetConfig(width=8)), data, TrainConfig(epochs=4, batch=8), checkpoint=tmp_path / "b.pt",
+              resume=True)
+    with pytest.raises(FileNotFoundError):
+        train(RefinerNet(NetConfig(width=8)), data, cfg, checkpoint=tmp_path / "none.pt", resume=True)
+
+
+def test_onnx_weights_load_back_into_the_net(tmp_path):
+    torch = pytest.importorskip("torch")
+    import onnxruntime as ort
+    from tracker.learn.train import NetConfig, RefinerNet, export_onnx, load_onnx_weights
+    torch.manual_seed(1)
+    net = RefinerNet(NetConfig(width=8))
+    for mod in net.modules():  # non-trivial heads and batch-norm statistics
+        if isinstance(mod, torch.nn.Linear):
+            torch.nn.init.normal_(mod.weight, std=0.05)
+        if isinstance(mod, torch.nn.BatchNorm2d):
+            mod.running_mean.uniform_(-0.5, 0.5)
+            mod.running_var.uniform_(0.5, 2.0)
+    path = export_onnx(net, tmp_path / "m.onnx")
+    back = load_onnx_weights(RefinerNet(NetConfig(width=8)), path).eval()
+    x = torch.rand(3, 6, 64, 64), torch.rand(3, 6, 64, 64)
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    ref = sess.run(None, {"rendered": x[0].numpy(), "observed": x[1].numpy()})
+    with torch.no_grad():
+        got = back(*x)
+    assert np.allclose(got[0].numpy(), ref[0], atol=1e-5) and np.allclose(got[1].numpy(), ref[1], atol=1e-5)
+    with pytest.raises(ValueError, match="convolution .* has shape"):
+        load_onnx_weights(RefinerNet(NetConfig(width=8, geo=False)), path)

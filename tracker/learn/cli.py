@@ -21,6 +21,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--samples", type=int, help="override data.samples")
     p.add_argument("--minutes", type=float, help="override train.max_minutes")
     p.add_argument("--out", help="override out.model (the card goes beside it)")
+    p.add_argument("--resume", action="store_true", help="continue the run from its torch checkpoint (out.checkpoint)")
+    p.add_argument("--init", help="start from this model (.onnx, or a torch checkpoint .pt) instead of from scratch; "
+                   "overrides init in the config")
 
 
 def _build(cls, d: dict | None):
@@ -58,6 +61,19 @@ def run(args) -> int:
     synth_min = (time.time() - t0) / 60
     data = ShardData(paths)
     net = RefinerNet(net_cfg)
+    init = args.init or cfg.get("init")
+    ckpt = Path(cfg.get("out", {}).get("checkpoint", ".cache/refiner_train.ckpt.pt"))
+    if init and not args.resume:  # a resumed run has the weights in its checkpoint
+        init = Path(init)
+        if not init.is_file():
+            raise SystemExit(f"train: no model to start from at {init}")
+        if init.suffix == ".onnx":
+            from tracker.learn.train import load_onnx_weights
+            load_onnx_weights(net, init)
+        else:
+            import torch as _t
+            net.load_state_dict(_t.load(init, map_location="cpu", weights_only=False)["net"])
+        log.info("starting from %s", init)
     out.parent.mkdir(parents=True, exist_ok=True)
     curve_path = out.with_suffix(".curve.json")
     import torch
@@ -68,6 +84,7 @@ def run(args) -> int:
 
     def describe(curve, minutes, steps):
         return {"net": asdict(net_cfg), "synth": asdict(synth), "train": asdict(tcfg), "samples": len(data),
+                "init": str(init) if init else None,
                 "synth_minutes": synth_min, "train_minutes": minutes, "steps": steps, "curve": curve,
                 "gmac": macs(net) / 1e9, "params": int(sum(p.numel() for p in net.parameters())),
                 "machine": {"cpus": os.cpu_count(), "arch": platform.machine(), "torch": torch.__version__,
@@ -77,7 +94,10 @@ def run(args) -> int:
         export_onnx(net_, out)
         write_card(out.with_name("MODEL_CARD.md"), describe(curve, curve[-1]["minutes"], curve[-1]["step"]))
 
-    result = train(net, data, tcfg, curve_path, on_epoch=checkpoint)
+    try:
+        result = train(net, data, tcfg, curve_path, on_epoch=checkpoint, checkpoint=ckpt, resume=args.resume)
+    except (FileNotFoundError, ValueError) as e:
+        raise SystemExit(f"train: {e}") from None
     export_onnx(net, out)
     info = describe(result["curve"], result["minutes"], result["steps"])
     out.with_suffix(".train.json").write_text(json.dumps(info, indent=1))

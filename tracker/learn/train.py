@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -147,6 +148,7 @@ class TrainConfig:
     val_fraction: float = 0.03
     seed: int = 0
     loss_beta: float = 1.0    # smooth-L1 quadratic zone, in units of NetConfig.rot_unit / trans_unit
+    freeze_bn: bool = False   # keep batch-norm statistics fixed (fine-tuning a model imported from ONNX)
 
 
 class ShardData:
@@ -190,10 +192,12 @@ def loss_fn(pred_r, pred_t, rot, trans, cfg: TrainConfig, net_cfg: NetConfig = N
 
 
 def train(net: RefinerNet, data: ShardData, cfg: TrainConfig, log_path: Path | None = None,
-          on_epoch=None) -> dict:
+          on_epoch=None, checkpoint: Path | None = None, resume: bool = False) -> dict:
     """Train in place; returns the learning curve and timing. Stops at epochs or max_minutes.
 
-    on_epoch(net, curve) runs after every epoch (the CLI exports a checkpoint there)."""
+    on_epoch(net, curve) runs after every epoch (the CLI exports the ONNX model there). With `checkpoint`,
+    the torch state (weights, optimiser, data order, step, curve, time spent) is saved after every epoch;
+    resume=True continues from it, as the uninterrupted run would have (bit-exact on the CPU)."""
     torch.manual_seed(cfg.seed)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -207,16 +211,37 @@ def train(net: RefinerNet, data: ShardData, cfg: TrainConfig, log_path: Path | N
     steps_per_epoch = max(1, len(tr_idx) // cfg.batch)
     total_steps = steps_per_epoch * cfg.epochs
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    curve, t0, step = [], time.time(), 0
-    stop = False
-    for epoch in range(cfg.epochs):
+    curve, t0, step, first = [], time.time(), 0, 0
+    if resume:
+        if checkpoint is None or not Path(checkpoint).is_file():
+            raise FileNotFoundError(f"no training checkpoint to resume from at {checkpoint}")
+        state = torch.load(checkpoint, map_location=dev, weights_only=False)
+        if state["samples"] != n or state["train"] != _cfg_dict(cfg, resume_safe=True):
+            raise ValueError(f"checkpoint {checkpoint} was made with other data or settings; start afresh")
+        net.load_state_dict(state["net"])
+        opt.load_state_dict(state["opt"])
+        rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
+        curve, step, first = state["curve"], state["step"], state["epoch"]
+        t0 -= state["minutes"] * 60
+        log.info("resumed from %s after epoch %d (step %d, %.1f min)", checkpoint, first, step, state["minutes"])
+    stop = first >= cfg.epochs or (time.time() - t0) / 60 > cfg.max_minutes
+    for epoch in range(first, cfg.epochs):
+        if stop:
+            break
         net.train()
+        if cfg.freeze_bn:
+            for m in net.modules():
+                if isinstance(m, nn.BatchNorm2d):
+                    m.eval()
         order = rng.permutation(tr_idx)
         run_l, run_n = 0.0, 0
         for b in range(steps_per_epoch):
             r, o, rot, tr = (x.to(dev, non_blocking=True) for x in data.batch(order[b * cfg.batch:(b + 1) * cfg.batch]))
             # progress is whichever budget runs out first, so a time-limited run still anneals fully
-            progress = max(step / max(total_steps, 1), (time.time() - t0) / 60 / cfg.max_minutes)
+            # (the clock only counts once it leads by 1%, so that a run bounded by epochs is reproducible)
+            sp, tp = step / max(total_steps, 1), (time.time() - t0) / 60 / cfg.max_minutes
+            progress = tp if tp > sp + 0.01 else sp
             for g in opt.param_groups:
                 g["lr"] = _lr(cfg.lr, progress)
             pr, pt = net(r, o)
@@ -238,13 +263,78 @@ def train(net: RefinerNet, data: ShardData, cfg: TrainConfig, log_path: Path | N
                  row["train_loss"], val["val_rot_deg_median"], val["val_trans_r_median"], row["minutes"])
         if log_path:
             log_path.write_text(json.dumps(curve, indent=1))
+        if checkpoint is not None:
+            save_checkpoint(checkpoint, net, opt, rng, epoch + 1, step, curve, row["minutes"], n, cfg)
         if on_epoch is not None:
             on_epoch(net, curve)
             net.train()
-        if stop:
-            break
     return {"curve": curve, "steps": step, "minutes": (time.time() - t0) / 60, "samples": n, "device": str(dev),
             "train_samples": int(len(tr_idx))}
+
+
+def _cfg_dict(cfg: TrainConfig, resume_safe: bool = False) -> dict:
+    from dataclasses import asdict
+    d = asdict(cfg)
+    if resume_safe:  # a resumed run may get more time, threads or another device
+        for k in ("max_minutes", "threads", "device"):
+            d.pop(k)
+    return d
+
+
+def save_checkpoint(path: Path, net, opt, rng, epoch: int, step: int, curve: list, minutes: float, samples: int,
+                    cfg: TrainConfig) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "rng": rng.bit_generator.state,
+                "torch_rng": torch.get_rng_state(), "epoch": epoch, "step": step, "curve": curve, "minutes": minutes,
+                "samples": samples, "train": _cfg_dict(cfg, resume_safe=True), "net_cfg": net.cfg.__dict__}, tmp)
+    os.replace(tmp, path)  # an interrupted save never leaves a broken checkpoint behind
+
+
+def load_onnx_weights(net: RefinerNet, path: Path) -> RefinerNet:
+    """Start from an exported model: its convolutions (batch norm folded into them at export) and linear
+    layers, in graph order. Each batch norm becomes the identity plus the folded bias, so the torch net
+    computes what the ONNX graph does in eval mode; fine-tune it with freeze_bn."""
+    import onnx
+    from onnx import numpy_helper
+    m = onnx.load(str(path))
+    init = {t.name: numpy_helper.to_array(t) for t in m.graph.initializer}
+    for nd in m.graph.node:  # tensors the exporter emitted as Constant nodes, or deduplicated through Identity
+        if nd.op_type == "Constant":
+            val = next((a.t for a in nd.attribute if a.name == "value"), None)
+            if val is not None:
+                init[nd.output[0]] = numpy_helper.to_array(val)
+        elif nd.op_type == "Identity" and nd.input[0] in init:
+            init[nd.output[0]] = init[nd.input[0]]
+    convs = [nd for nd in m.graph.node if nd.op_type == "Conv"]
+    gemms = [nd for nd in m.graph.node if nd.op_type in ("Gemm", "MatMul")]
+    tconv = [mod for mod in net.modules() if isinstance(mod, nn.Conv2d)]
+    bns = [mod for mod in net.modules() if isinstance(mod, nn.BatchNorm2d)]
+    lins = [mod for mod in net.modules() if isinstance(mod, nn.Linear)]
+    if len(convs) != len(tconv) or len(bns) != len(tconv) or len(gemms) != len(lins):
+        raise ValueError(f"{path}: graph does not match this network ({len(convs)} convolutions, {len(gemms)} "
+                         f"linear layers; the net has {len(tconv)}, {len(lins)})")
+    with torch.no_grad():
+        for nd, conv, bn in zip(convs, tconv, bns):
+            w = init[nd.input[1]]
+            if tuple(w.shape) != tuple(conv.weight.shape):
+                raise ValueError(f"{path}: convolution {nd.name} has shape {w.shape}, net {tuple(conv.weight.shape)}")
+            conv.weight.copy_(torch.from_numpy(np.array(w)))
+            b = init[nd.input[2]] if len(nd.input) > 2 else np.zeros(w.shape[0], np.float32)
+            bn.weight.fill_(1.0)
+            bn.bias.copy_(torch.from_numpy(np.array(b)))
+            bn.running_mean.zero_()
+            bn.running_var.fill_(1.0 - bn.eps)
+        for nd, lin in zip(gemms, lins):
+            w = init[nd.input[1]]
+            trans_b = next((a.i for a in nd.attribute if a.name == "transB"), 0) if nd.op_type == "Gemm" else 0
+            w = w if trans_b else w.T
+            if tuple(w.shape) != tuple(lin.weight.shape):
+                raise ValueError(f"{path}: linear layer {nd.name} has shape {w.shape}, net {tuple(lin.weight.shape)}")
+            lin.weight.copy_(torch.from_numpy(np.array(w)))
+            lin.bias.copy_(torch.from_numpy(np.array(init[nd.input[2]])))
+    return net
 
 
 def pick_device(name: str) -> torch.device:

@@ -128,3 +128,32 @@ def test_onnx_weights_load_back_into_the_net(tmp_path):
     assert np.allclose(got[0].numpy(), ref[0], atol=1e-5) and np.allclose(got[1].numpy(), ref[1], atol=1e-5)
     with pytest.raises(ValueError, match="convolution .* has shape"):
         load_onnx_weights(RefinerNet(NetConfig(width=8, geo=False)), path)
+
+
+def test_shard_stream_trains_on_new_pairs_each_epoch_and_resumes(tmp_path):
+    torch = pytest.importorskip("torch")
+    from tracker.learn.synth import SynthConfig, build_shards
+    from tracker.learn.train import NetConfig, RefinerNet, ShardStream, TrainConfig, train
+    paths = build_shards(tmp_path / "shards", 50, 10, seed=6, cfg=SynthConfig(pool_size=3), workers=1)
+    stream = ShardStream(paths, resident=2)
+    assert len(stream) == 50 and len(stream.val) == 10 and stream.window_size == 20
+    w0, w1 = stream.window(0), stream.window(1)
+    assert not np.array_equal(w0.rot, w1.rot)  # another epoch, other pairs
+    assert np.array_equal(stream.window(2).rot, w0.rot)  # 4 training shards, 2 at a time: wraps round
+    cfg = TrainConfig(epochs=3, batch=8, max_minutes=600, threads=1, resident_shards=2)
+    torch.manual_seed(0)
+    full = RefinerNet(NetConfig(width=8))
+    train(full, ShardStream(paths, 2), cfg, checkpoint=tmp_path / "a.pt")
+
+    def interrupt(net, curve):
+        if len(curve) == 2:
+            raise KeyboardInterrupt
+    torch.manual_seed(0)
+    with pytest.raises(KeyboardInterrupt):
+        train(RefinerNet(NetConfig(width=8)), ShardStream(paths, 2), cfg, checkpoint=tmp_path / "b.pt",
+              on_epoch=interrupt)
+    resumed = RefinerNet(NetConfig(width=8))
+    res = train(resumed, ShardStream(paths, 2), cfg, checkpoint=tmp_path / "b.pt", resume=True)
+    assert res["train_samples"] == 40 and len(res["curve"]) == 3
+    for a, b in zip(full.state_dict().values(), resumed.state_dict().values()):
+        assert torch.equal(a, b)

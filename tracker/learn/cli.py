@@ -41,7 +41,8 @@ def run(args) -> int:
         raise SystemExit("training needs the train extra: pip install 'any6d[train]' (torch, onnx)")
     from tracker.learn.card import write_card
     from tracker.learn.synth import SynthConfig, build_shards
-    from tracker.learn.train import NetConfig, RefinerNet, ShardData, TrainConfig, export_onnx, macs, train
+    from tracker.learn.train import (NetConfig, RefinerNet, ShardData, ShardStream, TrainConfig, export_onnx, macs,
+                                     train)
 
     cfg = yaml.safe_load(Path(args.config).read_text())
     data_cfg = cfg.get("data", {})
@@ -59,7 +60,7 @@ def run(args) -> int:
     paths = build_shards(data_cfg.get("dir", ".cache/refiner_data"), samples, int(data_cfg.get("shard_size", 1000)),
                          int(data_cfg.get("seed", 0)), synth, int(data_cfg.get("workers", 0)) or None)
     synth_min = (time.time() - t0) / 60
-    data = ShardData(paths)
+    data = ShardStream(paths, tcfg.resident_shards) if tcfg.resident_shards else ShardData(paths)
     net = RefinerNet(net_cfg)
     init = args.init or cfg.get("init")
     ckpt = Path(cfg.get("out", {}).get("checkpoint", ".cache/refiner_train.ckpt.pt"))

@@ -149,6 +149,7 @@ class TrainConfig:
     seed: int = 0
     loss_beta: float = 1.0    # smooth-L1 quadratic zone, in units of NetConfig.rot_unit / trans_unit
     freeze_bn: bool = False   # keep batch-norm statistics fixed (fine-tuning a model imported from ONNX)
+    resident_shards: int = 0  # > 0: stream the shards, this many in memory per epoch (ShardStream); 0: all
 
 
 class ShardData:
@@ -184,6 +185,36 @@ class ShardData:
         return f(self.rendered), f(self.observed), f(self.rot), f(self.trans)
 
 
+class ShardStream:
+    """More distinct pairs than fit in memory: the first shard is held out for validation, and each epoch
+    trains on the next window of `resident` shards (epoch e: window e, wrapping round), so that every
+    epoch sees pairs the last one did not. The window depends on the epoch alone, so a resumed run reads
+    what the uninterrupted one would have."""
+
+    def __init__(self, paths: list[Path], resident: int):
+        if len(paths) < 2:
+            raise ValueError("a shard stream needs at least two shards (one is held out for validation)")
+        self.paths, self.resident = list(paths), max(1, min(resident, len(paths) - 1))
+        self.val = ShardData(self.paths[:1])
+        self.train_paths = self.paths[1:]
+        with np.load(self.train_paths[0]) as z:
+            self.shard_size = len(z["rot"])
+        self.window_size = self.shard_size * self.resident
+        self._cached: tuple[int, ShardData] | None = None
+
+    def __len__(self) -> int:
+        return self.shard_size * len(self.paths)
+
+    def window(self, epoch: int) -> ShardData:
+        k = len(self.train_paths)
+        w = epoch % max(1, -(-k // self.resident))
+        if self._cached is None or self._cached[0] != w:
+            self._cached = None  # free the last window before reading the next
+            sel = [self.train_paths[(w * self.resident + j) % k] for j in range(self.resident)]
+            self._cached = (w, ShardData(sel))
+        return self._cached[1]
+
+
 def loss_fn(pred_r, pred_t, rot, trans, cfg: TrainConfig, net_cfg: NetConfig = NetConfig()):
     # in unit-scaled coordinates, so rotation and translation weigh alike whatever their magnitudes
     lr = F.smooth_l1_loss(pred_r / net_cfg.rot_unit, rot / net_cfg.rot_unit, beta=cfg.loss_beta)
@@ -205,9 +236,15 @@ def train(net: RefinerNet, data: ShardData, cfg: TrainConfig, log_path: Path | N
     net.to(dev)
     rng = np.random.default_rng(cfg.seed)
     n = len(data)
-    perm = rng.permutation(n)
-    n_val = max(1, int(n * cfg.val_fraction)) if n > 20 else 1
-    val_idx, tr_idx = perm[:n_val], perm[n_val:]
+    streamed = isinstance(data, ShardStream)
+    if streamed:  # validation: the stream's own held-out shard; training: a new window of shards each epoch
+        val_data, val_idx = data.val, np.arange(len(data.val))
+        tr_idx = np.arange(data.window_size)
+    else:
+        perm = rng.permutation(n)
+        n_val = max(1, int(n * cfg.val_fraction)) if n > 20 else 1
+        val_idx, tr_idx = perm[:n_val], perm[n_val:]
+        val_data = data
     steps_per_epoch = max(1, len(tr_idx) // cfg.batch)
     total_steps = steps_per_epoch * cfg.epochs
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -234,10 +271,14 @@ def train(net: RefinerNet, data: ShardData, cfg: TrainConfig, log_path: Path | N
             for m in net.modules():
                 if isinstance(m, nn.BatchNorm2d):
                     m.eval()
-        order = rng.permutation(tr_idx)
+        epoch_data = data.window(epoch) if streamed else data
+        order = rng.permutation(np.arange(len(epoch_data)) if streamed else tr_idx)
         run_l, run_n = 0.0, 0
         for b in range(steps_per_epoch):
-            r, o, rot, tr = (x.to(dev, non_blocking=True) for x in data.batch(order[b * cfg.batch:(b + 1) * cfg.batch]))
+            idx = order[b * cfg.batch:(b + 1) * cfg.batch]
+            if len(idx) == 0:
+                break
+            r, o, rot, tr = (x.to(dev, non_blocking=True) for x in epoch_data.batch(idx))
             # progress is whichever budget runs out first, so a time-limited run still anneals fully
             # (the clock only counts once it leads by 1%, so that a run bounded by epochs is reproducible)
             sp, tp = step / max(total_steps, 1), (time.time() - t0) / 60 / cfg.max_minutes
@@ -255,7 +296,7 @@ def train(net: RefinerNet, data: ShardData, cfg: TrainConfig, log_path: Path | N
             if (time.time() - t0) / 60 > cfg.max_minutes:
                 stop = True
                 break
-        val = evaluate(net, data, val_idx)
+        val = evaluate(net, val_data, val_idx)
         row = {"epoch": epoch + 1, "step": step, "minutes": (time.time() - t0) / 60,
                "train_loss": run_l / max(run_n, 1), **val}
         curve.append(row)
@@ -269,7 +310,7 @@ def train(net: RefinerNet, data: ShardData, cfg: TrainConfig, log_path: Path | N
             on_epoch(net, curve)
             net.train()
     return {"curve": curve, "steps": step, "minutes": (time.time() - t0) / 60, "samples": n, "device": str(dev),
-            "train_samples": int(len(tr_idx))}
+            "train_samples": int(data.shard_size * len(data.train_paths) if streamed else len(tr_idx))}
 
 
 def _cfg_dict(cfg: TrainConfig, resume_safe: bool = False) -> dict:

@@ -1,5 +1,7 @@
 # any6d train refiner --config config/train_refiner.yaml
 # Reproduces models/refiner.onnx: render shards (cached), train on CPU, export ONNX, write the card.
+# The shipped model was trained on the easy simulator (synth.sim: easy); config/train_refiner_real.yaml
+# is the recipe on the realistic one.
 data:
   dir: .cache/refiner_data
   samples: 80000
@@ -17,6 +19,7 @@ synth:
   p_occluder: 0.6
   ycb_fraction: 0.5
   pool_size: 60
+  sim: easy
 net:
   S: 64
   C: 6
@@ -40,3 +43,4 @@ train:
 out:
   model: models/refiner.onnx
   card: models/MODEL_CARD.md
+  checkpoint: .cache/refiner_train.ckpt.pt   # torch state after every epoch: --resume continues from it

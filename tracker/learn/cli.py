@@ -26,11 +26,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "overrides init in the config")
 
 
+def _fail(message: str) -> int:
+    """A user's mistake: one line on stderr, exit status 2."""
+    import sys
+    print(message, file=sys.stderr)
+    return 2
+
+
 def _build(cls, d: dict | None):
     names = {f.name for f in fields(cls)}
     unknown = set(d or {}) - names
     if unknown:
-        raise SystemExit(f"train config: unknown keys for {cls.__name__}: {sorted(unknown)}")
+        raise SystemExit(_fail(f"train config: unknown keys for {cls.__name__}: {sorted(unknown)}"))
     return cls(**(d or {}))
 
 
@@ -38,7 +45,7 @@ def run(args) -> int:
     try:
         import torch  # noqa: F401
     except ImportError:
-        raise SystemExit("training needs the train extra: pip install 'any6d[train]' (torch, onnx)")
+        raise SystemExit(_fail("training needs the train extra: pip install 'any6d[train]' (torch, onnx)"))
     from tracker.learn.card import write_card
     from tracker.learn.synth import SynthConfig, build_shards
     from tracker.learn.train import (NetConfig, RefinerNet, ShardData, ShardStream, TrainConfig, export_onnx, macs,
@@ -55,19 +62,21 @@ def run(args) -> int:
     samples = args.samples or int(data_cfg.get("samples", 48000))
     out = Path(args.out or cfg.get("out", {}).get("model", "models/refiner.onnx"))
     if net_cfg.S != synth.S:
-        raise SystemExit("train config: net.S and synth.S differ")
+        raise SystemExit(_fail("train config: net.S and synth.S differ"))
+    init = args.init or cfg.get("init")
+    ckpt = Path(cfg.get("out", {}).get("checkpoint", ".cache/refiner_train.ckpt.pt"))
+    if init and not Path(init).is_file():
+        raise SystemExit(_fail(f"train: no model to start from at {init}"))
+    if args.resume and not ckpt.is_file():
+        raise SystemExit(_fail(f"train: --resume, but there is no checkpoint at {ckpt}"))
     t0 = time.time()
     paths = build_shards(data_cfg.get("dir", ".cache/refiner_data"), samples, int(data_cfg.get("shard_size", 1000)),
                          int(data_cfg.get("seed", 0)), synth, int(data_cfg.get("workers", 0)) or None)
     synth_min = (time.time() - t0) / 60
     data = ShardStream(paths, tcfg.resident_shards) if tcfg.resident_shards else ShardData(paths)
     net = RefinerNet(net_cfg)
-    init = args.init or cfg.get("init")
-    ckpt = Path(cfg.get("out", {}).get("checkpoint", ".cache/refiner_train.ckpt.pt"))
     if init and not args.resume:  # a resumed run has the weights in its checkpoint
         init = Path(init)
-        if not init.is_file():
-            raise SystemExit(f"train: no model to start from at {init}")
         if init.suffix == ".onnx":
             from tracker.learn.train import load_onnx_weights
             load_onnx_weights(net, init)
@@ -98,7 +107,7 @@ def run(args) -> int:
     try:
         result = train(net, data, tcfg, curve_path, on_epoch=checkpoint, checkpoint=ckpt, resume=args.resume)
     except (FileNotFoundError, ValueError) as e:
-        raise SystemExit(f"train: {e}") from None
+        raise SystemExit(_fail(f"train: {e}")) from None
     export_onnx(net, out)
     info = describe(result["curve"], result["minutes"], result["steps"])
     out.with_suffix(".train.json").write_text(json.dumps(info, indent=1))

@@ -1,4 +1,7 @@
-"""Refiner accuracy and latency on held-out meshes: the stage (refiner then ICP), each part alone, wide inits, real LM-O."""
+"""Refiner accuracy and latency on held-out meshes: the stage (refiner then ICP), each part alone, wide inits, real LM-O.
+
+Scenes use the realistic sensor model (tracker/sensor.py) by default; `--sensor easy` renders them with the
+easy simulator's sensor, as the figures before SIM_VERSION 4 were."""
 from __future__ import annotations
 
 import time
@@ -16,6 +19,8 @@ def add_arguments(p) -> None:
     p.add_argument("--iters", type=int, default=3, help="refiner iterations in the stage")
     p.add_argument("--lmo", default=None, help="path of the real LM-O frame (../shared/data/real/lmo_scene2_frame3)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sensor", choices=("real", "easy"), default="real",
+                   help="sensor model of the scenes: the realistic one (default) or the easy simulator's")
 
 
 def _errors(T, T_gt):
@@ -41,6 +46,8 @@ def run(args) -> int:
     from tracker.refiner import Refiner
     from tracker.render import Renderer
 
+    from tracker.sensor import SensorEffects
+    effects = SensorEffects() if args.sensor == "real" else None
     rng = np.random.default_rng(args.seed)
     renderer = Renderer()
     refiner = Refiner(args.model, renderer=renderer)
@@ -57,7 +64,7 @@ def run(args) -> int:
         model = ObjectModel(name, mesh)
         d = model.diameter
         for _ in range(args.cases):
-            sc = make_scene(mesh, rng, renderer)
+            sc = make_scene(mesh, rng, renderer, effects=effects)
             occl.append(sc.occlusion)
             inits = {"n": perturb(rng, sc.T_gt, 15.0, 0.1 * d), "w": perturb(rng, sc.T_gt, 30.0, 0.2 * d)}
             for m in methods:
@@ -101,7 +108,7 @@ def run(args) -> int:
         results[f"latency_b{b}"] = {"latency_ms": latency(ts), "per_pair_ms": float(np.median(ts)) / b}
     if args.lmo:
         results["lmo_real"] = lmo(args.lmo, refiner, renderer, args.iters, rng)
-    cfg = {"model": str(refiner.path), "S": S, "cases_per_object": args.cases, "objects": [n for n, _ in objects],
+    cfg = {"model": str(refiner.path), "S": S, "sensor": args.sensor, "cases_per_object": args.cases, "objects": [n for n, _ in objects],
            "occlusion_range": [0.2, 0.4], "occlusion_mean": float(np.mean(occl)), "init": "15 deg / 0.1 diameter",
            "init_wide": "30 deg / 0.2 diameter",
            "stage": f"refiner x{args.iters}, then the polish (point-to-plane ICP + photometric term)",

@@ -228,3 +228,12 @@ def test_symmetric_objects_differ_only_by_texture():
         assert np.median(np.abs(a.depth[0][both] - b.depth[0][both])) < 1e-3  # same shape
         diff = np.abs(a.rgb[0][both].astype(int) - b.rgb[0][both].astype(int)).sum(axis=1)
         assert (diff > 60).mean() > 0.1, kind  # the texture tells the turns apart
+
+
+def test_a_clip_too_short_for_the_hand_keeps_its_full_occlusion(tmp_path):
+    from tracker.sim import generate
+    rec = generate(SimSpec.parse("object=shape:box:2,frames=30,width=160,height=120,fx=150,full_occlusion=8,seed=1"),
+                   tmp_path / "short")
+    meta = json.loads((rec / "meta.json").read_text())
+    (a, b), = meta["full_occlusion"]
+    assert b - a == 8 and meta["effects"]["hand"] == 0 and meta["effects"]["gripper"] == 0

@@ -3,8 +3,9 @@
 A static camera watches a textured object move along a trajectory over a textured table with clutter and a
 back wall, with hand or gripper occluders, a hand that covers the object completely for a while, a gripper
 sweeping across, partial exits from view, changing light, exposure and white balance, and the sensor model
-of tracker/sensor.py (stereo shadow, ragged edges, z^2 noise, blur, Poisson-Gaussian noise, sRGB). The demo, tests, benchmarks and training use
-it; `synthetic:SPEC` source specs resolve here into a cached recording that devices/replay.py reads.
+of tracker/sensor.py (stereo shadow, ragged edges, z^2 noise, blur, Poisson-Gaussian noise, sRGB). The
+demo, tests, benchmarks and training use it; `synthetic:SPEC` source specs resolve here into a cached
+recording that devices/replay.py reads.
 
 SPEC is comma-separated key=value pairs, e.g.
     object=ycb:006_mustard_bottle,frames=300,profile=mixed,seed=3
@@ -620,6 +621,8 @@ def _generate_real(spec: SimSpec, out_dir: str | Path, renderer: Renderer | None
     cover = _hand_cover(srng, n, max(int(eff["hand"]), spec.full_occlusion), poses, radius) if eff["hand"] else None
     if eff["hand"] and cover is None and spec.full_occlusion:
         cover = _hand_cover(srng, n, spec.full_occlusion, poses, radius)
+    if eff["hand"] and cover is None and spec.full_occlusion:  # too short for a hand: the board, as asked
+        occ_events += [e for e in _occluder_events(SimSpec(**{**asdict(spec), "occluders": 0}), srng, n) if e.full]
     busy = [(cover.start, cover.stop)] if cover else []
     sweeps = _sweeps(srng, spec, n, busy)
     light0 = rng.normal(size=3)

@@ -21,13 +21,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--samples", type=int, help="override data.samples")
     p.add_argument("--minutes", type=float, help="override train.max_minutes")
     p.add_argument("--out", help="override out.model (the card goes beside it)")
+    p.add_argument("--resume", action="store_true", help="continue the run from its torch checkpoint (out.checkpoint)")
+    p.add_argument("--init", help="start from this model (.onnx, or a torch checkpoint .pt) instead of from scratch; "
+                   "overrides init in the config")
+
+
+def _fail(message: str) -> int:
+    """A user's mistake: one line on stderr, exit status 2."""
+    import sys
+    print(message, file=sys.stderr)
+    return 2
 
 
 def _build(cls, d: dict | None):
     names = {f.name for f in fields(cls)}
     unknown = set(d or {}) - names
     if unknown:
-        raise SystemExit(f"train config: unknown keys for {cls.__name__}: {sorted(unknown)}")
+        raise SystemExit(_fail(f"train config: unknown keys for {cls.__name__}: {sorted(unknown)}"))
     return cls(**(d or {}))
 
 
@@ -35,10 +45,11 @@ def run(args) -> int:
     try:
         import torch  # noqa: F401
     except ImportError:
-        raise SystemExit("training needs the train extra: pip install 'any6d[train]' (torch, onnx)")
+        raise SystemExit(_fail("training needs the train extra: pip install 'any6d[train]' (torch, onnx)"))
     from tracker.learn.card import write_card
     from tracker.learn.synth import SynthConfig, build_shards
-    from tracker.learn.train import NetConfig, RefinerNet, ShardData, TrainConfig, export_onnx, macs, train
+    from tracker.learn.train import (NetConfig, RefinerNet, ShardData, ShardStream, TrainConfig, export_onnx, macs,
+                                     train)
 
     cfg = yaml.safe_load(Path(args.config).read_text())
     data_cfg = cfg.get("data", {})
@@ -51,13 +62,28 @@ def run(args) -> int:
     samples = args.samples or int(data_cfg.get("samples", 48000))
     out = Path(args.out or cfg.get("out", {}).get("model", "models/refiner.onnx"))
     if net_cfg.S != synth.S:
-        raise SystemExit("train config: net.S and synth.S differ")
+        raise SystemExit(_fail("train config: net.S and synth.S differ"))
+    init = args.init or cfg.get("init")
+    ckpt = Path(cfg.get("out", {}).get("checkpoint", ".cache/refiner_train.ckpt.pt"))
+    if init and not Path(init).is_file():
+        raise SystemExit(_fail(f"train: no model to start from at {init}"))
+    if args.resume and not ckpt.is_file():
+        raise SystemExit(_fail(f"train: --resume, but there is no checkpoint at {ckpt}"))
     t0 = time.time()
     paths = build_shards(data_cfg.get("dir", ".cache/refiner_data"), samples, int(data_cfg.get("shard_size", 1000)),
                          int(data_cfg.get("seed", 0)), synth, int(data_cfg.get("workers", 0)) or None)
     synth_min = (time.time() - t0) / 60
-    data = ShardData(paths)
+    data = ShardStream(paths, tcfg.resident_shards) if tcfg.resident_shards else ShardData(paths)
     net = RefinerNet(net_cfg)
+    if init and not args.resume:  # a resumed run has the weights in its checkpoint
+        init = Path(init)
+        if init.suffix == ".onnx":
+            from tracker.learn.train import load_onnx_weights
+            load_onnx_weights(net, init)
+        else:
+            import torch as _t
+            net.load_state_dict(_t.load(init, map_location="cpu", weights_only=False)["net"])
+        log.info("starting from %s", init)
     out.parent.mkdir(parents=True, exist_ok=True)
     curve_path = out.with_suffix(".curve.json")
     import torch
@@ -68,6 +94,7 @@ def run(args) -> int:
 
     def describe(curve, minutes, steps):
         return {"net": asdict(net_cfg), "synth": asdict(synth), "train": asdict(tcfg), "samples": len(data),
+                "init": str(init) if init else None,
                 "synth_minutes": synth_min, "train_minutes": minutes, "steps": steps, "curve": curve,
                 "gmac": macs(net) / 1e9, "params": int(sum(p.numel() for p in net.parameters())),
                 "machine": {"cpus": os.cpu_count(), "arch": platform.machine(), "torch": torch.__version__,
@@ -77,7 +104,10 @@ def run(args) -> int:
         export_onnx(net_, out)
         write_card(out.with_name("MODEL_CARD.md"), describe(curve, curve[-1]["minutes"], curve[-1]["step"]))
 
-    result = train(net, data, tcfg, curve_path, on_epoch=checkpoint)
+    try:
+        result = train(net, data, tcfg, curve_path, on_epoch=checkpoint, checkpoint=ckpt, resume=args.resume)
+    except (FileNotFoundError, ValueError) as e:
+        raise SystemExit(_fail(f"train: {e}")) from None
     export_onnx(net, out)
     info = describe(result["curve"], result["minutes"], result["steps"])
     out.with_suffix(".train.json").write_text(json.dumps(info, indent=1))

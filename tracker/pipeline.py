@@ -109,9 +109,16 @@ class RunStats:
     adds_m: list = field(default_factory=list)
     started: float = field(default_factory=time.monotonic)
     interrupted: bool = False
+    register_s: float | None = None   # the first-frame registration, on the loop
+    dropped_at_register: int = 0      # source drops counted when tracking began
 
     def fps(self) -> float:
         return self.frames / max(time.monotonic() - self.started, 1e-9)
+
+    def published_fraction(self) -> float:
+        """Poses published (LOST included) over frames that arrived after registration."""
+        arrived = self.frames + self.dropped - self.dropped_at_register
+        return self.frames / arrived if arrived else 1.0
 
 
 class _Stop:
@@ -214,6 +221,7 @@ class Pipeline:
             log.warning("frame %d: registration failed (%s); trying the next frame", frame.index, e)
             return False
         self.model = reg.model
+        self.stats.register_s = reg.timings_s.get("total", 0)
         log.info("registered %s on frame %d in %.2f s (confidence %.2f, extents %s mm)", reg.model.name, frame.index,
                  reg.timings_s.get("total", 0), reg.confidence, np.round(reg.model.extents * 1000, 1).tolist())
         if cfg.save_model:
@@ -224,12 +232,18 @@ class Pipeline:
 
     def run(self) -> RunStats:
         cfg = self.cfg
+        from tracker.threads import pin_threads
+        pin_threads()
         if cfg.model:
             self.model = ObjectModel.load(cfg.model)
             if cfg.object:
                 self.model = replace(self.model, name=cfg.object)
         with _Stop() as stop:
-            return self._run(stop)
+            try:
+                return self._run(stop)
+            finally:
+                if self.tracker is not None:
+                    self.tracker.close()   # the recovery worker stops with the loop
 
     def _run(self, stop: "_Stop") -> RunStats:
         cfg = self.cfg
@@ -238,6 +252,7 @@ class Pipeline:
         source = None
         last_status = 0.0
         intr = None
+        mark_drops = False
         try:
             source = self._open()
             if sinks is None:
@@ -271,6 +286,12 @@ class Pipeline:
                     for s in sinks:
                         if hasattr(s, "set_model"):
                             s.set_model(self.model)
+                    mark_drops = True
+                elif mark_drops:
+                    # frames that went stale while the first frame was being registered arrived before
+                    # tracking began: the source counts them on the first frame after registration
+                    st.dropped_at_register = getattr(source, "dropped", 0)
+                    mark_drops = False
                 t0 = time.perf_counter()
                 est = self.tracker.step(frame)
                 if self.tracker.stats.bad_frames != st.bad_frames:
@@ -366,6 +387,8 @@ def summary(st: RunStats) -> dict:
     out = {"frames": st.frames, "fps": round(st.fps(), 2), "latency_ms_p50": round(float(np.percentile(lat, 50)), 2),
            "latency_ms_p99": round(float(np.percentile(lat, 99)), 2), "states": st.states, "dropped": st.dropped,
            "bad_frames": st.bad_frames, "register_failures": st.register_failures,
+           "register_s": None if st.register_s is None else round(st.register_s, 2),
+           "published_fraction_after_registration": round(st.published_fraction(), 4),
            "stages_ms_p50": {k: round(float(np.median(v)), 2) for k, v in st.stages_ms.items()}}
     if st.add_m:
         out["add_auc"] = round(float(auc_ycbv(np.asarray(st.add_m))), 2)

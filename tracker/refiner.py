@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -66,9 +67,12 @@ def read_card_contract(card: Path) -> Contract:
 
 def load_session(path: Path, threads: int | None):
     import onnxruntime as ort
+    from tracker import threads as th
     opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads or (os.cpu_count() or 1)
+    opts.intra_op_num_threads = threads or th.ORT_THREADS
     opts.inter_op_num_threads = 1
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if th.ORT_SPINNING else "0")
+    opts.add_session_config_entry("session.inter_op.allow_spinning", "0")
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     try:
         return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
@@ -107,7 +111,23 @@ class Refiner:
         self.path = path
         self.renderer = renderer or default_renderer()
         self.S = self.contract.S
-        self.timings: dict[str, float] = {"render": 0.0, "crop": 0.0, "infer": 0.0}
+        self._local = threading.local()   # the frame loop and the recovery worker time themselves apart
+
+    @property
+    def timings(self) -> dict[str, float]:
+        t = getattr(self._local, "timings", None)
+        if t is None:
+            t = self._local.timings = {"render": 0.0, "crop": 0.0, "infer": 0.0}
+        return t
+
+    def warm_up(self, batches=(1, 3)) -> None:
+        """Run the session once per batch size so the first real frames do not pay for its allocations."""
+        if getattr(self, "_warm", False):
+            return
+        for n in batches:
+            x = np.zeros((n, self.contract.C, self.S, self.S), np.float32)
+            self.infer(x, x)
+        self._warm = True
 
     def infer(self, rendered: np.ndarray, observed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         r_name, o_name = self.contract.inputs

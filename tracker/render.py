@@ -117,7 +117,7 @@ class Renderer:
         if backend not in ("embree", "raster"):
             raise ValueError(f"unknown render backend {backend!r}: use auto, embree or raster")
         self.backend = backend
-        self.threads = max(1, threads or min(os.cpu_count() or 1, 8))
+        self.threads = max(1, threads or DEFAULT_THREADS or min(os.cpu_count() or 1, 8))
         self.shade = shade
         self.cache_size = cache_size
         self._cache: OrderedDict[int, tuple[trimesh.Trimesh, _MeshData]] = OrderedDict()
@@ -369,6 +369,16 @@ def _albedo(md: _MeshData, p: np.ndarray, bu: np.ndarray, bv: np.ndarray) -> np.
 
 
 _default: Renderer | None = None
+DEFAULT_THREADS: int | None = None   # batch pool size for renderers made without `threads` (tracker/threads.py)
+
+
+def set_default_threads(n: int) -> None:
+    """Pool size for renderers created from now on, and for the process-wide one (rebuilt if it differs)."""
+    global DEFAULT_THREADS, _default
+    DEFAULT_THREADS = max(1, int(n))
+    if _default is not None and _default.threads != DEFAULT_THREADS:
+        _default.close()
+        _default = None
 
 
 def default_renderer() -> Renderer:

@@ -1,12 +1,18 @@
 """Frame-to-frame tracking with loss detection and recovery: INIT -> TRACKING <-> LOST.
 
-Each frame: predict with constant SE(3) velocity, polish with point-to-plane ICP (plus a photometric
-term) and score with the absolute render-and-compare confidence; a frame that scores low is rerun as
-the full stage (K ONNX refiner iterations, then the polish) and keeps the better pose. A frame below the
-hard threshold, or M frames below the soft one, or the object leaving the image, means LOST; a LOST
-tracker searches locally around the last good pose, and periodically globally over the image (or
-from a mask the caller supplies), and only returns to TRACKING when a pose scores above the
-re-acquisition threshold. A pose the tracker does not believe is never reported as TRACKING.
+Each frame: predict with a constant SE(3) velocity per second of stamp time (a dropped frame does not
+shrink the motion), polish with the sparse polish (tracker/sparse.py: a few hundred view-sphere points,
+depth + contour + photometric Gauss-Newton; nothing rendered) and score with the sparse absolute
+confidence on the same points; only a sparse score near a decision threshold is re-checked with the
+dense render-and-compare score. A frame that scores low is rerun as the full stage (K ONNX refiner
+iterations, then the polish) and keeps the better pose. A frame below the hard threshold, or M frames
+below the soft one, or the object leaving the image, means LOST.
+
+A LOST tracker never searches on the frame loop: it hands the newest frame to a recovery worker thread
+(tracker/recovery.py) and publishes LOST with the last believed pose at the camera's rate. A pose the
+worker finds is re-verified on the current frame (polish, dense score) and only then returns the state
+to TRACKING. `polish="dense"` / `score="dense"` / `recovery="inline"` keep the previous paths for
+ablation and offline use. A pose the tracker does not believe is never reported as TRACKING.
 """
 from __future__ import annotations
 
@@ -21,9 +27,11 @@ from tracker.crop import crop_windows
 from tracker.geometry import inv_T, make_T, random_rotation, rotvec_to_mat, mat_to_rotvec
 from tracker.icp import IcpConfig, icp
 from tracker.object_model import ObjectModel
+from tracker.recovery import Appearance, Job, RecoveryWorker, Result, hypothesis_centres, rotations_at
 from tracker.refiner import Refiner
 from tracker.render import Renderer, default_renderer
 from tracker.score import ScoreConfig, score_poses
+from tracker.sparse import SparseConfig, sparse_polish, sparse_score, view_sphere
 from tracker.types import PoseEstimate, TrackState
 
 log = logging.getLogger(__name__)
@@ -51,10 +59,15 @@ class TrackerConfig:
     local_rot_deg: float = 40.0
     local_trans_frac: float = 0.5
     global_every: int = 3          # frames between global searches while LOST
-    global_keep: int = 3
     global_viewpoints: int = 8
     velocity_damping: float = 0.9
     seed: int = 0
+    polish: str = "sparse"         # "sparse" (view-sphere points) | "dense" (rendered crops, ICP)
+    score: str = "sparse"          # "sparse" (dense only near a threshold) | "dense"
+    score_margin: float = 0.1      # a sparse score this close to a threshold is re-checked densely
+    recovery: str = "worker"       # "worker" (off the frame loop) | "inline" (search on the loop, offline)
+    recovery_hypotheses: int = 48  # polished and scored per search, before the refiner sees the best few
+    recovery_refine_top: int = 3
 
 
 @dataclass
@@ -65,6 +78,9 @@ class TrackerStats:
     recoveries: int = 0
     global_searches: int = 0
     refiner_retries: int = 0
+    dense_scores: int = 0
+    rejected_recoveries: int = 0
+    stale_results: int = 0
     state_changes: list = field(default_factory=list)
 
 
@@ -78,24 +94,57 @@ class Tracker:
         self.renderer = renderer or (refiner.renderer if refiner is not None else default_renderer())
         self.cfg = cfg
         self.state = TrackState.INIT
+        for key, allowed in (("polish", ("sparse", "dense")), ("score", ("sparse", "dense")),
+                             ("recovery", ("worker", "inline"))):
+            if getattr(cfg, key) not in allowed:
+                raise ValueError(f"tracker.{key} must be one of {allowed}, not {getattr(cfg, key)!r}")
         self.T: np.ndarray | None = None          # last believed pose
         self.T_prev: np.ndarray | None = None
         self.last_good_stamp: int | None = None
         self.prev_stamp: int | None = None
+        self.velocity: np.ndarray | None = None   # (rotation vector, translation) per second of stamp time
         self._low = 0
         self._lost_for = 0
+        self._lost_since: int | None = None
+        self._generation = 0
         self.stats = TrackerStats()
         self._rng = np.random.default_rng(cfg.seed)
         self._icp_cfg = IcpConfig(iterations=cfg.icp_iterations)
         self._quick_icp = IcpConfig(iterations=5, max_points=300, S=48)
+        self._sparse_cfg = SparseConfig()
+        self.views = view_sphere(model, self._sparse_cfg, self.renderer)   # built once per mesh (~1 s)
+        self._appearance = Appearance.from_rgb(self.views.rgb)
+        self._worker: RecoveryWorker | None = None
+        self._search_views = None
+        if self.refiner is not None:
+            self.refiner.warm_up()   # the first inference allocates: keep it off the first retry frame
 
     # ---------------------------------------------------------------- public
     def init(self, T_cam_obj: np.ndarray, stamp_ns: int = 0) -> None:
         """Start tracking from a known pose (e.g. the anchor registration)."""
         self.T = np.asarray(T_cam_obj, float).copy()
         self.T_prev = None
+        self.velocity = None
         self.prev_stamp = stamp_ns
+        self._new_generation()
         self._set_state(TrackState.TRACKING, "initialised")
+
+    def close(self) -> None:
+        """Stop the recovery worker (idempotent); the tracker can still step, recovering inline."""
+        self._generation += 1
+        if self._worker is not None:
+            self._worker.close()
+            self._worker = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def wait_recovery(self, timeout: float = 30.0) -> bool:
+        """Block until the recovery worker has finished its pending search (offline evaluation, tests)."""
+        return self._worker.wait_idle(timeout) if self._worker is not None else True
 
     def step(self, frame: Frame, hint_mask: np.ndarray | None = None) -> PoseEstimate:
         t0 = time.perf_counter()
@@ -123,10 +172,13 @@ class Tracker:
 
     # ---------------------------------------------------------------- tracking
     def _predict(self, stamp_ns: int) -> np.ndarray:
-        if self.T_prev is None or self.prev_stamp is None:
+        """Constant velocity over the stamp gap since the last accepted pose (two frames if one was dropped)."""
+        if self.velocity is None or self.prev_stamp is None:
             return self.T.copy()
-        delta = self.T @ inv_T(self.T_prev)
-        xi = np.concatenate([mat_to_rotvec(delta[:3, :3]), delta[:3, 3]]) * self.cfg.velocity_damping
+        dt = (stamp_ns - self.prev_stamp) * 1e-9
+        if not 0 < dt < 1.0:
+            return self.T.copy()
+        xi = self.velocity * dt * self.cfg.velocity_damping
         return make_T(rotvec_to_mat(xi[:3]), xi[3:]) @ self.T
 
     def _refine(self, rgb, depth, K, T, stages, net: bool = True) -> np.ndarray:
@@ -138,25 +190,49 @@ class Tracker:
                 stages[f"refiner_{k}"] = stages.get(f"refiner_{k}", 0.0) + (v - before[k]) * 1e3
             stages["refine"] = stages.get("refine", 0.0) + (time.perf_counter() - t) * 1e3
         if self.cfg.use_icp:
-            t = time.perf_counter()
-            T = icp(self.model, depth, K, T, self._icp_cfg, self.renderer, rgb=rgb if self.cfg.use_colour else None).T
-            stages["icp"] = stages.get("icp", 0.0) + (time.perf_counter() - t) * 1e3
+            T = self._polish(rgb, depth, K, T, stages)
         return T
 
-    def _score(self, rgb, depth, K, T: np.ndarray, stages) -> np.ndarray:
+    def _polish(self, rgb, depth, K, T, stages, quick: bool = False) -> np.ndarray:
+        t = time.perf_counter()
+        colour = rgb if self.cfg.use_colour else None
+        if self.cfg.polish == "sparse":
+            T = sparse_polish(self.model, depth, K, T, self._sparse_cfg, rgb=colour, vs=self.views,
+                              iterations=3 if quick else None).T
+        else:
+            T = icp(self.model, depth, K, T, self._quick_icp if quick else self._icp_cfg, self.renderer, rgb=colour).T
+        stages["icp"] = stages.get("icp", 0.0) + (time.perf_counter() - t) * 1e3
+        return T
+
+    def _thresholds(self) -> tuple[float, ...]:
+        c = self.cfg
+        return (c.hard_conf, c.soft_conf, c.retry_conf, c.reacquire_conf)
+
+    def _score(self, rgb, depth, K, T: np.ndarray, stages, dense: bool = False) -> np.ndarray:
+        """Confidence per pose N x 4 x 4: sparse, re-checked densely only where it sits near a threshold."""
+        T = np.asarray(T)
+        if T.ndim == 2:
+            T = T[None]
+        if self.cfg.score == "dense" or dense:
+            return self._dense_score(rgb, depth, K, T, stages)
+        t = time.perf_counter()
+        s = np.array([sparse_score(self.model, rgb, depth, K, x, self._sparse_cfg, self.views).confidence for x in T])
+        stages["score"] = stages.get("score", 0.0) + (time.perf_counter() - t) * 1e3
+        near = np.array([min(abs(v - th) for th in self._thresholds()) < self.cfg.score_margin for v in s])
+        if near.any():
+            s[near] = self._dense_score(rgb, depth, K, T[near], stages)
+        return s
+
+    def _dense_score(self, rgb, depth, K, T, stages) -> np.ndarray:
         t = time.perf_counter()
         s = np.array([x.confidence for x in score_poses(self.model, rgb, depth, K, T, ScoreConfig(), self.renderer)])
-        stages["score"] = stages.get("score", 0.0) + (time.perf_counter() - t) * 1e3
+        self.stats.dense_scores += len(T)
+        stages["score_dense"] = stages.get("score_dense", 0.0) + (time.perf_counter() - t) * 1e3
         return s
 
     def _in_image(self, T: np.ndarray, frame: Frame) -> float:
         """Fraction of the object's projected box that lies inside the image."""
-        K = frame.intrinsics.K
-        win = crop_windows(T[None], K, self.model.diameter, 0.8)[0]
-        x0, y0, w, h = win
-        ix = max(0.0, min(x0 + w, frame.width) - max(x0, 0.0))
-        iy = max(0.0, min(y0 + h, frame.height) - max(y0, 0.0))
-        return float(ix * iy / max(w * h, 1e-9)) if T[2, 3] > 0 else 0.0
+        return self._in_image_K(T, frame.intrinsics.K, (frame.height, frame.width))
 
     def _track(self, rgb, depth, K, frame, stages):
         T_pred = self._predict(frame.stamp_ns)
@@ -184,7 +260,13 @@ class Tracker:
         self._accept(T, frame.stamp_ns)
         return T, conf
 
-    def _accept(self, T: np.ndarray, stamp_ns: int) -> None:
+    def _accept(self, T: np.ndarray, stamp_ns: int, reset: bool = False) -> None:
+        dt = (stamp_ns - self.prev_stamp) * 1e-9 if self.prev_stamp is not None else 0.0
+        if not reset and self.T is not None and 0 < dt < 1.0:
+            delta = T @ inv_T(self.T)
+            self.velocity = np.concatenate([mat_to_rotvec(delta[:3, :3]), delta[:3, 3]]) / dt
+        else:
+            self.velocity = None
         self.T_prev, self.T = self.T, T
         self.prev_stamp = stamp_ns
         self.last_good_stamp = stamp_ns
@@ -199,102 +281,136 @@ class Tracker:
         if self.state != TrackState.LOST:
             self.stats.losses += 1
             self._lost_for = 0
+            self._lost_since = frame.stamp_ns
+            self._lost_velocity = self.velocity
+            self._new_generation()
             self._set_state(TrackState.LOST, f"frame {frame.index}: {why}")
         self.T_prev = None  # the velocity is stale once the object is lost
+        self.velocity = None
+
+    def _new_generation(self) -> None:
+        """A new loss (or init): results of searches for an earlier one can never be applied."""
+        self._generation += 1
+        if self._worker is not None:
+            self._worker.cancel()
+
+    def _job(self, rgb, depth, K, frame) -> Job:
+        lost_s = (frame.stamp_ns - self._lost_since) * 1e-9 if self._lost_since is not None else 0.0
+        return Job(self._generation, rgb, depth, K, frame.stamp_ns, frame.index, self.T.copy(),
+                   getattr(self, "_lost_velocity", None), max(lost_s, 0.0), self._lost_for)
 
     def _recover(self, rgb, depth, K, frame, stages, hint_mask):
         self._lost_for += 1
         cfg = self.cfg
-        d = self.model.diameter
-        hyps = [self.T]
-        for _ in range(cfg.local_hypotheses - 1):
-            dT = make_T(random_rotation(self._rng, np.radians(cfg.local_rot_deg)),
-                        self._rng.normal(size=3) * cfg.local_trans_frac * d / 2)
-            hyps.append(make_T(dT[:3, :3] @ self.T[:3, :3], self.T[:3, 3] + dT[:3, 3]))
-        if hint_mask is not None:
-            hyps += self._mask_hypotheses(depth, K, hint_mask)
-        elif self._lost_for % cfg.global_every == 1 or cfg.global_every == 1:
-            self.stats.global_searches += 1
+        if hint_mask is not None or cfg.recovery == "inline":
             t = time.perf_counter()
-            hyps += self._global_hypotheses(rgb, depth, K, stages)
-            stages["global"] = (time.perf_counter() - t) * 1e3
-        H = np.stack(hyps)
-        H = H[np.array([self._in_image(h, frame) >= cfg.min_visible_in_image for h in H])] if len(H) else H
-        if len(H) == 0:
+            res = self._search(self._job(rgb, depth, K, frame), None, hint_mask=hint_mask)
+            stages["search"] = (time.perf_counter() - t) * 1e3
+        else:
+            if self._worker is None:
+                self._worker = RecoveryWorker(self._search, name=f"any6d-recovery-{self.model.name}")
+            res = self._worker.poll(self._generation)
+            if res is None or res.confidence < cfg.reacquire_conf:
+                # the worker always takes the newest frame; the loop never waits for it
+                self._worker.submit(self._job(rgb, depth, K, frame))
+        if res is None:
             return self.T, 0.0
-        if self.refiner is not None:
-            t = time.perf_counter()
-            H = self.refiner.refine(self.model, rgb, depth, K, H, iterations=cfg.refine_iters)
-            stages["refine"] = stages.get("refine", 0.0) + (time.perf_counter() - t) * 1e3
-        if cfg.use_icp:
-            # a quick polish first: hypotheses tens of degrees off all score near zero unpolished
-            t = time.perf_counter()
-            H = np.stack([icp(self.model, depth, K, h, self._quick_icp, self.renderer,
-                              rgb=rgb if cfg.use_colour else None).T for h in H])
-            stages["icp"] = stages.get("icp", 0.0) + (time.perf_counter() - t) * 1e3
-        sc = self._score(rgb, depth, K, H, stages)
-        k = int(np.argmax(sc))
-        T = H[k]
-        if sc[k] < cfg.hard_conf:
-            return self.T, float(sc[k])
-        T = self._refine(rgb, depth, K, T, stages) if cfg.use_icp else T
-        conf = float(self._score(rgb, depth, K, T[None], stages)[0])
-        if cfg.reacquire_conf > conf >= cfg.local_search_conf and cfg.use_icp:
-            # plausible but not convincing (e.g. a can turned about its axis): let colour decide
-            from tracker.anchor import Aligner
-            t = time.perf_counter()
-            T, conf = Aligner(self.refiner, self.renderer).local_search(self.model, rgb, depth, K, T, conf,
-                                                                        n=8, seed=self._lost_for)
-            stages["local_search"] = (time.perf_counter() - t) * 1e3
-        if conf >= cfg.reacquire_conf:
-            self.stats.recoveries += 1
-            self._low = 0
-            self._set_state(TrackState.TRACKING, f"frame {frame.index}: re-acquired (confidence {conf:.2f}) "
-                                                 f"after {self._lost_for} frames")
-            self.T_prev = None
-            self._accept(T, frame.stamp_ns)
-            self.T_prev = None
+        if res.generation != self._generation:
+            self.stats.stale_results += 1
+            return self.T, 0.0
+        if res.confidence < cfg.reacquire_conf:
+            return self.T, res.confidence
+        # re-verify on this frame: the object may have moved since the worker's frame (no velocity is
+        # known after a loss, so the prediction is the found pose), polish, then the dense score decides
+        t = time.perf_counter()
+        T = self._polish(rgb, depth, K, res.T, stages) if cfg.use_icp else res.T
+        conf = float(self._score(rgb, depth, K, T, stages, dense=True)[0])
+        stages["verify"] = (time.perf_counter() - t) * 1e3
+        if conf < cfg.reacquire_conf:
+            self.stats.rejected_recoveries += 1
+            log.debug("frame %d: recovery pose from frame %d rejected on re-verification (%.2f)", frame.index,
+                      res.index, conf)
+            if self._worker is not None:
+                self._worker.submit(self._job(rgb, depth, K, frame))
+            return self.T, conf
+        self.stats.recoveries += 1
+        self._low = 0
+        self._set_state(TrackState.TRACKING, f"frame {frame.index}: re-acquired (confidence {conf:.2f}) "
+                                             f"after {self._lost_for} frames, found on frame {res.index} in "
+                                             f"{res.search_ms:.0f} ms")
+        self._accept(T, frame.stamp_ns, reset=True)
+        self.T_prev = None
+        self._new_generation()
         return T, conf
 
-    def _global_hypotheses(self, rgb, depth, K, stages) -> list[np.ndarray]:
-        """Object-sized surfaces anywhere in the depth image (support plane removed, split at depth
-        jumps), nearest to the last position first; at each, the registration's viewpoint set (the
-        object may have turned arbitrarily while lost) and turns of the last good rotation."""
-        import cv2
-        from tracker.anchor import viewpoint_rotations
-        from tracker.masks import MaskError, _surface_without_plane
-        h, w = depth.shape
-        try:
-            allowed = _surface_without_plane(depth, K, np.ones((h, w), bool), seed=self._lost_for)
-        except MaskError:
-            return []
-        c0 = self.T[:3, 3]
-        z0 = max(float(c0[2]), 0.1)
-        u0 = K[0, 0] * c0[0] / z0 + K[0, 2]
-        v0 = K[1, 1] * c0[1] / z0 + K[1, 2]
-        n, lab, stats, cent = cv2.connectedComponentsWithStats(allowed.astype(np.uint8), connectivity=4)
-        cands = []
-        for k in range(1, n):
-            ys, xs = np.nonzero(lab == k) if stats[k, cv2.CC_STAT_AREA] >= 30 else ((), ())
-            if len(xs) < 30:
-                continue
-            z = float(np.median(depth[ys, xs]))
-            expect = np.pi * (0.5 * self.model.diameter * K[0, 0] / z) ** 2
-            area = stats[k, cv2.CC_STAT_AREA]
-            if not (0.08 * expect <= area <= 2.0 * expect):
-                continue
-            cu, cv_ = cent[k]
-            c = (np.linalg.inv(K) @ np.array([cu, cv_, 1.0])) * (z + self.model.radius * 0.5)
-            cands.append((np.hypot(cu - u0, cv_ - v0), c))
-        cands.sort(key=lambda t: t[0])
-        R = self.T[:3, :3]
-        views = viewpoint_rotations(self.cfg.global_viewpoints, 2)
-        out = []
-        for _, c in cands[: self.cfg.global_keep]:
-            ray = c / np.linalg.norm(c)
-            out += [make_T(rotvec_to_mat(ray * a) @ R, c) for a in (0.0, np.pi / 2, np.pi, 3 * np.pi / 2)]
-            out += [make_T(Rv, c) for Rv in views]
-        return out
+    def _search(self, job: Job, stop, hint_mask=None) -> Result | None:
+        """One recovery search on one frame (what the worker runs): hypotheses from where the object can
+        be, a quick polish and the sparse score for all, the refiner and the polish for the best few, the
+        dense score for the survivors, and a colour-aware local search when the best is plausible only."""
+        t0 = time.perf_counter()
+        cfg = self.cfg
+        rgb, depth, K = job.rgb, job.depth, job.K
+        d = self.model.diameter
+        st: dict[str, float] = {}
+        if self._search_views is None:
+            from tracker.anchor import viewpoint_rotations
+            self._search_views = viewpoint_rotations(cfg.global_viewpoints, 2)
+        R = job.T_last[:3, :3]
+        hyps = []
+        if hint_mask is not None:
+            hyps += self._mask_hypotheses(depth, K, hint_mask)
+        # every round: the last pose and small perturbations of it; every global_every-th: the wide search
+        wide = job.round % cfg.global_every == 1 or cfg.global_every == 1
+        if wide:
+            self.stats.global_searches += 1
+        centres = hypothesis_centres(job, d, self.model.radius, self._appearance, wide=wide)
+        rng = np.random.default_rng(job.round + cfg.seed)
+        for c in centres[:2]:
+            for _ in range(max(cfg.local_hypotheses // 2 - 1, 0)):
+                dT = make_T(random_rotation(rng, np.radians(cfg.local_rot_deg)),
+                            rng.normal(size=3) * cfg.local_trans_frac * d / 4)
+                hyps.append(make_T(dT[:3, :3] @ R, c + dT[:3, 3]))
+        for views in ([], self._search_views if wide else []):   # turns at every centre first, then views
+            for c in centres:
+                hyps += rotations_at(c, R, views, turns=4 if not views else 0)
+        hyps = hyps[:cfg.recovery_hypotheses]
+        if stop is not None and stop.is_set():
+            return None
+        H = np.stack(hyps)
+        vis = np.array([self._in_image_K(h, K, depth.shape) >= cfg.min_visible_in_image for h in H])
+        H = H[vis]
+        if len(H) == 0:
+            return Result(job.generation, job.T_last, 0.0, job.stamp_ns, job.index, 0, 0.0)
+        # triage: a quick sparse polish and the sparse score (hypotheses tens of degrees off all score
+        # near zero unpolished)
+        H = np.stack([sparse_polish(self.model, depth, K, h, self._sparse_cfg, rgb=rgb, vs=self.views,
+                                    iterations=3).T for h in H])
+        sc = np.array([sparse_score(self.model, rgb, depth, K, h, self._sparse_cfg, self.views).confidence for h in H])
+        top = H[np.argsort(-sc)[:cfg.recovery_refine_top]]
+        if float(sc.max()) < cfg.hard_conf * 0.5 or (stop is not None and stop.is_set()):
+            return Result(job.generation, job.T_last, float(sc.max()), job.stamp_ns, job.index, len(H),
+                          (time.perf_counter() - t0) * 1e3)
+        if self.refiner is not None:
+            top = self.refiner.refine(self.model, rgb, depth, K, top, iterations=cfg.refine_iters)
+        if cfg.use_icp:
+            top = np.stack([self._polish(rgb, depth, K, h, st) for h in top])
+        sc = self._score(rgb, depth, K, top, st, dense=True)
+        k = int(np.argmax(sc))
+        T, conf = top[k], float(sc[k])
+        if cfg.reacquire_conf > conf >= cfg.local_search_conf and cfg.use_icp and not (stop is not None
+                                                                                       and stop.is_set()):
+            # plausible but not convincing (e.g. a can turned about its axis): let colour decide
+            from tracker.anchor import Aligner
+            T, conf = Aligner(self.refiner, self.renderer).local_search(self.model, rgb, depth, K, T, conf,
+                                                                        n=8, seed=job.round)
+        return Result(job.generation, T, conf, job.stamp_ns, job.index, len(H), (time.perf_counter() - t0) * 1e3)
+
+    def _in_image_K(self, T: np.ndarray, K: np.ndarray, shape) -> float:
+        win = crop_windows(T[None], K, self.model.diameter, 0.8)[0]
+        x0, y0, w, h = win
+        ix = max(0.0, min(x0 + w, shape[1]) - max(x0, 0.0))
+        iy = max(0.0, min(y0 + h, shape[0]) - max(y0, 0.0))
+        return float(ix * iy / max(w * h, 1e-9)) if T[2, 3] > 0 else 0.0
 
     def _mask_hypotheses(self, depth, K, mask) -> list[np.ndarray]:
         from tracker.anchor import viewpoint_rotations

@@ -20,7 +20,10 @@ def add_arguments(p) -> None:
     p.add_argument("--objects", type=int, default=len(OBJECTS))
     p.add_argument("--soak", action="store_true", help="also run 10,000 looped frames through the pipeline")
     p.add_argument("--soak-frames", type=int, default=10_000)
-    p.add_argument("--no-refiner", action="store_true", help="track without the ONNX refiner (and skip the ablation)")
+    p.add_argument("--no-refiner", action="store_true", help="track without the ONNX refiner")
+    p.add_argument("--no-pace", action="store_true", help="feed frames as fast as the tracker takes them instead "
+                   "of at the recording's camera rate (the recovery worker then sees fewer frames)")
+    p.add_argument("--no-gt-init", action="store_true", help="skip the GT-initialised case")
 
 
 def spec_for(name: str, frames: int, seed: int) -> str:
@@ -36,46 +39,135 @@ def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def track_sequence(rec: Path, tracker_factory, min_visible_px: int = 200):
-    """Run a tracker over a recording from the GT pose of frame 0; per-frame errors and states."""
+DECISIONS = ("lost", "low", "retry", "ok")
+
+
+def decision(conf: float, tcfg) -> str:
+    """Which way a confidence sends the tracker: below hard, below soft, below the refiner retry, or fine."""
+    if conf < tcfg.hard_conf:
+        return "lost"
+    if conf < tcfg.soft_conf:
+        return "low"
+    if conf < tcfg.retry_conf:
+        return "retry"
+    return "ok"
+
+
+def _full_silhouette_px(model, T, intr, renderer) -> int:
+    return int(renderer.render(model.mesh, T, intr, shade=False).mask[0].sum())
+
+
+def track_sequence(rec: Path, tracker_factory, init: str = "register", pace: bool = True, check_scores=None,
+                   refiner=None):
+    """Run a tracker over a recording, initialised from a registration on frame 0's mask (init="register",
+    cad: of the recording's mesh) or from the GT pose (init="gt"). With pace, frames are handed over at
+    the recording's camera rate (never dropped: a late frame goes in at once). Per-frame errors, states,
+    latency; with check_scores (a TrackerConfig) the sparse and dense confidence of each tracked pose."""
     from devices import open_source
+    from tracker.anchor import register
     from tracker.eval.metrics import add, adds
     from tracker.object_model import ObjectModel, load_mesh
+    from tracker.render import default_renderer
+    from tracker.shape import parse_shape
     meta = json.loads((rec / "meta.json").read_text())
     name = next(iter(meta["objects"]))
     model = ObjectModel(name, load_mesh(rec / "object.glb", units="m"))
     pts = model.sample_points(1000)
-    tr = tracker_factory(model)
-    rows = []
+    renderer = default_renderer()
+    ends = [b for _, b in meta.get("full_occlusion", [])]
+    rows, info = [], {}
+    tr = None
     with open_source(f"replay:{rec}") as src:
+        t_wall = s0 = None
+        cpu0 = None
+        check_cpu = 0.0
         for f in src:
             gt = f.gt[name]
-            if f.index == 0:
-                tr.init(gt, f.stamp_ns)
+            if tr is None:
+                if init == "gt":
+                    tr = tracker_factory(model)
+                    tr.init(gt, f.stamp_ns)
+                else:
+                    t = time.perf_counter()
+                    reg = register(f.rgb, f.depth, f.intrinsics.K, f.mask, parse_shape(f"cad:{rec / 'object.glb'}"),
+                                   refiner, name=name, stamp_ns=f.stamp_ns)
+                    info["register_s"] = time.perf_counter() - t
+                    info["register_add_mm"] = add(reg.T_cam_obj, gt, pts) * 1e3
+                    model = reg.model
+                    tr = tracker_factory(model)
+                    tr.init(reg.T_cam_obj, f.stamp_ns)
+                cpu0 = time.process_time()
+                t_wall, s0 = time.perf_counter(), f.stamp_ns
+            elif pace:
+                due = t_wall + (f.stamp_ns - s0) * 1e-9
+                now = time.perf_counter()
+                if now < due:
+                    time.sleep(due - now)
+            was = tr.state.value if hasattr(tr, "state") else "TRACKING"
             est = tr.step(f)
             vis = int(f.mask.sum()) if f.mask is not None else -1
-            rows.append({"index": f.index, "add": add(est.T_cam_obj, gt, pts), "adds": adds(est.T_cam_obj, gt, pts),
-                         "state": est.state.value, "visible_px": vis, "latency_ms": est.latency_ms})
-    return model, rows, meta
+            row = {"index": f.index, "add": add(est.T_cam_obj, gt, pts), "adds": adds(est.T_cam_obj, gt, pts),
+                   "state": est.state.value, "was": was, "visible_px": vis, "latency_ms": est.latency_ms,
+                   "stages": dict(est.stages_ms)}
+            if any(b - 5 <= f.index <= b + 45 for b in ends):
+                row["full_px"] = _full_silhouette_px(model, gt, f.intrinsics, renderer)
+            if check_scores is not None and was == "TRACKING":
+                c_chk = time.process_time()
+                from tracker.score import score_poses
+                from tracker.sparse import sparse_score
+                K = f.intrinsics.K
+                depth = np.where(np.isfinite(f.depth), f.depth, 0).astype(np.float32)
+                row["conf_sparse"] = sparse_score(model, f.rgb, depth, K, est.T_cam_obj).confidence
+                row["conf_dense"] = score_poses(model, f.rgb, depth, K, est.T_cam_obj)[0].confidence
+                check_cpu += time.process_time() - c_chk   # the bench's own check is not the tracker's CPU
+            rows.append(row)
+        info["cpu_s"] = time.process_time() - cpu0 - check_cpu if cpu0 is not None else 0.0
+    if hasattr(tr, "close"):
+        tr.close()
+    if hasattr(tr, "stats"):
+        info["tracker_stats"] = {k: v for k, v in vars(tr.stats).items() if isinstance(v, (int, float))}
+    return model, rows, meta, info
 
 
-def score_rows(rows, model, meta, min_visible_px: int = 200) -> dict:
+def score_rows(rows, model, meta, min_visible_px: int = 200, visible_again: float = 0.3) -> dict:
+    """AUCs over frames where the object is visible (LOST counts as a miss); recovery frames from the
+    first frame the object is >= visible_again of its silhouette visible after a full occlusion to the
+    first TRACKING frame within 0.1 d; false re-acquisitions: LOST -> TRACKING onto a pose with ADD > 0.1 d."""
     from tracker.eval.metrics import auc_vocap
+    d = model.diameter
     seen = [r for r in rows if r["visible_px"] >= min_visible_px]
     # a LOST frame carries no pose a consumer may use: count it as a miss
     add_e = [r["add"] if r["state"] == "TRACKING" else np.inf for r in seen]
     adds_e = [r["adds"] if r["state"] == "TRACKING" else np.inf for r in seen]
     rec_frames = []
     for a, b in meta.get("full_occlusion", []):
-        back = next((r["index"] for r in rows if r["index"] >= b - 5 and r["visible_px"] >= min_visible_px), None)
+        back = next((r["index"] for r in rows if r["index"] >= b - 5 and r.get("full_px", 0) > 0
+                     and r["visible_px"] >= visible_again * r["full_px"]), None)
         if back is None:
             continue
         ok = next((r["index"] for r in rows if r["index"] >= back and r["state"] == "TRACKING"
-                   and r["add"] < 0.1 * model.diameter), None)
+                   and r["add"] < 0.1 * d), None)
         rec_frames.append((ok - back) if ok is not None else len(rows))
-    return {"add_auc": float(auc_vocap(add_e)), "adds_auc": float(auc_vocap(adds_e)),
-            "recovery_frames": rec_frames, "frames_scored": len(seen), "frames": len(rows),
-            "tracking_fraction": float(np.mean([r["state"] == "TRACKING" for r in rows]))}
+    false_re = sum(1 for r in rows if r["was"] == "LOST" and r["state"] == "TRACKING" and r["add"] > 0.1 * d)
+    wrong = sum(1 for r in rows if r["state"] == "TRACKING" and r["add"] > 0.1 * d and r["visible_px"] >= min_visible_px)
+    out = {"add_auc": float(auc_vocap(add_e)), "adds_auc": float(auc_vocap(adds_e)),
+           "recovery_frames": rec_frames, "false_reacquisitions": false_re, "tracking_wrong_frames": wrong,
+           "frames_scored": len(seen), "frames": len(rows),
+           "tracking_fraction": float(np.mean([r["state"] == "TRACKING" for r in rows]))}
+    return out
+
+
+def agreement(rows, tcfg) -> dict:
+    """Decision agreement of the sparse and the dense score on the tracked poses."""
+    pairs = [(decision(r["conf_sparse"], tcfg), decision(r["conf_dense"], tcfg)) for r in rows if "conf_sparse" in r]
+    if not pairs:
+        return {"frames": 0}
+    same = float(np.mean([a == b for a, b in pairs]))
+    diff = np.abs([r["conf_sparse"] - r["conf_dense"] for r in rows if "conf_sparse" in r])
+    return {"frames": len(pairs), "same_decision": same, "abs_diff_median": float(np.median(diff)),
+            "abs_diff_p99": float(np.percentile(diff, 99)),
+            "confusion": {f"{a}->{b}": sum(1 for p in pairs if p == (a, b)) for a in DECISIONS for b in DECISIONS
+                          if sum(1 for p in pairs if p == (a, b))}}
 
 
 class IcpTracker:
@@ -100,67 +192,106 @@ class IcpTracker:
                             frame.index, (time.perf_counter() - t0) * 1e3)
 
 
+def _case(recs, factory, refiner, init, pace, check=None) -> tuple[dict, list, dict]:
+    """Track every recording with one tracker kind; per-object figures, pooled AUCs, all frame rows."""
+    from tracker.eval.metrics import auc_vocap
+    per, pooled, all_rows, cpu, regs = {}, {"add": [], "adds": []}, [], 0.0, []
+    stats: dict = {}
+    for rec in recs:
+        model, rows, meta, info = track_sequence(rec, factory, init=init, pace=pace, check_scores=check,
+                                                 refiner=refiner)
+        s = score_rows(rows, model, meta)
+        s.update({k: v for k, v in info.items() if k in ("register_s", "register_add_mm")})
+        per[model.name] = s
+        for k, v in info.get("tracker_stats", {}).items():
+            stats[k] = stats.get(k, 0) + v
+        seen = [r for r in rows if r["visible_px"] >= 200]
+        pooled["add"] += [r["add"] if r["state"] == "TRACKING" else np.inf for r in seen]
+        pooled["adds"] += [r["adds"] if r["state"] == "TRACKING" else np.inf for r in seen]
+        all_rows += rows
+        cpu += info["cpu_s"]
+        if "register_s" in info:
+            regs.append(info["register_s"])
+    out = {"add_auc": float(auc_vocap(pooled["add"])), "adds_auc": float(auc_vocap(pooled["adds"])),
+           "recovery_frames_max": int(max((max(v["recovery_frames"], default=0) for v in per.values()), default=0)),
+           "false_reacquisitions": int(sum(v["false_reacquisitions"] for v in per.values())),
+           "tracking_wrong_frames": int(sum(v["tracking_wrong_frames"] for v in per.values())),
+           "per_object": per, "tracker_stats": stats}
+    if regs:
+        out["register_s_median"] = float(np.median(regs))
+    sp = _speed(all_rows)
+    sp["cpu_ms_per_frame"] = cpu * 1e3 / max(len(all_rows), 1)
+    return out, all_rows, sp
+
+
+def _speed(rows) -> dict:
+    lat = [r["latency_ms"] for r in rows]
+    states = {}
+    for r in rows:
+        for k, v in r["stages"].items():
+            states.setdefault(k, []).append(v)
+    lost = [r["latency_ms"] for r in rows if r["state"] == "LOST" or r["was"] == "LOST"]
+    return {"latency_ms": dict(latency(lat), max=float(max(lat)) if lat else float("nan")),
+            "latency_ms_lost_frames": dict(latency(lost), max=float(max(lost)) if lost else float("nan")),
+            "stages_ms": {k: {"p50": latency(v)["p50"], "p99": latency(v)["p99"], "max": float(max(v)),
+                              "frames": len(v)} for k, v in sorted(states.items())},
+            "frames": len(rows)}
+
+
 def run(args) -> int:
+    from dataclasses import replace
     from tracker.pipeline import Pipeline, PipelineConfig, SinkConfig
     from tracker.refiner import Refiner
     from tracker.sim import resolve
+    from tracker.threads import pin_threads
     from tracker.track import Tracker, TrackerConfig
+    pinned = pin_threads()
     refiner = None if args.no_refiner else Refiner()
     tcfg = TrackerConfig(use_refiner=refiner is not None)
-    results: dict = {"accuracy": {"per_object": {}}, "peer_icp": {"per_object": {}}}
-    if refiner is not None:
-        results["ablation_no_refiner"] = {"per_object": {}}
-    abl_all = {"add": [], "adds": []}
-    recs = []
-    for i, name in enumerate(OBJECTS[: args.objects]):
-        recs.append(resolve(spec_for(name, args.frames, seed=100 + i)))
-    ours_all, icp_all = {"add": [], "adds": []}, {"add": [], "adds": []}
-    lat = []
-    for rec in recs:
-        model, rows, meta = track_sequence(rec, lambda m: Tracker(m, refiner, tcfg))
-        s = score_rows(rows, model, meta)
-        results["accuracy"]["per_object"][model.name] = s
-        lat += [r["latency_ms"] for r in rows]
-        model_p, rows_p, _ = track_sequence(rec, IcpTracker)
-        sp = score_rows(rows_p, model_p, meta)
-        results["peer_icp"]["per_object"][model.name] = sp
-        pairs = [(ours_all, rows), (icp_all, rows_p)]
-        if refiner is not None:
-            _, rows_a, _ = track_sequence(rec, lambda m: Tracker(m, None, TrackerConfig(use_refiner=False)))
-            results["ablation_no_refiner"]["per_object"][model.name] = score_rows(rows_a, model, meta)
-            pairs.append((abl_all, rows_a))
-        for acc, rr in pairs:
-            seen = [r for r in rr if r["visible_px"] >= 200]
-            acc["add"] += [r["add"] if r["state"] == "TRACKING" else np.inf for r in seen]
-            acc["adds"] += [r["adds"] if r["state"] == "TRACKING" else np.inf for r in seen]
-    from tracker.eval.metrics import auc_vocap
-    for key, acc in (("accuracy", ours_all), ("peer_icp", icp_all), ("ablation_no_refiner", abl_all)):
-        if key not in results:
-            continue
-        per = results[key]["per_object"]
-        results[key]["add_auc"] = float(auc_vocap(acc["add"]))
-        results[key]["adds_auc"] = float(auc_vocap(acc["adds"]))
-        results[key]["recovery_frames_max"] = int(max((max(v["recovery_frames"], default=0) for v in per.values()),
-                                                      default=0))
-    # speed inside the pipeline, frame arrival to pose out, on the first sequence
+    dense = replace(tcfg, polish="dense", score="dense")
+    pace = not args.no_pace
+    recs = [resolve(spec_for(name, args.frames, seed=100 + i)) for i, name in enumerate(OBJECTS[: args.objects])]
+    results: dict = {}
+    acc, rows, speed = _case(recs, lambda m: Tracker(m, refiner, tcfg), None, "register", pace, check=tcfg)
+    acc["score_agreement"] = agreement(rows, tcfg)
+    results["accuracy"] = acc
+    results["speed"] = speed
+    abl, _, speed_d = _case(recs, lambda m: Tracker(m, refiner, dense), None, "register", pace)
+    abl["speed"] = speed_d
+    results["ablation_dense"] = abl
+    if not args.no_gt_init:
+        g, _, _ = _case(recs, lambda m: Tracker(m, refiner, tcfg), None, "gt", pace)
+        results["accuracy_gt_init"] = g
+    p, _, speed_p = _case(recs, IcpTracker, None, "gt", False)
+    p["speed"] = {"latency_ms": speed_p["latency_ms"], "cpu_ms_per_frame": speed_p["cpu_ms_per_frame"]}
+    results["peer_icp"] = p
+    # the whole pipeline (frame arrival to pose out, sinks included) on the first sequence, in real time
     out = Path(os.environ.get("ANY6D_BENCH_OUT", "out/bench"))
-    cfg = PipelineConfig(source=f"replay:{recs[0]}", model=None, shape=f"cad:{recs[0] / 'object.glb'}", mask="recording",
-                         save_model=None, progress=False, tracker=tcfg,
+    cfg = PipelineConfig(source=f"replay:{recs[0]}", realtime=True, model=None, shape=f"cad:{recs[0] / 'object.glb'}",
+                         mask="recording", save_model=None, progress=False, tracker=tcfg,
                          sinks=SinkConfig(pose_log=str(out / "track_poses.jsonl"), video=None, zenoh=False))
     rss0 = _rss_mb()
-    pipe = Pipeline(cfg, refiner=refiner)
-    st = pipe.run()
-    stages = {k: latency(v) for k, v in st.stages_ms.items()}
-    results["speed"] = {"latency_ms": latency(st.latencies_ms[1:]), "rss_mb": _rss_mb(), "rss_mb_before": rss0,
-                        "stages_ms": {k: {"p50": v["p50"], "p99": v["p99"]} for k, v in stages.items()},
-                        "frames": st.frames, "tracker_only_latency_ms": latency(lat)}
+    st = Pipeline(cfg, refiner=refiner).run()
+    results["speed"]["pipeline_realtime"] = {
+        "latency_ms": dict(latency(st.latencies_ms), max=float(max(st.latencies_ms, default=float("nan")))),
+        "frames": st.frames, "dropped_after_registration": st.dropped - st.dropped_at_register,
+        "published_fraction": st.published_fraction(), "register_s": st.register_s,
+        "stages_ms": {k: {"p50": latency(v)["p50"], "p99": latency(v)["p99"]} for k, v in st.stages_ms.items()}}
+    results["speed"]["rss_mb"] = _rss_mb()
+    results["speed"]["rss_mb_before"] = rss0
     if args.soak:
         results["soak"] = soak(recs[0], tcfg, refiner, args.soak_frames, out)
     emit("track", {"objects": list(OBJECTS[: args.objects]), "frames": args.frames, "profile": "mixed (smooth, fast "
                    "up to 0.5 m/s and 180 deg/s, smooth, partial exit), 2 hand/gripper passes, one 30-frame full "
-                   "occlusion, lighting change, stereo depth noise", "init": "GT pose at frame 0",
-                   "refiner": refiner is not None, "scored_frames": "object visible >= 200 px; LOST frames count "
-                   "as misses", "resolution": "640x480"}, results, args.json_path)
+                   "occlusion, lighting change, stereo depth noise",
+                   "init": "registration on frame 0's mask (cad: of the recording's mesh); accuracy_gt_init: GT pose",
+                   "paced": "frames handed over at the camera rate (30 fps), never dropped" if pace else "no",
+                   "tracker": {"polish": tcfg.polish, "score": tcfg.score, "recovery": tcfg.recovery},
+                   "threads": pinned, "refiner": refiner is not None,
+                   "scored_frames": "object visible >= 200 px; LOST frames count as misses",
+                   "recovery_frames": "from the first frame >= 30% of the silhouette is visible after a full "
+                   "occlusion to the first TRACKING frame within 0.1 d", "resolution": "640x480"},
+         results, args.json_path)
     return 0
 
 

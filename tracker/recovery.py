@@ -1,0 +1,250 @@
+"""Re-acquisition off the frame loop: where the object can be, and a worker thread that searches there.
+
+While a tracker is LOST its frame loop only hands the newest frame to a `RecoveryWorker` and keeps
+publishing LOST; the worker searches that frame and posts its best pose, tagged with the generation
+of the loss it belongs to, so a result can never land on a later loss, another object or model.
+
+Hypotheses come from where the object can be (`hypothesis_centres`):
+- the last believed position, and where the last velocity would have carried it;
+- object-sized depth segments (support plane removed, split at depth jumps), nearest those first;
+- image regions whose colour histogram matches the model's rendered appearance (back-projection).
+At each centre: the last rotation, turns of it about the viewing ray, and a set of viewpoints.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from tracker.geometry import make_T, rotvec_to_mat
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Job:
+    """One search: a frame, what the tracker last believed, and the loss it serves."""
+
+    generation: int
+    rgb: np.ndarray
+    depth: np.ndarray
+    K: np.ndarray
+    stamp_ns: int
+    index: int
+    T_last: np.ndarray
+    velocity: np.ndarray | None   # 6-vector per second (rotation vector, translation) or None
+    lost_s: float
+    round: int
+
+
+@dataclass(frozen=True)
+class Result:
+    generation: int
+    T: np.ndarray
+    confidence: float
+    stamp_ns: int
+    index: int
+    hypotheses: int
+    search_ms: float
+
+
+class RecoveryWorker:
+    """A thread that runs `search(job, stop_event) -> Result | None` on the newest submitted job.
+
+    `submit` never blocks (a pending job is replaced by the newer one); `poll(generation)` returns the
+    latest result of that generation once. `close()` stops the thread and joins it."""
+
+    def __init__(self, search, name: str = "any6d-recovery"):
+        self._search = search
+        self._cv = threading.Condition()
+        self._job: Job | None = None
+        self._result: Result | None = None
+        self._stop = threading.Event()
+        self._busy = False
+        self.searches = 0
+        self.errors = 0
+        self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
+        self._thread.start()
+
+    def submit(self, job: Job) -> None:
+        with self._cv:
+            self._job = job
+            self._cv.notify()
+
+    def poll(self, generation: int) -> Result | None:
+        with self._cv:
+            r = self._result
+            if r is not None and r.generation == generation:
+                self._result = None
+                return r
+            if r is not None and r.generation != generation:
+                self._result = None   # stale: a previous loss, never applied
+            return None
+
+    def cancel(self) -> None:
+        """Drop the pending job and any result (the tracker is tracking again, or was re-initialised)."""
+        with self._cv:
+            self._job = None
+            self._result = None
+
+    def idle(self) -> bool:
+        with self._cv:
+            return self._job is None and not self._busy
+
+    def wait_idle(self, timeout: float = 30.0) -> bool:
+        """Block until no job is pending or running (offline evaluation and tests)."""
+        with self._cv:
+            return self._cv.wait_for(lambda: self._job is None and not self._busy, timeout)
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def close(self, timeout: float = 10.0) -> None:
+        self._stop.set()
+        with self._cv:
+            self._job = None
+            self._cv.notify_all()
+        if self._thread.is_alive() and threading.current_thread() is not self._thread:
+            self._thread.join(timeout)
+            if self._thread.is_alive():
+                log.error("recovery worker did not stop within %.0f s", timeout)
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            with self._cv:
+                self._cv.wait_for(lambda: self._job is not None or self._stop.is_set())
+                if self._stop.is_set():
+                    break
+                job, self._job = self._job, None
+                self._busy = True
+            try:
+                res = self._search(job, self._stop)
+            except Exception:  # a failed search must not kill recovery for the rest of the stream
+                self.errors += 1
+                log.exception("recovery search failed on frame %d", job.index)
+                res = None
+            with self._cv:
+                self._busy = False
+                self.searches += 1
+                if res is not None and not self._stop.is_set():
+                    self._result = res
+                self._cv.notify_all()
+
+
+# ------------------------------------------------------------------------------------- hypotheses
+
+@dataclass(frozen=True)
+class Appearance:
+    """The model's rendered colour, as a hue-saturation histogram for back-projection."""
+
+    hist: np.ndarray      # 30 x 32 float32, normalised to 0..255
+    usable: bool          # a grey or dark model has no colour to look for
+
+    @classmethod
+    def from_rgb(cls, rgb_pts: np.ndarray) -> "Appearance":
+        px = np.clip(rgb_pts.reshape(-1, 1, 3), 0, 255).astype(np.uint8)
+        hsv = cv2.cvtColor(px, cv2.COLOR_RGB2HSV)
+        hist = cv2.calcHist([hsv], [0, 1], None, [30, 32], [0, 180, 0, 256])
+        sat = float(np.median(hsv[:, 0, 1]))
+        cv2.normalize(hist, hist, 0, 255, cv2.NORM_MINMAX)
+        return cls(hist.astype(np.float32), sat > 40)
+
+
+def colour_regions(rgb: np.ndarray, depth: np.ndarray, app: Appearance, obj_px: float, keep: int = 2,
+                   step: int = 4) -> list[tuple[float, float, float]]:
+    """(u, v, strength) of image regions, object-sized, whose colours the model's histogram explains."""
+    if not app.usable:
+        return []
+    small = rgb[::step, ::step]
+    hsv = cv2.cvtColor(np.ascontiguousarray(small), cv2.COLOR_RGB2HSV)
+    bp = cv2.calcBackProject([hsv], [0, 1], app.hist, [0, 180, 0, 256], 1).astype(np.float32)
+    bp[depth[::step, ::step] <= 0] = 0
+    k = max(3, int(obj_px / step * 0.6)) | 1
+    blur = cv2.boxFilter(bp, -1, (k, k))
+    out = []
+    for _ in range(keep):
+        _, mx, _, (x, y) = cv2.minMaxLoc(blur)
+        if mx < 40:      # less than ~1/6 of the window looks like the model
+            break
+        out.append((x * step + step / 2, y * step + step / 2, mx / 255.0))
+        cv2.rectangle(blur, (x - k, y - k), (x + k, y + k), 0, -1)
+    return out
+
+
+def depth_segments(depth: np.ndarray, K: np.ndarray, diameter: float, seed: int, step: int = 2):
+    """(u, v, z) of object-sized depth segments, on a subsampled image (support plane removed)."""
+    from tracker.masks import MaskError, _surface_without_plane
+    d = np.ascontiguousarray(depth[::step, ::step])
+    Ks = K.copy()
+    Ks[:2] /= step
+    h, w = d.shape
+    try:
+        allowed = _surface_without_plane(d, Ks, np.ones((h, w), bool), seed=seed)
+    except MaskError:
+        return []
+    n, lab, stats, cent = cv2.connectedComponentsWithStats(allowed.astype(np.uint8), connectivity=4)
+    out = []
+    for k in range(1, n):
+        area = stats[k, cv2.CC_STAT_AREA]
+        if area < 12:
+            continue
+        x0, y0, bw, bh = stats[k, :4]
+        sub = d[y0:y0 + bh, x0:x0 + bw][lab[y0:y0 + bh, x0:x0 + bw] == k]
+        z = float(np.median(sub))
+        expect = np.pi * (0.5 * diameter * Ks[0, 0] / z) ** 2
+        if not (0.08 * expect <= area <= 2.0 * expect):
+            continue
+        out.append((cent[k][0] * step + (step - 1) / 2, cent[k][1] * step + (step - 1) / 2, z))
+    return out
+
+
+def _ray_point(K: np.ndarray, u: float, v: float, z: float) -> np.ndarray:
+    return (np.linalg.inv(K) @ np.array([u, v, 1.0])) * z
+
+
+def hypothesis_centres(job: Job, diameter: float, radius: float, app: Appearance | None,
+                       max_centres: int = 5, wide: bool = True) -> list[np.ndarray]:
+    """Object centres (camera frame) worth trying, most plausible first: the last position and where
+    the velocity carries it, then depth segments and colour regions ranked by distance to those."""
+    K = job.K
+    c_last = job.T_last[:3, 3]
+    preds = [c_last]
+    if job.velocity is not None:
+        dt = min(job.lost_s, 1.0)
+        preds.append(c_last + job.velocity[3:] * dt)
+    if not wide:
+        return preds
+
+    def dist(c):
+        return min(np.linalg.norm(c - p) for p in preds)
+    found = []
+    for u, v, z in depth_segments(job.depth, K, diameter, seed=job.round):
+        found.append(_ray_point(K, u, v, z + radius * 0.5))
+    if app is not None:
+        z_ref = max(float(c_last[2]), 0.1)
+        obj_px = diameter * K[0, 0] / z_ref
+        for u, v, _ in colour_regions(job.rgb, job.depth, app, obj_px):
+            ui, vi = int(round(u)), int(round(v))
+            win = job.depth[max(vi - 4, 0):vi + 5, max(ui - 4, 0):ui + 5]
+            win = win[win > 0]
+            if len(win):
+                found.append(_ray_point(K, u, v, float(np.median(win)) + radius * 0.5))
+    found.sort(key=dist)
+    out = list(preds)
+    for c in found:
+        if all(np.linalg.norm(c - o) > 0.3 * diameter for o in out):
+            out.append(c)
+    return out[:max_centres]
+
+
+def rotations_at(c: np.ndarray, R_last: np.ndarray, views: list[np.ndarray], turns: int = 4) -> list[np.ndarray]:
+    """Poses at centre c: the last rotation, its turns about the viewing ray, and the viewpoint set."""
+    ray = c / max(np.linalg.norm(c), 1e-9)
+    out = [make_T(rotvec_to_mat(ray * a) @ R_last, c) for a in np.linspace(0, 2 * np.pi, turns, endpoint=False)] \
+        if turns else []
+    out += [make_T(R, c) for R in views]
+    return out

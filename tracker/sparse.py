@@ -1,0 +1,434 @@
+"""Sparse polish and sparse confidence: a fixed budget of model points per viewpoint, nothing rendered per frame.
+
+At model setup a view sphere (geodesic directions around the object, as ICG / M3T keep it) is rendered
+once; for each view we keep a few hundred surface points with normals and albedo, and the silhouette's
+contour points with their outward directions, all in the object frame. Each frame takes the view
+closest to the predicted viewing direction and works on those points only:
+- depth: projective point-to-plane residuals against the observed depth (Huber, shrinking gate);
+- contour: along each contour point's projected normal, the observed depth edge (object -> background)
+  gives a residual in pixels;
+- photometric: the albedo on the model's main colour axis against the observed image on the same axis,
+  with a per-frame gain and offset fitted on the points (lighting does not matter).
+A few Gauss-Newton iterations over all three. `sparse_score` builds the dense score's formula
+(tracker/score.py) from the same points, so one absolute number can still say "lost".
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from tracker.render import Renderer, default_renderer
+
+_GREY = np.array([0.299, 0.587, 0.114])
+
+
+@dataclass(frozen=True)
+class SparseConfig:
+    subdivisions: int = 2          # icosphere level of the view sphere: 2 -> 162 views (~15 deg apart)
+    n_surface: int = 240
+    n_contour: int = 80
+    view_px: int = 128             # resolution of the setup renderings
+    iterations: int = 4
+    gate_frac: float = 0.12        # first depth gate, fraction of the diameter
+    gate_min_m: float = 0.01
+    huber_m: float = 0.004
+    contour_weight: float = 0.4    # share of the contour rows against the depth rows
+    contour_px: int = 12           # search half-length along a contour normal, full-resolution pixels
+    colour_weight: float = 0.3
+    photo_huber: float = 0.6       # in units of the observed texture's standard deviation
+    photo_scale_m: float = 0.003   # metres of depth residual worth one standard deviation of texture
+    # score (mirrors tracker/score.py ScoreConfig)
+    tau_frac: float = 0.03
+    tau_min_m: float = 0.006
+    full_visibility: float = 0.5
+    score_crop_scale: float = 1.3  # the dense score's crop: sets the pixel scale of its normals and ring
+    score_S: int = 64
+
+
+@dataclass(frozen=True)
+class ViewSphere:
+    """Per viewpoint v (unit vector object -> camera, object frame): sampled points, normals, albedo, and
+    contour points with outward directions. Arrays are V x n x 3 (a view with fewer points repeats some)."""
+
+    dirs: np.ndarray        # V,3
+    pts: np.ndarray         # V,n,3
+    nrm: np.ndarray         # V,n,3
+    albedo: np.ndarray      # V,n (grey, 0..255)
+    colour: np.ndarray      # V,n (main colour axis value)
+    rgb: np.ndarray         # V,n,3 albedo
+    c_pts: np.ndarray       # V,m,3
+    c_dir: np.ndarray       # V,m,3 outward contour direction (object frame, perpendicular to the view ray)
+    axis: np.ndarray        # 3: the model's main colour axis (RGB)
+    textured: bool
+    centre: np.ndarray      # 3: object-frame box centre
+
+    def view(self, T: np.ndarray) -> int:
+        """Index of the view closest to the direction from the object to the camera at pose T."""
+        c = T[:3, :3] @ self.centre + T[:3, 3]
+        v = -(T[:3, :3].T @ c)
+        v /= max(np.linalg.norm(v), 1e-12)
+        return int(np.argmax(self.dirs @ v))
+
+
+_SPHERES: dict[int, tuple[object, SparseConfig, ViewSphere]] = {}
+
+
+def view_sphere(model, cfg: SparseConfig = SparseConfig(), renderer: Renderer | None = None) -> ViewSphere:
+    """The model's view sphere, built once per mesh (and config) and cached."""
+    mesh = getattr(model, "mesh", model)
+    hit = _SPHERES.get(id(mesh))
+    if hit is not None and hit[0] is mesh and hit[1] == cfg:
+        return hit[2]
+    vs = build_view_sphere(mesh, cfg, renderer)
+    if len(_SPHERES) > 32:
+        _SPHERES.clear()
+    _SPHERES[id(mesh)] = (mesh, cfg, vs)
+    return vs
+
+
+def build_view_sphere(mesh, cfg: SparseConfig = SparseConfig(), renderer: Renderer | None = None) -> ViewSphere:
+    import trimesh
+    renderer = renderer or default_renderer()
+    dirs = np.asarray(trimesh.creation.icosphere(subdivisions=cfg.subdivisions).vertices, np.float64)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    centre = np.asarray(mesh.bounds.mean(axis=0), np.float64)
+    diam = float(np.linalg.norm(mesh.extents))
+    dist = 3.0 * diam
+    S = cfg.view_px
+    f = S / (1.2 * diam / dist)
+    K = np.array([[f, 0, (S - 1) / 2], [0, f, (S - 1) / 2], [0, 0, 1.0]])
+    Ts = []
+    for v in dirs:
+        z = -v
+        up = np.array([0.0, 0.0, 1.0]) if abs(z[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+        x = np.cross(up, z)
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        R = np.stack([x, y, z])           # rows: camera axes in the object frame
+        Ts.append(np.block([[R, (np.array([0, 0, dist]) - R @ centre)[:, None]], [np.zeros((1, 3)), np.ones((1, 1))]]))
+    Ts = np.stack(Ts)
+    ren = renderer.render(mesh, Ts, K, size=(S, S), image_size=(S, S), shade=False)
+    rng = np.random.default_rng(0)
+    n, m = cfg.n_surface, cfg.n_contour
+    V = len(dirs)
+    pts = np.zeros((V, n, 3)); nrm = np.zeros((V, n, 3)); rgb = np.zeros((V, n, 3))
+    c_pts = np.zeros((V, m, 3)); c_dir = np.zeros((V, m, 3))
+    for i in range(V):
+        R, t = Ts[i, :3, :3], Ts[i, :3, 3]
+        mk = ren.mask[i]
+        ys, xs = np.nonzero(mk)
+        if len(xs) == 0:
+            continue
+        sel = rng.choice(len(xs), n, replace=len(xs) < n)
+        p_cam = ren.xyz[i][ys[sel], xs[sel]].astype(np.float64)
+        pts[i] = (p_cam - t) @ R
+        nrm[i] = ren.normals[i][ys[sel], xs[sel]].astype(np.float64) @ R
+        rgb[i] = ren.rgb[i][ys[sel], xs[sel]]
+        # contour: mask pixels next to the outside, outward direction from the distance field's gradient
+        m8 = mk.astype(np.uint8)
+        edge = mk & ~(cv2.erode(m8, np.ones((3, 3), np.uint8)) > 0)
+        dt = cv2.distanceTransform(m8, cv2.DIST_L2, 3)
+        gx = cv2.Sobel(dt, cv2.CV_32F, 1, 0, ksize=3)
+        gy = cv2.Sobel(dt, cv2.CV_32F, 0, 1, ksize=3)
+        ey, ex = np.nonzero(edge)
+        g = -np.stack([gx[ey, ex], gy[ey, ex]], 1)      # outward = down the distance field
+        gn = np.linalg.norm(g, axis=1)
+        ok = gn > 1e-6
+        ey, ex, g = ey[ok], ex[ok], g[ok] / gn[ok, None]
+        if len(ex) == 0:
+            continue
+        sel = rng.choice(len(ex), m, replace=len(ex) < m)
+        cp = ren.xyz[i][ey[sel], ex[sel]].astype(np.float64)
+        d_cam = np.concatenate([g[sel], np.zeros((len(sel), 1))], 1)   # image-plane direction, camera frame
+        # make it perpendicular to the viewing ray of the point
+        ray = cp / np.linalg.norm(cp, axis=1, keepdims=True)
+        d_cam -= ray * np.sum(d_cam * ray, axis=1, keepdims=True)
+        d_cam /= np.maximum(np.linalg.norm(d_cam, axis=1, keepdims=True), 1e-12)
+        c_pts[i] = (cp - t) @ R
+        c_dir[i] = d_cam @ R
+    allrgb = rgb.reshape(-1, 3)
+    mu = allrgb.mean(axis=0)
+    w, vec = np.linalg.eigh(np.cov((allrgb - mu).T))
+    axis = vec[:, -1] * np.sign(vec[:, -1].sum() or 1.0)
+    grey = rgb @ _GREY
+    return ViewSphere(dirs, pts, nrm, grey, (rgb - mu) @ axis, rgb.astype(np.float32), c_pts, c_dir, axis,
+                      bool(np.sqrt(max(w[-1], 0.0)) >= 4.0), centre)
+
+
+@dataclass(frozen=True)
+class SparseResult:
+    T: np.ndarray
+    view: int
+    iterations: int
+    inlier_fraction: float
+
+
+def _project(p: np.ndarray, K: np.ndarray):
+    z = np.maximum(p[:, 2], 1e-4)
+    return K[0, 0] * p[:, 0] / z + K[0, 2], K[1, 1] * p[:, 1] / z + K[1, 2], z
+
+
+def _lookup(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest-pixel values (0 outside) and the inside mask."""
+    h, w = img.shape[:2]
+    ui = (u + 0.5).astype(np.int64)       # u > -0.5 rounds to its pixel; the mask drops the rest
+    vi = (v + 0.5).astype(np.int64)
+    ok = (u > -0.5) & (ui < w) & (v > -0.5) & (vi < h)
+    idx = np.where(ok, vi * w + ui, 0)
+    out = img.reshape((h * w,) + img.shape[2:])[idx]
+    out[~ok] = 0
+    return out, ok
+
+
+class _Texture:
+    """The observed image on the model's colour axis, blurred, with gradients, in a box around the object."""
+
+    def __init__(self, rgb: np.ndarray, axis: np.ndarray, box):
+        x0, y0, x1, y1 = box
+        crop = rgb[y0:y1, x0:x1]
+        # big silhouettes: half resolution is still finer than the points are spaced
+        self.f = 0.5 if min(x1 - x0, y1 - y0) > 160 else 1.0
+        if self.f != 1.0:
+            crop = cv2.resize(crop, None, fx=self.f, fy=self.f, interpolation=cv2.INTER_AREA)
+        img = cv2.transform(crop.astype(np.float32), axis.astype(np.float32)[None])
+        img = cv2.GaussianBlur(img, (5, 5), 1.0)
+        gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3) * np.float32(self.f / 8.0)
+        gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3) * np.float32(self.f / 8.0)
+        self.stack = cv2.merge([img, gx, gy])
+        self.x0, self.y0 = x0, y0
+
+    def sample(self, u, v):
+        uu = ((u - self.x0 + 0.5) * self.f - 0.5).astype(np.float32)[:, None]
+        vv = ((v - self.y0 + 0.5) * self.f - 0.5).astype(np.float32)[:, None]
+        f = cv2.remap(self.stack, uu, vv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[:, 0].astype(np.float64)
+        h, w = self.stack.shape[:2]
+        ok = (uu[:, 0] > 0) & (uu[:, 0] < w - 1) & (vv[:, 0] > 0) & (vv[:, 0] < h - 1)
+        return f[:, 0], f[:, 1], f[:, 2], ok
+
+
+def _box(u, v, w, h, margin):
+    x0 = int(max(0, np.floor(u.min()) - margin)); x1 = int(min(w, np.ceil(u.max()) + margin + 1))
+    y0 = int(max(0, np.floor(v.min()) - margin)); y1 = int(min(h, np.ceil(v.max()) + margin + 1))
+    return x0, y0, max(x1, x0 + 8), max(y1, y0 + 8)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
+def _image_rows(p: np.ndarray, z: np.ndarray, K: np.ndarray, gu: np.ndarray, gv: np.ndarray) -> np.ndarray:
+    """Rows d(gu * u + gv * v)/d(w, tau) for camera points p under p' = p + w x p + tau (N x 6)."""
+    gp = np.empty_like(p)
+    a, b = gu * K[0, 0] / z, gv * K[1, 1] / z
+    gp[:, 0] = a
+    gp[:, 1] = b
+    gp[:, 2] = -(a * p[:, 0] + b * p[:, 1]) / z
+    return np.concatenate([_cross(p, gp), gp], axis=1)
+
+
+def _update(T: np.ndarray, xi: np.ndarray) -> np.ndarray:
+    dR = cv2.Rodrigues(xi[:3].reshape(3, 1))[0]
+    out = np.eye(4)
+    out[:3, :3] = dR @ T[:3, :3]
+    out[:3, 3] = dR @ T[:3, 3] + xi[3:]
+    return out
+
+
+def _contour_edges(depth, u, v, du2, dv2, z, L: int, tol: float):
+    """Signed position (pixels along the outward normal) of the observed object->background depth edge for
+    each contour point, or NaN where the line shows no clean edge (occluded, no object, no background)."""
+    k = np.arange(-L, L + 1, dtype=np.float64)
+    uu = u[:, None] + du2[:, None] * k[None]
+    vv = v[:, None] + dv2[:, None] * k[None]
+    d, inside = _lookup(depth, uu.ravel(), vv.ravel())
+    d = d.reshape(uu.shape).astype(np.float64)
+    inside = inside.reshape(uu.shape)
+    zc = z[:, None]
+    on = inside & (d > 0) & (np.abs(d - zc) < tol)
+    front = inside & (d > 0) & (d < zc - tol)
+    off = inside & ~on & ~front           # background or no return (shadow bands sit beside edges)
+    # the edge nearest the predicted contour: an 'on' sample followed by an 'off' one
+    trans = on[:, :-1] & off[:, 1:]
+    pos = np.where(trans, np.abs(k[:-1] + 0.5)[None], np.inf)
+    j = np.argmin(pos, axis=1)
+    found = np.isfinite(pos[np.arange(len(j)), j])
+    e = k[j] + 0.5
+    # an occluder between the edge and the prediction makes the edge untrustworthy
+    occl = (front & (np.abs(k)[None] <= np.abs(e)[:, None] + 1)).any(axis=1)
+    return np.where(found & ~occl, e, np.nan)
+
+
+def sparse_polish(model, depth: np.ndarray, K: np.ndarray, T_init: np.ndarray, cfg: SparseConfig = SparseConfig(),
+                  rgb: np.ndarray | None = None, vs: ViewSphere | None = None, iterations: int | None = None
+                  ) -> SparseResult:
+    """Gauss-Newton on depth, contour and photometric residuals of the closest view's points."""
+    vs = vs or view_sphere(model, cfg)
+    diam = model.diameter
+    T = np.array(T_init, dtype=np.float64, copy=True)
+    h, w = depth.shape
+    gate = max(cfg.gate_frac * diam, cfg.gate_min_m)
+    tex = None
+    it = 0
+    inl = 0.0
+    view = vs.view(T)
+    for it in range(1, (iterations or cfg.iterations) + 1):
+        R, t = T[:3, :3], T[:3, 3]
+        view = vs.view(T)
+        p = vs.pts[view] @ R.T + t
+        nrm = vs.nrm[view] @ R.T
+        u, v, z = _project(p, K)
+        d, ok = _lookup(depth, u, v)
+        d = d.astype(np.float64)
+        ok &= d > 0
+        diff = d - z
+        ok &= np.abs(diff) < gate
+        if ok.sum() < 15:
+            break
+        inl = float(ok.mean())
+        # observed point on the ray of the model point (projective association)
+        q = p[ok] * (d[ok] / z[ok])[:, None]
+        s, nn = p[ok], nrm[ok]
+        r = np.einsum("ij,ij->i", q - s, nn)
+        wd = np.where(np.abs(r) < cfg.huber_m, 1.0, cfg.huber_m / np.maximum(np.abs(r), 1e-12))
+        J = np.concatenate([_cross(s, nn), nn], axis=1)
+        Jw = J * wd[:, None]
+        H = Jw.T @ J + 1e-9 * np.eye(6)
+        g = Jw.T @ r
+        wsum = wd.sum()
+        # contour rows: pixel residual along the projected outward normal
+        if cfg.contour_weight > 0:
+            cp = vs.c_pts[view] @ R.T + t
+            cd = vs.c_dir[view] @ R.T
+            cu, cv_, cz = _project(cp, K)
+            eu, ev, _ = _project(cp + cd * (0.01 * diam), K)
+            n2 = np.stack([eu - cu, ev - cv_], 1)
+            n2 /= np.maximum(np.linalg.norm(n2, axis=1, keepdims=True), 1e-9)
+            e = _contour_edges(depth, cu, cv_, n2[:, 0], n2[:, 1], cz, cfg.contour_px, max(0.15 * diam, 0.02))
+            good = np.isfinite(e)
+            if good.sum() >= 8:
+                cpg, czg, n2g = cp[good], cz[good], n2[good]
+                Jc = _image_rows(cpg, czg, K, n2g[:, 0], n2g[:, 1])   # d(pixel along the normal)/dxi
+                rc = e[good]
+                wc = np.where(np.abs(rc) < 2.0, 1.0, 2.0 / np.abs(rc))
+                # balance: pixels to metres at the object's depth, then the share of the depth rows
+                scale = float(np.median(czg)) / K[0, 0]
+                wc = wc * cfg.contour_weight * wsum / max(wc.sum(), 1e-9)
+                Jcs = Jc * scale
+                H += (Jcs * wc[:, None]).T @ Jcs
+                g += (Jcs * wc[:, None]).T @ (rc * scale)
+        if rgb is not None and vs.textured and cfg.colour_weight > 0:
+            if tex is None:
+                tex = _Texture(rgb, vs.axis, _box(u, v, w, h, 12))
+            I, gx, gy, okp = tex.sample(u, v)
+            sel = ok & okp
+            if sel.sum() >= 15:
+                ref = vs.colour[view][sel]
+                Is = I[sel]
+                rc_, ic_ = ref - ref.mean(), Is - Is.mean()
+                gain = float(rc_ @ ic_) / max(float(rc_ @ rc_), 1e-9)   # observed = gain * albedo + offset
+                sd = float(np.sqrt(ic_ @ ic_ / len(ic_))) + 1e-6
+                rp = (gain * rc_ - ic_) / sd
+                Jp = _image_rows(p[sel], z[sel], K, gx[sel] / sd, gy[sel] / sd) * cfg.photo_scale_m
+                wp = np.where(np.abs(rp) < cfg.photo_huber, 1.0, cfg.photo_huber / np.maximum(np.abs(rp), 1e-9))
+                wp = wp * cfg.colour_weight * wsum / max(wp.sum(), 1e-9)
+                H += (Jp * wp[:, None]).T @ Jp
+                g += (Jp * wp[:, None]).T @ (rp * cfg.photo_scale_m)
+        xi = np.linalg.solve(H, g)
+        T = _update(T, xi)
+        gate = max(gate * 0.6, cfg.gate_min_m)
+        if np.linalg.norm(xi[:3]) < 2e-4 and np.linalg.norm(xi[3:]) < 1e-4:
+            break
+    return SparseResult(T, view, it, inl)
+
+
+@dataclass(frozen=True)
+class SparseScore:
+    confidence: float
+    depth_ratio: float
+    visibility: float
+    normal: float
+    colour: float
+    separation: float
+    points: int
+    consistent: int
+
+
+def sparse_score(model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np.ndarray,
+                 cfg: SparseConfig = SparseConfig(), vs: ViewSphere | None = None) -> SparseScore:
+    """The dense score's formula (tracker/score.py) on the closest view's points."""
+    vs = vs or view_sphere(model, cfg)
+    diam = model.diameter
+    tau = max(cfg.tau_frac * diam, cfg.tau_min_m)
+    h, w = depth.shape
+    R, t = T[:3, :3], T[:3, 3]
+    view = vs.view(T)
+    p = vs.pts[view] @ R.T + t
+    u, v, z = _project(p, K)
+    inside = (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1) & (p[:, 2] > 0)
+    n_ren = int(inside.sum())
+    zero = SparseScore(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, n_ren, 0)
+    if n_ren < 10 or t[2] <= 0:
+        return zero
+    d, ok = _lookup(depth, u, v)
+    d = d.astype(np.float64)
+    both = inside & ok & (d > 0)
+    diff = d - z
+    con = both & (np.abs(diff) < tau)
+    contra = both & (diff >= tau)
+    n_con, n_contra = int(con.sum()), int(contra.sum())
+    depth_ratio = n_con / (n_con + n_contra + 1.0)
+    visibility = min(1.0, n_con / (cfg.full_visibility * n_ren))
+    if n_con < 5:
+        return SparseScore(0.0, depth_ratio, visibility, 0.0, 0.0, 0.0, n_ren, n_con)
+    # the dense score works at score_S pixels over its crop: use its pixel pitch for normals and the ring
+    side = cfg.score_crop_scale * diam * K[0, 0] / max(t[2], 1e-3)
+    pitch = max(1.0, side / cfg.score_S)
+    uc, vc, zc = u[con], v[con], z[con]
+    dl, _ = _lookup(depth, uc - pitch, vc); dr, _ = _lookup(depth, uc + pitch, vc)
+    du_, _ = _lookup(depth, uc, vc - pitch); dd, _ = _lookup(depth, uc, vc + pitch)
+    okn = (dl > 0) & (dr > 0) & (du_ > 0) & (dd > 0)
+    if okn.sum() >= 5:
+        Kinv = np.linalg.inv(K)
+
+        def bp(uu, vv, dz):
+            return (np.stack([uu, vv, np.ones_like(uu)], 1) @ Kinv.T) * dz[:, None]
+        ex = bp(uc + pitch, vc, dr.astype(np.float64)) - bp(uc - pitch, vc, dl.astype(np.float64))
+        ey = bp(uc, vc + pitch, dd.astype(np.float64)) - bp(uc, vc - pitch, du_.astype(np.float64))
+        on = np.cross(ex, ey)
+        on /= np.maximum(np.linalg.norm(on, axis=1, keepdims=True), 1e-12)
+        rn = vs.nrm[view][con] @ R.T
+        normal = float(np.mean(np.abs(np.sum(on[okn] * rn[okn], axis=1)) > 0.8))
+    else:
+        normal = 0.0
+    # colour: grey-level NCC of the observed image against the albedo on consistent points
+    px, _ = _lookup(rgb, uc, vc)
+    g_obs = px.astype(np.float64) @ _GREY
+    g_ren = vs.albedo[view][con]
+    a, b = g_obs - g_obs.mean(), g_ren - g_ren.mean()
+    den = np.sqrt((a * a).sum() * (b * b).sum())
+    colour = float(np.clip((a * b).sum() / den, 0.0, 1.0)) if den > 1e-6 else 0.5
+    texture = float(np.clip((b.std() - 4.0) / 16.0, 0.0, 1.0))
+    # separation: just outside the contour the observed surface must not continue at the contour's depth
+    cp = vs.c_pts[view] @ R.T + t
+    cd = vs.c_dir[view] @ R.T
+    cu, cv_, cz = _project(cp, K)
+    eu, ev, _ = _project(cp + cd * (0.01 * diam), K)
+    n2 = np.stack([eu - cu, ev - cv_], 1)
+    n2 /= np.maximum(np.linalg.norm(n2, axis=1, keepdims=True), 1e-9)
+    seps = []
+    for k in (1.0, 2.0):
+        dring, okr = _lookup(depth, cu + n2[:, 0] * k * pitch, cv_ + n2[:, 1] * k * pitch)
+        okr &= dring > 0
+        if okr.sum() >= 5:
+            seps.append(np.abs(dring[okr] - cz[okr]) < tau * 0.5)
+    separation = 1.0 - float(np.concatenate(seps).mean()) if seps else 1.0
+    colour_f = texture * float(np.clip((colour - 0.3) / 0.5, 0.0, 1.0)) + (1.0 - texture) * 0.6
+    sep_f = float(np.clip((separation - 0.5) / 0.4, 0.0, 1.0))
+    conf = depth_ratio * visibility * (0.2 + 0.15 * normal + 0.65 * colour_f) * (0.3 + 0.7 * sep_f)
+    return SparseScore(float(conf), float(depth_ratio), float(visibility), normal, colour, separation, n_ren, n_con)

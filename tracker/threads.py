@@ -1,0 +1,33 @@
+"""Thread counts for the libraries under the tracker, so they do not oversubscribe a small CPU.
+
+The frame loop and the recovery worker each keep one core busy at most; library thread pools on top of
+that only add context switches. Measured on the 2-core bench machine (README, "Threads"): onnxruntime
+with one intra-op thread and no spin-waiting, OpenCV single-threaded, the renderer's batch pool at two
+threads (only batches of poses, in registration and recovery, use it) are the fastest per frame.
+"""
+from __future__ import annotations
+
+import os
+
+ORT_THREADS = 1          # intra-op threads of the refiner's onnxruntime session
+ORT_SPINNING = False     # idle onnxruntime threads spin-wait by default, burning the other core
+OPENCV_THREADS = 1
+RENDER_THREADS = 2
+
+
+def cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+def pin_threads(opencv: int | None = None, render: int | None = None) -> dict:
+    """Apply the process-wide settings (OpenCV, the default renderer's pool); return what is in force.
+    onnxruntime's are per session: tracker/refiner.py reads ORT_THREADS and ORT_SPINNING."""
+    import cv2
+    from tracker import render as _render
+    cv2.setNumThreads(OPENCV_THREADS if opencv is None else opencv)
+    _render.set_default_threads(min(RENDER_THREADS if render is None else render, cores()))
+    return {"cores": cores(), "opencv": cv2.getNumThreads(), "onnxruntime_intra_op": ORT_THREADS,
+            "onnxruntime_spinning": ORT_SPINNING, "render": _render.DEFAULT_THREADS}

@@ -1,6 +1,7 @@
 """Tracking end to end on short synthetic sequences: accuracy, loss and recovery, bad frames."""
 import json
 import logging
+import time
 
 import numpy as np
 import pytest
@@ -73,6 +74,10 @@ def test_loss_is_detected_and_recovered(occlusion_sequence, caplog):
                 continue
             est = tr.step(f)
             states[f.index] = est
+            # offline evaluation: let the recovery worker finish its search before the next frame (the
+            # live loop never waits; the bench measures that at the camera rate)
+            tr.wait_recovery()
+    tr.close()
     hidden = [i for i in range(occ_start + 4, occ_stop - 4)]
     assert all(states[i].state == TrackState.LOST for i in hidden), "a fully hidden object must be LOST"
     visible_again = occ_stop
@@ -127,3 +132,102 @@ def test_refiner_retry_pulls_in_a_coarse_prediction(box_sequence):
     est = tr.step(f1)
     assert tr.stats.refiner_retries == 1
     assert add(est.T_cam_obj, f1.gt[name], model.sample_points(500)) < 0.05 * model.diameter
+
+
+def test_lost_frames_never_wait_for_the_recovery_search(occlusion_sequence):
+    """While the worker is stuck in a search, LOST frames keep coming back with the last believed pose."""
+    import threading
+    name, model = _model(occlusion_sequence)
+    meta = json.loads((occlusion_sequence / "meta.json").read_text())
+    occ_start, _ = meta["full_occlusion"][0]
+    tr = Tracker(model, None, TrackerConfig(use_refiner=False))
+    gate, entered = threading.Event(), threading.Event()
+    real = tr._search
+
+    def stuck(job, stop, hint_mask=None):
+        entered.set()
+        gate.wait(30)
+        return real(job, stop)
+    tr._search = stuck
+    with open_source(f"replay:{occlusion_sequence}") as src:
+        frames = list(src)
+    tr.init(frames[0].gt[name], frames[0].stamp_ns)
+    lost = []
+    for f in frames[1:occ_start + 10]:
+        est = tr.step(f)
+        if est.state == TrackState.LOST:
+            lost.append(est)
+    assert entered.wait(10) and len(lost) >= 3, "the worker must have been handed a frame"
+    assert not tr._worker.idle()                   # still searching...
+    assert all(np.array_equal(e.T_cam_obj, tr.T) for e in lost)   # ...while LOST went out with the last pose
+    gate.set()
+    tr.close()
+    assert not any(t.name.startswith("any6d-recovery") for t in threading.enumerate())
+
+
+def test_worker_results_never_land_on_another_loss():
+    import threading
+    from tracker.recovery import Job, RecoveryWorker, Result
+    seen = []
+
+    def search(job, stop):
+        seen.append(job.index)
+        return Result(job.generation, job.T_last, 0.9, job.stamp_ns, job.index, 1, 0.0)
+    w = RecoveryWorker(search)
+    job = Job(1, np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.float32), np.eye(3), 0, 7, np.eye(4), None, 0.0, 1)
+    w.submit(job)
+    assert w.wait_idle(10) and seen == [7]
+    assert w.poll(2) is None          # a newer loss: the result is stale...
+    assert w.poll(1) is None          # ...and was dropped, not kept for later
+    w.submit(job)
+    assert w.wait_idle(10) and w.poll(1).index == 7
+    # only the newest of several pending frames is searched
+    gate = threading.Event()
+    w2 = RecoveryWorker(lambda j, s: (gate.wait(10), seen.append(j.index), None)[-1])
+    for i in (10, 11, 12, 13):
+        w2.submit(Job(1, job.rgb, job.depth, job.K, i, i, np.eye(4), None, 0.0, i))
+        if i == 10:
+            time.sleep(0.2)           # let the first one start
+    gate.set()
+    assert w2.wait_idle(10) and seen[-2:] == [10, 13]
+    w.close()
+    w2.close()
+    assert not w.alive and not w2.alive
+
+
+def test_prediction_uses_the_stamps_so_a_dropped_frame_keeps_the_motion(box_sequence):
+    from tracker.geometry import make_T
+    _, model = _model(box_sequence)
+    tr = Tracker(model, None, TrackerConfig(use_refiner=False, velocity_damping=1.0))
+    T0 = make_T(np.eye(3), [0.0, 0.0, 0.6])
+    step = make_T(np.eye(3), [0.01, 0.0, 0.0])     # 1 cm per 33 ms frame
+    dt = 33_333_333
+    tr.init(T0, 0)
+    tr._accept(step @ T0, dt)
+    # the next frame was dropped: two frame intervals to the one that arrives
+    pred = tr._predict(3 * dt)
+    assert np.allclose(pred[:3, 3], [0.03, 0.0, 0.6], atol=1e-6)
+    assert np.allclose(tr._predict(2 * dt)[:3, 3], [0.02, 0.0, 0.6], atol=1e-6)
+
+
+def test_sparse_polish_and_score_on_a_frame(box_sequence):
+    from tracker.bench._scenes import perturb
+    from tracker.eval.metrics import add
+    from tracker.score import score_poses
+    from tracker.sparse import sparse_polish, sparse_score, view_sphere
+    name, model = _model(box_sequence)
+    vs = view_sphere(model)
+    assert vs.pts.shape[1] >= 100 and len(vs.dirs) >= 100
+    with open_source(f"replay:{box_sequence}:5:6") as src:
+        f = next(iter(src))
+    K, gt = f.intrinsics.K, f.gt[name]
+    pts = model.sample_points(500)
+    rng = np.random.default_rng(1)
+    T0 = perturb(rng, gt, 6.0, 0.1 * model.diameter, exact=True)
+    T = sparse_polish(model, f.depth, K, T0, rgb=f.rgb, vs=vs, iterations=10).T   # a wide start: more steps
+    assert add(T, gt, pts) < 0.3 * add(T0, gt, pts) and add(T, gt, pts) < 0.03 * model.diameter
+    good = sparse_score(model, f.rgb, f.depth, K, T, vs=vs).confidence
+    far = perturb(rng, gt, 40.0, 0.5 * model.diameter, exact=True)
+    bad = sparse_score(model, f.rgb, f.depth, K, far, vs=vs).confidence
+    dense_good = score_poses(model, f.rgb, f.depth, K, T)[0].confidence
+    assert good > 0.5 and bad < 0.15 and abs(good - dense_good) < 0.15

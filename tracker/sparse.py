@@ -34,7 +34,11 @@ class SparseConfig:
     gate_frac: float = 0.12        # first depth gate, fraction of the diameter
     gate_min_m: float = 0.01
     huber_m: float = 0.004
-    contour_weight: float = 0.4    # share of the contour rows against the depth rows
+    search_grid: int = 3           # correspondences: the nearest observed point in a grid x grid window...
+    search_frac: float = 0.05      # ...reaching this fraction of the object's size in pixels (halving)
+    tikhonov: float = 0.02         # prior weight, a fraction of the depth rows' (rotation in radius units)
+    facing: float = 0.2            # cosine between a point's normal and its viewing ray, at least
+    contour_weight: float = 0.05   # share of the contour rows against the depth rows
     contour_px: int = 12           # search half-length along a contour normal, full-resolution pixels
     colour_weight: float = 0.3
     photo_huber: float = 0.6       # in units of the observed texture's standard deviation
@@ -146,6 +150,8 @@ def build_view_sphere(mesh, cfg: SparseConfig = SparseConfig(), renderer: Render
         ray = cp / np.linalg.norm(cp, axis=1, keepdims=True)
         d_cam -= ray * np.sum(d_cam * ray, axis=1, keepdims=True)
         d_cam /= np.maximum(np.linalg.norm(d_cam, axis=1, keepdims=True), 1e-12)
+        # the rim pixel's centre lies up to a pixel inside the silhouette: move it out by half a pixel
+        cp = cp + d_cam * (0.5 * cp[:, 2:3] / f)
         c_pts[i] = (cp - t) @ R
         c_dir[i] = d_cam @ R
     allrgb = rgb.reshape(-1, 3)
@@ -180,6 +186,24 @@ def _lookup(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, 
     out = img.reshape((h * w,) + img.shape[2:])[idx]
     out[~ok] = 0
     return out, ok
+
+
+def _nearest_observed(depth, K, p, u, v, stride: int, grid: int):
+    """For each model point (camera frame, projected at u, v) the nearest observed 3D point among the
+    pixels of a grid x grid window with the given stride around its projection (ICG-style search)."""
+    off = (np.arange(grid) - grid // 2) * stride
+    du, dv = np.meshgrid(off, off)
+    uu = (u[:, None] + du.ravel()[None]).ravel()
+    vv = (v[:, None] + dv.ravel()[None]).ravel()
+    d, ok = _lookup(depth, uu, vv)
+    ui, vi = np.floor(uu + 0.5), np.floor(vv + 0.5)
+    d = d.astype(np.float64)
+    q = np.stack([(ui - K[0, 2]) / K[0, 0] * d, (vi - K[1, 2]) / K[1, 1] * d, d], 1).reshape(len(p), -1, 3)
+    valid = (ok & (d > 0)).reshape(len(p), -1)
+    dist = np.where(valid, np.sum((q - p[:, None]) ** 2, axis=2), np.inf)
+    j = np.argmin(dist, axis=1)
+    best = q[np.arange(len(p)), j]
+    return best, np.isfinite(dist[np.arange(len(p)), j])
 
 
 class _Texture:
@@ -222,43 +246,54 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-def _image_rows(p: np.ndarray, z: np.ndarray, K: np.ndarray, gu: np.ndarray, gv: np.ndarray) -> np.ndarray:
-    """Rows d(gu * u + gv * v)/d(w, tau) for camera points p under p' = p + w x p + tau (N x 6)."""
+def _image_rows(p: np.ndarray, z: np.ndarray, K: np.ndarray, gu: np.ndarray, gv: np.ndarray,
+                c: np.ndarray) -> np.ndarray:
+    """Rows d(gu * u + gv * v)/d(w, tau) for camera points p under p' = p + w x (p - c) + tau (N x 6)."""
     gp = np.empty_like(p)
     a, b = gu * K[0, 0] / z, gv * K[1, 1] / z
     gp[:, 0] = a
     gp[:, 1] = b
     gp[:, 2] = -(a * p[:, 0] + b * p[:, 1]) / z
-    return np.concatenate([_cross(p, gp), gp], axis=1)
+    return np.concatenate([_cross(p - c, gp), gp], axis=1)
 
 
-def _update(T: np.ndarray, xi: np.ndarray) -> np.ndarray:
+def _update(T: np.ndarray, xi: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Apply a twist linearised about the object centre c (camera frame): p' = dR (p - c) + c + tau."""
     dR = cv2.Rodrigues(xi[:3].reshape(3, 1))[0]
     out = np.eye(4)
     out[:3, :3] = dR @ T[:3, :3]
-    out[:3, 3] = dR @ T[:3, 3] + xi[3:]
+    out[:3, 3] = dR @ (T[:3, 3] - c) + c + xi[3:]
     return out
 
 
 def _contour_edges(depth, u, v, du2, dv2, z, L: int, tol: float):
     """Signed position (pixels along the outward normal) of the observed object->background depth edge for
-    each contour point, or NaN where the line shows no clean edge (occluded, no object, no background)."""
+    each contour point, or NaN where the line shows no clean edge (occluded, no object, no background).
+
+    Sensors leave a band without depth at edges (ragged edges, stereo shadow): the edge is placed midway
+    between the last object sample and the first background one, across such a band."""
     k = np.arange(-L, L + 1, dtype=np.float64)
+    n, m = len(u), len(k)
     uu = u[:, None] + du2[:, None] * k[None]
     vv = v[:, None] + dv2[:, None] * k[None]
     d, inside = _lookup(depth, uu.ravel(), vv.ravel())
-    d = d.reshape(uu.shape).astype(np.float64)
-    inside = inside.reshape(uu.shape)
+    d = d.reshape(n, m).astype(np.float64)
+    valid = inside.reshape(n, m) & (d > 0)
     zc = z[:, None]
-    on = inside & (d > 0) & (np.abs(d - zc) < tol)
-    front = inside & (d > 0) & (d < zc - tol)
-    off = inside & ~on & ~front           # background or no return (shadow bands sit beside edges)
-    # the edge nearest the predicted contour: an 'on' sample followed by an 'off' one
-    trans = on[:, :-1] & off[:, 1:]
-    pos = np.where(trans, np.abs(k[:-1] + 0.5)[None], np.inf)
+    on = valid & (np.abs(d - zc) < tol)
+    front = valid & (d < zc - tol)
+    bg = valid & (d >= zc + tol)
+    # forward-fill the class of the last valid sample across the invalid ones
+    last = np.maximum.accumulate(np.where(valid, np.arange(m)[None], -1), axis=1)
+    rows = np.arange(n)[:, None]
+    on_ff = np.where(last >= 0, on[rows, np.maximum(last, 0)], False)
+    trans = on_ff[:, :-1] & bg[:, 1:]              # an object run, maybe a gap, then background at j + 1
+    j_last_on = last[:, :-1]
+    mid = 0.5 * (k[np.maximum(j_last_on, 0)] + k[1:][None])
+    pos = np.where(trans, np.abs(mid), np.inf)
     j = np.argmin(pos, axis=1)
-    found = np.isfinite(pos[np.arange(len(j)), j])
-    e = k[j] + 0.5
+    found = np.isfinite(pos[np.arange(n), j])
+    e = mid[np.arange(n), j]
     # an occluder between the edge and the prediction makes the edge untrustworthy
     occl = (front & (np.abs(k)[None] <= np.abs(e)[:, None] + 1)).any(axis=1)
     return np.where(found & ~occl, e, np.nan)
@@ -270,9 +305,12 @@ def sparse_polish(model, depth: np.ndarray, K: np.ndarray, T_init: np.ndarray, c
     """Gauss-Newton on depth, contour and photometric residuals of the closest view's points."""
     vs = vs or view_sphere(model, cfg)
     diam = model.diameter
+    rad2 = (0.5 * diam) ** 2
     T = np.array(T_init, dtype=np.float64, copy=True)
     h, w = depth.shape
     gate = max(cfg.gate_frac * diam, cfg.gate_min_m)
+    side_px = diam * K[0, 0] / max(T[2, 3], 1e-3)
+    stride = max(1, int(round(side_px * cfg.search_frac / max(cfg.search_grid // 2, 1))))
     tex = None
     it = 0
     inl = 0.0
@@ -280,27 +318,29 @@ def sparse_polish(model, depth: np.ndarray, K: np.ndarray, T_init: np.ndarray, c
     for it in range(1, (iterations or cfg.iterations) + 1):
         R, t = T[:3, :3], T[:3, 3]
         view = vs.view(T)
-        p = vs.pts[view] @ R.T + t
+        c = R @ vs.centre + t          # rotations about the object's centre keep the normal equations
+        p = vs.pts[view] @ R.T + t     # well conditioned (about the camera they mix with translation)
         nrm = vs.nrm[view] @ R.T
         u, v, z = _project(p, K)
-        d, ok = _lookup(depth, u, v)
-        d = d.astype(np.float64)
-        ok &= d > 0
-        diff = d - z
-        ok &= np.abs(diff) < gate
+        facing = np.einsum("ij,ij->i", nrm, p) < -cfg.facing * np.linalg.norm(p, axis=1)
+        # the view's points were visible from a direction up to ~half the view spacing away: the ones
+        # that turned away from the camera are dropped (they would match the surface in front of them)
+        q, ok = _nearest_observed(depth, K, p, u, v, stride, cfg.search_grid)
+        ok &= facing & (np.linalg.norm(q - p, axis=1) < gate)
         if ok.sum() < 15:
             break
         inl = float(ok.mean())
-        # observed point on the ray of the model point (projective association)
-        q = p[ok] * (d[ok] / z[ok])[:, None]
+        q = q[ok]
         s, nn = p[ok], nrm[ok]
         r = np.einsum("ij,ij->i", q - s, nn)
         wd = np.where(np.abs(r) < cfg.huber_m, 1.0, cfg.huber_m / np.maximum(np.abs(r), 1e-12))
-        J = np.concatenate([_cross(s, nn), nn], axis=1)
+        J = np.concatenate([_cross(s - c, nn), nn], axis=1)
         Jw = J * wd[:, None]
-        H = Jw.T @ J + 1e-9 * np.eye(6)
-        g = Jw.T @ r
         wsum = wd.sum()
+        # Tikhonov: a weak pull to the prediction, so directions the data cannot see (a turn of a round
+        # object) stay put instead of following the noise
+        H = Jw.T @ J + np.diag(wsum * cfg.tikhonov * np.array([rad2] * 3 + [1.0] * 3))
+        g = Jw.T @ r
         # contour rows: pixel residual along the projected outward normal
         if cfg.contour_weight > 0:
             cp = vs.c_pts[view] @ R.T + t
@@ -313,9 +353,9 @@ def sparse_polish(model, depth: np.ndarray, K: np.ndarray, T_init: np.ndarray, c
             good = np.isfinite(e)
             if good.sum() >= 8:
                 cpg, czg, n2g = cp[good], cz[good], n2[good]
-                Jc = _image_rows(cpg, czg, K, n2g[:, 0], n2g[:, 1])   # d(pixel along the normal)/dxi
+                Jc = _image_rows(cpg, czg, K, n2g[:, 0], n2g[:, 1], c)   # d(pixel along the normal)/dxi
                 rc = e[good]
-                wc = np.where(np.abs(rc) < 2.0, 1.0, 2.0 / np.abs(rc))
+                wc = 2.0 / np.maximum(np.abs(rc), 2.0)
                 # balance: pixels to metres at the object's depth, then the share of the depth rows
                 scale = float(np.median(czg)) / K[0, 0]
                 wc = wc * cfg.contour_weight * wsum / max(wc.sum(), 1e-9)
@@ -334,14 +374,15 @@ def sparse_polish(model, depth: np.ndarray, K: np.ndarray, T_init: np.ndarray, c
                 gain = float(rc_ @ ic_) / max(float(rc_ @ rc_), 1e-9)   # observed = gain * albedo + offset
                 sd = float(np.sqrt(ic_ @ ic_ / len(ic_))) + 1e-6
                 rp = (gain * rc_ - ic_) / sd
-                Jp = _image_rows(p[sel], z[sel], K, gx[sel] / sd, gy[sel] / sd) * cfg.photo_scale_m
+                Jp = _image_rows(p[sel], z[sel], K, gx[sel] / sd, gy[sel] / sd, c) * cfg.photo_scale_m
                 wp = np.where(np.abs(rp) < cfg.photo_huber, 1.0, cfg.photo_huber / np.maximum(np.abs(rp), 1e-9))
                 wp = wp * cfg.colour_weight * wsum / max(wp.sum(), 1e-9)
                 H += (Jp * wp[:, None]).T @ Jp
                 g += (Jp * wp[:, None]).T @ (rp * cfg.photo_scale_m)
         xi = np.linalg.solve(H, g)
-        T = _update(T, xi)
+        T = _update(T, xi, c)
         gate = max(gate * 0.6, cfg.gate_min_m)
+        stride = max(1, stride // 2)
         if np.linalg.norm(xi[:3]) < 2e-4 and np.linalg.norm(xi[3:]) < 1e-4:
             break
     return SparseResult(T, view, it, inl)

@@ -58,7 +58,7 @@ class TrackerConfig:
     local_hypotheses: int = 10
     local_rot_deg: float = 40.0
     local_trans_frac: float = 0.5
-    global_every: int = 3          # frames between global searches while LOST
+    global_every: int = 3          # every this many recovery searches, one is wide (the others stay local)
     global_viewpoints: int = 8
     velocity_damping: float = 0.9
     seed: int = 0
@@ -107,6 +107,7 @@ class Tracker:
         self._lost_for = 0
         self._lost_since: int | None = None
         self._generation = 0
+        self._searches = 0
         self.stats = TrackerStats()
         self._rng = np.random.default_rng(cfg.seed)
         self._icp_cfg = IcpConfig(iterations=cfg.icp_iterations)
@@ -315,6 +316,8 @@ class Tracker:
                 self._worker.submit(self._job(rgb, depth, K, frame))
         if res is None:
             return self.T, 0.0
+        log.debug("frame %d: search on frame %d: %d hypotheses, best %.2f, %.0f ms", frame.index, res.index,
+                  res.hypotheses, res.confidence, res.search_ms)
         if res.generation != self._generation:
             self.stats.stale_results += 1
             return self.T, 0.0
@@ -328,7 +331,7 @@ class Tracker:
         stages["verify"] = (time.perf_counter() - t) * 1e3
         if conf < cfg.reacquire_conf:
             self.stats.rejected_recoveries += 1
-            log.debug("frame %d: recovery pose from frame %d rejected on re-verification (%.2f)", frame.index,
+            log.info("frame %d: recovery pose from frame %d rejected on re-verification (%.2f)", frame.index,
                       res.index, conf)
             if self._worker is not None:
                 self._worker.submit(self._job(rgb, depth, K, frame))
@@ -359,8 +362,10 @@ class Tracker:
         hyps = []
         if hint_mask is not None:
             hyps += self._mask_hypotheses(depth, K, hint_mask)
-        # every round: the last pose and small perturbations of it; every global_every-th: the wide search
-        wide = job.round % cfg.global_every == 1 or cfg.global_every == 1
+        # every search: the last pose and small perturbations of it; every global_every-th (the first
+        # included): the wide search over depth segments, colour regions and viewpoints
+        self._searches += 1
+        wide = cfg.global_every <= 1 or self._searches % cfg.global_every == 1
         if wide:
             self.stats.global_searches += 1
         centres = hypothesis_centres(job, d, self.model.radius, self._appearance, wide=wide)

@@ -134,3 +134,45 @@ def test_poses_reach_a_zenoh_subscriber(short_sequence, tmp_path):
     assert st.frames == 24
     assert len(got) >= 20 and {p.object for p in got} == {"blob"}
     assert all(len(p.orientation) == 4 for p in got)
+
+
+@pytest.fixture(scope="module")
+def occluded_sequence(tmp_path_factory):
+    from tracker.sim import SimSpec, generate
+    spec = SimSpec(object="shape:box:5", frames=45, width=320, height=240, fx=300.0, profile="smooth",
+                   occluders=0, full_occlusion=15, seed=4)
+    return generate(spec, tmp_path_factory.mktemp("occp") / "rec")
+
+
+def _recovery_threads():
+    import threading
+    return [t for t in threading.enumerate() if t.name.startswith("any6d-recovery")]
+
+
+def test_recovery_worker_stops_with_the_pipeline(occluded_sequence, tmp_path):
+    st = Pipeline(_cfg(occluded_sequence, tmp_path)).run()
+    assert st.states["LOST"] >= 3          # the object was hidden: the worker ran
+    assert st.frames == 45 and st.published_fraction() == 1.0
+    assert not _recovery_threads(), "no recovery thread may outlive the pipeline"
+
+
+def test_sigint_while_lost_exits_cleanly(occluded_sequence, tmp_path):
+    """Ctrl-C with the recovery worker busy: exit code 0, every pose in the log, no hang."""
+    cfg = {"source": f"replay:{occluded_sequence}", "shape": f"cad:{occluded_sequence / 'object.glb'}",
+           "mask": "recording", "realtime": True, "loop": True, "save_model": None,
+           "sinks": {"pose_log": str(tmp_path / "poses.jsonl"), "video": None, "zenoh": False}}
+    (tmp_path / "c.yaml").write_text(json.dumps(cfg))
+    p = subprocess.Popen([sys.executable, "-m", "tracker.cli", "run", "--config", str(tmp_path / "c.yaml"),
+                          "--no-progress"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    log = tmp_path / "poses.jsonl"
+    deadline = time.time() + 90
+    lost = False
+    while time.time() < deadline and not lost and p.poll() is None:
+        time.sleep(0.2)
+        lost = log.exists() and '"LOST"' in log.read_text()
+    assert lost and p.poll() is None, "the looping run should be LOST at some point"
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=30)
+    assert p.returncode == 0, err.decode()[-2000:]
+    summary_doc = json.loads(out.decode()[out.decode().index("{"):])
+    assert len(read_pose_log(log)) == summary_doc["frames"]

@@ -13,6 +13,7 @@ At each centre: the last rotation, turns of it about the viewing ray, and a set 
 from __future__ import annotations
 
 import logging
+import os
 import threading
 from dataclasses import dataclass
 
@@ -22,6 +23,8 @@ import numpy as np
 from tracker.geometry import make_T, rotvec_to_mat
 
 log = logging.getLogger(__name__)
+
+WORKER_NICE = 10
 
 
 @dataclass(frozen=True)
@@ -114,6 +117,10 @@ class RecoveryWorker:
                 log.error("recovery worker did not stop within %.0f s", timeout)
 
     def _loop(self) -> None:
+        try:  # Linux: nice is per thread; under contention the frame loop goes first
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WORKER_NICE)
+        except (AttributeError, OSError):
+            pass
         while not self._stop.is_set():
             with self._cv:
                 self._cv.wait_for(lambda: self._job is not None or self._stop.is_set())

@@ -29,7 +29,7 @@ class SparseConfig:
     subdivisions: int = 2          # icosphere level of the view sphere: 2 -> 162 views (~15 deg apart)
     n_surface: int = 240
     n_contour: int = 80
-    view_px: int = 128             # resolution of the setup renderings
+    view_px: int = 64              # resolution of the setup renderings
     iterations: int = 4
     gate_frac: float = 0.12        # first depth gate, fraction of the diameter
     gate_min_m: float = 0.01

@@ -58,14 +58,16 @@ class TrackerConfig:
     local_hypotheses: int = 10
     local_rot_deg: float = 40.0
     local_trans_frac: float = 0.5
-    global_every: int = 3          # every this many recovery searches, one is wide (the others stay local)
+    global_every: int = 2          # every this many recovery searches, one is wide (the others stay local)
     global_viewpoints: int = 8
     velocity_damping: float = 0.9
     seed: int = 0
     polish: str = "sparse"         # "sparse" (view-sphere points) | "dense" (rendered crops, ICP)
     score: str = "sparse"          # "sparse" (dense only near a threshold) | "dense"
     score_margin: float = 0.1      # a sparse score this close to a threshold is re-checked densely
-    recovery: str = "worker"       # "worker" (off the frame loop) | "inline" (search on the loop, offline)
+    # "worker": search off the frame loop, which never waits; "wait": the same worker, but each LOST frame
+    # waits for its search (offline evaluation of recordings); "inline": search on the loop's thread
+    recovery: str = "worker"
     recovery_hypotheses: int = 48  # polished and scored per search, before the refiner sees the best few
     recovery_refine_top: int = 3
 
@@ -95,7 +97,7 @@ class Tracker:
         self.cfg = cfg
         self.state = TrackState.INIT
         for key, allowed in (("polish", ("sparse", "dense")), ("score", ("sparse", "dense")),
-                             ("recovery", ("worker", "inline"))):
+                             ("recovery", ("worker", "wait", "inline"))):
             if getattr(cfg, key) not in allowed:
                 raise ValueError(f"tracker.{key} must be one of {allowed}, not {getattr(cfg, key)!r}")
         self.T: np.ndarray | None = None          # last believed pose
@@ -310,8 +312,11 @@ class Tracker:
         else:
             if self._worker is None:
                 self._worker = RecoveryWorker(self._search, name=f"any6d-recovery-{self.model.name}")
+            if cfg.recovery == "wait":   # offline evaluation: search this very frame, then go on
+                self._worker.submit(self._job(rgb, depth, K, frame))
+                self._worker.wait_idle()
             res = self._worker.poll(self._generation)
-            if res is None or res.confidence < cfg.reacquire_conf:
+            if cfg.recovery == "worker" and (res is None or res.confidence < cfg.reacquire_conf):
                 # the worker always takes the newest frame; the loop never waits for it
                 self._worker.submit(self._job(rgb, depth, K, frame))
         if res is None:
@@ -388,9 +393,16 @@ class Tracker:
             return Result(job.generation, job.T_last, 0.0, job.stamp_ns, job.index, 0, 0.0)
         # triage: a quick sparse polish and the sparse score (hypotheses tens of degrees off all score
         # near zero unpolished)
-        H = np.stack([sparse_polish(self.model, depth, K, h, self._sparse_cfg, rgb=rgb, vs=self.views,
-                                    iterations=3).T for h in H])
-        sc = np.array([sparse_score(self.model, rgb, depth, K, h, self._sparse_cfg, self.views).confidence for h in H])
+        polished, sc = [], []
+        for h in H:
+            if stop is not None and stop.is_set():
+                return None
+            h = sparse_polish(self.model, depth, K, h, self._sparse_cfg, rgb=rgb, vs=self.views, iterations=3).T
+            polished.append(h)
+            sc.append(sparse_score(self.model, rgb, depth, K, h, self._sparse_cfg, self.views).confidence)
+            if stop is not None:
+                time.sleep(0)   # on the worker: hand the GIL to the frame loop between hypotheses
+        H, sc = np.stack(polished), np.array(sc)
         top = H[np.argsort(-sc)[:cfg.recovery_refine_top]]
         if float(sc.max()) < cfg.hard_conf * 0.5 or (stop is not None and stop.is_set()):
             return Result(job.generation, job.T_last, float(sc.max()), job.stamp_ns, job.index, len(H),
@@ -402,12 +414,29 @@ class Tracker:
         sc = self._score(rgb, depth, K, top, st, dense=True)
         k = int(np.argmax(sc))
         T, conf = top[k], float(sc[k])
-        if cfg.reacquire_conf > conf >= cfg.local_search_conf and cfg.use_icp and not (stop is not None
-                                                                                       and stop.is_set()):
-            # plausible but not convincing (e.g. a can turned about its axis): let colour decide
-            from tracker.anchor import Aligner
-            T, conf = Aligner(self.refiner, self.renderer).local_search(self.model, rgb, depth, K, T, conf,
-                                                                        n=8, seed=job.round)
+        if cfg.reacquire_conf > conf >= cfg.local_search_conf and cfg.use_icp:
+            # plausible but not convincing (e.g. a can turned about its axis): let colour decide among
+            # turns about the object centre, coarse to fine, on the sparse points; dense score at the end
+            T0 = T
+            s_best = sparse_score(self.model, rgb, depth, K, T, self._sparse_cfg, self.views).confidence
+            for step in (20.0, 8.0, 3.0):
+                axes = rng.normal(size=(8, 3))
+                for a in axes / np.linalg.norm(axes, axis=1, keepdims=True):
+                    if stop is not None and stop.is_set():
+                        return None
+                    c = T[:3, :3] @ self.views.centre + T[:3, 3]
+                    dR = rotvec_to_mat(a * np.radians(step))
+                    h = make_T(dR @ T[:3, :3], dR @ (T[:3, 3] - c) + c)
+                    h = sparse_polish(self.model, depth, K, h, self._sparse_cfg, rgb=rgb, vs=self.views,
+                                      iterations=3).T
+                    sh = sparse_score(self.model, rgb, depth, K, h, self._sparse_cfg, self.views).confidence
+                    if sh > s_best:
+                        T, s_best = h, sh
+                    if stop is not None:
+                        time.sleep(0)
+            if T is not T0:
+                conf2 = float(self._score(rgb, depth, K, T, st, dense=True)[0])
+                T, conf = (T, conf2) if conf2 > conf else (T0, conf)
         return Result(job.generation, T, conf, job.stamp_ns, job.index, len(H), (time.perf_counter() - t0) * 1e3)
 
     def _in_image_K(self, T: np.ndarray, K: np.ndarray, shape) -> float:

@@ -104,10 +104,13 @@ def track_sequence(rec: Path, tracker_factory, init: str = "register", pace: boo
                 if now < due:
                     time.sleep(due - now)
             was = tr.state.value if hasattr(tr, "state") else "TRACKING"
+            c_step = time.thread_time()
             est = tr.step(f)
+            c_step = (time.thread_time() - c_step) * 1e3
             vis = int(f.mask.sum()) if f.mask is not None else -1
             row = {"index": f.index, "add": add(est.T_cam_obj, gt, pts), "adds": adds(est.T_cam_obj, gt, pts),
                    "state": est.state.value, "was": was, "visible_px": vis, "latency_ms": est.latency_ms,
+                   "step_cpu_ms": c_step,
                    "stages": dict(est.stages_ms)}
             if any(b - 5 <= f.index <= b + 45 for b in ends):
                 row["full_px"] = _full_silhouette_px(model, gt, f.intrinsics, renderer)
@@ -231,7 +234,10 @@ def _speed(rows) -> dict:
         for k, v in r["stages"].items():
             states.setdefault(k, []).append(v)
     lost = [r["latency_ms"] for r in rows if r["state"] == "LOST" or r["was"] == "LOST"]
+    cpu = [r["step_cpu_ms"] for r in rows]
     return {"latency_ms": dict(latency(lat), max=float(max(lat)) if lat else float("nan")),
+            # CPU time of the frame loop's thread in the step: what the step costs when it has a core
+            "step_cpu_ms": dict(latency(cpu), max=float(max(cpu)) if cpu else float("nan")),
             "latency_ms_lost_frames": dict(latency(lost), max=float(max(lost)) if lost else float("nan")),
             "stages_ms": {k: {"p50": latency(v)["p50"], "p99": latency(v)["p99"], "max": float(max(v)),
                               "frames": len(v)} for k, v in sorted(states.items())},
@@ -246,6 +252,7 @@ def run(args) -> int:
     from tracker.threads import pin_threads
     from tracker.track import Tracker, TrackerConfig
     pinned = pin_threads()
+    load0 = os.getloadavg()[0]
     refiner = None if args.no_refiner else Refiner()
     tcfg = TrackerConfig(use_refiner=refiner is not None)
     dense = replace(tcfg, polish="dense", score="dense")
@@ -277,6 +284,8 @@ def run(args) -> int:
         "frames": st.frames, "dropped_after_registration": st.dropped - st.dropped_at_register,
         "published_fraction": st.published_fraction(), "register_s": st.register_s,
         "stages_ms": {k: {"p50": latency(v)["p50"], "p99": latency(v)["p99"]} for k, v in st.stages_ms.items()}}
+    # wall-clock figures depend on what else runs: the 1-minute load average at the start and the end
+    results["speed"]["load_average"] = [load0, os.getloadavg()[0]]
     results["speed"]["rss_mb"] = _rss_mb()
     results["speed"]["rss_mb_before"] = rss0
     if args.soak:

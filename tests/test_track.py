@@ -144,10 +144,10 @@ def test_lost_frames_never_wait_for_the_recovery_search(occlusion_sequence):
     gate, entered = threading.Event(), threading.Event()
     real = tr._search
 
-    def stuck(job, stop, hint_mask=None):
+    def stuck(job, stop, hint_mask=None, newer=None):
         entered.set()
         gate.wait(30)
-        return real(job, stop)
+        return real(job, stop, newer=newer)
     tr._search = stuck
     with open_source(f"replay:{occlusion_sequence}") as src:
         frames = list(src)
@@ -170,7 +170,7 @@ def test_worker_results_never_land_on_another_loss():
     from tracker.recovery import Job, RecoveryWorker, Result
     seen = []
 
-    def search(job, stop):
+    def search(job, stop, newer=None):
         seen.append(job.index)
         return Result(job.generation, job.T_last, 0.9, job.stamp_ns, job.index, 1, 0.0)
     w = RecoveryWorker(search)
@@ -183,7 +183,7 @@ def test_worker_results_never_land_on_another_loss():
     assert w.wait_idle(10) and w.poll(1).index == 7
     # only the newest of several pending frames is searched
     gate = threading.Event()
-    w2 = RecoveryWorker(lambda j, s: (gate.wait(10), seen.append(j.index), None)[-1])
+    w2 = RecoveryWorker(lambda j, s, newer=None: (gate.wait(10), seen.append(j.index), None)[-1])
     for i in (10, 11, 12, 13):
         w2.submit(Job(1, job.rgb, job.depth, job.K, i, i, np.eye(4), None, 0.0, i))
         if i == 10:

@@ -24,7 +24,7 @@ from tracker.geometry import make_T, rotvec_to_mat
 
 log = logging.getLogger(__name__)
 
-WORKER_NICE = 10
+WORKER_NICE = 2   # a little behind the frame loop; more starves the search on a busy machine
 
 
 @dataclass(frozen=True)
@@ -55,7 +55,9 @@ class Result:
 
 
 class RecoveryWorker:
-    """A thread that runs `search(job, stop_event) -> Result | None` on the newest submitted job.
+    """A thread that runs `search(job, stop_event, newer=take) -> Result | None` on the newest submitted
+    job; `take()` hands the search the job submitted since (or None), so a search that found the object
+    can follow it to the newest frame before it reports.
 
     `submit` never blocks (a pending job is replaced by the newer one); `poll(generation)` returns the
     latest result of that generation once. `close()` stops the thread and joins it."""
@@ -86,6 +88,11 @@ class RecoveryWorker:
             if r is not None and r.generation != generation:
                 self._result = None   # stale: a previous loss, never applied
             return None
+
+    def _take(self) -> Job | None:
+        with self._cv:
+            job, self._job = self._job, None
+            return job
 
     def cancel(self) -> None:
         """Drop the pending job and any result (the tracker is tracking again, or was re-initialised)."""
@@ -129,7 +136,7 @@ class RecoveryWorker:
                 job, self._job = self._job, None
                 self._busy = True
             try:
-                res = self._search(job, self._stop)
+                res = self._search(job, self._stop, newer=self._take)
             except Exception:  # a failed search must not kill recovery for the rest of the stream
                 self.errors += 1
                 log.exception("recovery search failed on frame %d", job.index)

@@ -300,9 +300,10 @@ def _contour_edges(depth, u, v, du2, dv2, z, L: int, tol: float):
 
 
 def sparse_polish(model, depth: np.ndarray, K: np.ndarray, T_init: np.ndarray, cfg: SparseConfig = SparseConfig(),
-                  rgb: np.ndarray | None = None, vs: ViewSphere | None = None, iterations: int | None = None
-                  ) -> SparseResult:
-    """Gauss-Newton on depth, contour and photometric residuals of the closest view's points."""
+                  rgb: np.ndarray | None = None, vs: ViewSphere | None = None, iterations: int | None = None,
+                  points: int | None = None) -> SparseResult:
+    """Gauss-Newton on depth, contour and photometric residuals of the closest view's points (the first
+    `points` of them only, e.g. for a quick triage of many hypotheses: they are a random sample)."""
     vs = vs or view_sphere(model, cfg)
     diam = model.diameter
     rad2 = (0.5 * diam) ** 2
@@ -319,8 +320,8 @@ def sparse_polish(model, depth: np.ndarray, K: np.ndarray, T_init: np.ndarray, c
         R, t = T[:3, :3], T[:3, 3]
         view = vs.view(T)
         c = R @ vs.centre + t          # rotations about the object's centre keep the normal equations
-        p = vs.pts[view] @ R.T + t     # well conditioned (about the camera they mix with translation)
-        nrm = vs.nrm[view] @ R.T
+        p = vs.pts[view, :points] @ R.T + t   # well conditioned (about the camera they mix with translation)
+        nrm = vs.nrm[view, :points] @ R.T
         u, v, z = _project(p, K)
         facing = np.einsum("ij,ij->i", nrm, p) < -cfg.facing * np.linalg.norm(p, axis=1)
         # the view's points were visible from a direction up to ~half the view spacing away: the ones
@@ -342,7 +343,7 @@ def sparse_polish(model, depth: np.ndarray, K: np.ndarray, T_init: np.ndarray, c
         H = Jw.T @ J + np.diag(wsum * cfg.tikhonov * np.array([rad2] * 3 + [1.0] * 3))
         g = Jw.T @ r
         # contour rows: pixel residual along the projected outward normal
-        if cfg.contour_weight > 0:
+        if cfg.contour_weight > 0 and points is None:
             cp = vs.c_pts[view] @ R.T + t
             cd = vs.c_dir[view] @ R.T
             cu, cv_, cz = _project(cp, K)
@@ -368,7 +369,7 @@ def sparse_polish(model, depth: np.ndarray, K: np.ndarray, T_init: np.ndarray, c
             I, gx, gy, okp = tex.sample(u, v)
             sel = ok & okp
             if sel.sum() >= 15:
-                ref = vs.colour[view][sel]
+                ref = vs.colour[view, :points][sel]
                 Is = I[sel]
                 rc_, ic_ = ref - ref.mean(), Is - Is.mean()
                 gain = float(rc_ @ ic_) / max(float(rc_ @ rc_), 1e-9)   # observed = gain * albedo + offset

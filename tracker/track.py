@@ -351,7 +351,7 @@ class Tracker:
         self._new_generation()
         return T, conf
 
-    def _search(self, job: Job, stop, hint_mask=None) -> Result | None:
+    def _search(self, job: Job, stop, hint_mask=None, newer=None) -> Result | None:
         """One recovery search on one frame (what the worker runs): hypotheses from where the object can
         be, a quick polish and the sparse score for all, the refiner and the polish for the best few, the
         dense score for the survivors, and a colour-aware local search when the best is plausible only."""
@@ -374,6 +374,7 @@ class Tracker:
         if wide:
             self.stats.global_searches += 1
         centres = hypothesis_centres(job, d, self.model.radius, self._appearance, wide=wide)
+        st["centres"] = (time.perf_counter() - t0) * 1e3
         rng = np.random.default_rng(job.round + cfg.seed)
         for c in centres[:2]:
             for _ in range(max(cfg.local_hypotheses // 2 - 1, 0)):
@@ -397,12 +398,14 @@ class Tracker:
         for h in H:
             if stop is not None and stop.is_set():
                 return None
-            h = sparse_polish(self.model, depth, K, h, self._sparse_cfg, rgb=rgb, vs=self.views, iterations=3).T
+            h = sparse_polish(self.model, depth, K, h, self._sparse_cfg, rgb=rgb, vs=self.views, iterations=3,
+                              points=100).T
             polished.append(h)
             sc.append(sparse_score(self.model, rgb, depth, K, h, self._sparse_cfg, self.views).confidence)
             if stop is not None:
                 time.sleep(0)   # on the worker: hand the GIL to the frame loop between hypotheses
         H, sc = np.stack(polished), np.array(sc)
+        st["triage"] = (time.perf_counter() - t0) * 1e3
         top = H[np.argsort(-sc)[:cfg.recovery_refine_top]]
         if float(sc.max()) < cfg.hard_conf * 0.5 or (stop is not None and stop.is_set()):
             return Result(job.generation, job.T_last, float(sc.max()), job.stamp_ns, job.index, len(H),
@@ -412,6 +415,7 @@ class Tracker:
         if cfg.use_icp:
             top = np.stack([self._polish(rgb, depth, K, h, st) for h in top])
         sc = self._score(rgb, depth, K, top, st, dense=True)
+        st["refined"] = (time.perf_counter() - t0) * 1e3
         k = int(np.argmax(sc))
         T, conf = top[k], float(sc[k])
         if cfg.reacquire_conf > conf >= cfg.local_search_conf and cfg.use_icp:
@@ -437,6 +441,18 @@ class Tracker:
             if T is not T0:
                 conf2 = float(self._score(rgb, depth, K, T, st, dense=True)[0])
                 T, conf = (T, conf2) if conf2 > conf else (T0, conf)
+        st["found"] = (time.perf_counter() - t0) * 1e3
+        if conf >= cfg.reacquire_conf and newer is not None:
+            # catch up: the search took frames; follow the pose over the newest frame handed over since,
+            # so the frame loop verifies a pose for (nearly) its own frame
+            while (nj := newer()) is not None and nj.generation == job.generation:
+                T = sparse_polish(self.model, nj.depth, K, T, self._sparse_cfg, rgb=nj.rgb, vs=self.views,
+                                  iterations=8).T
+                conf = sparse_score(self.model, nj.rgb, nj.depth, K, T, self._sparse_cfg, self.views).confidence
+                job = nj
+                if conf < cfg.soft_conf:
+                    break
+        log.debug("search: %s", {k: round(v, 1) for k, v in st.items()})
         return Result(job.generation, T, conf, job.stamp_ns, job.index, len(H), (time.perf_counter() - t0) * 1e3)
 
     def _in_image_K(self, T: np.ndarray, K: np.ndarray, shape) -> float:

@@ -175,14 +175,18 @@ def colour_regions(rgb: np.ndarray, depth: np.ndarray, app: Appearance, obj_px: 
         return []
     small = rgb[::step, ::step]
     hsv = cv2.cvtColor(np.ascontiguousarray(small), cv2.COLOR_RGB2HSV)
-    bp = cv2.calcBackProject([hsv], [0, 1], app.hist, [0, 180, 0, 256], 1).astype(np.float32)
+    # ratio histogram (Swain & Ballard): model colours that are rare in this image count most
+    img_hist = cv2.calcHist([hsv], [0, 1], None, [30, 32], [0, 180, 0, 256])
+    model = app.hist * (img_hist.sum() / max(float(app.hist.sum()), 1e-9))
+    ratio = (np.minimum(model / np.maximum(img_hist, 1e-9), 1.0) * 255).astype(np.float32)
+    bp = cv2.calcBackProject([hsv], [0, 1], ratio, [0, 180, 0, 256], 1).astype(np.float32)
     bp[depth[::step, ::step] <= 0] = 0
     k = max(3, int(obj_px / step * 0.6)) | 1
     blur = cv2.boxFilter(bp, -1, (k, k))
     out = []
     for _ in range(keep):
         _, mx, _, (x, y) = cv2.minMaxLoc(blur)
-        if mx < 40:      # less than ~1/6 of the window looks like the model
+        if mx < 60:      # less than ~1/4 of the window looks like the model
             break
         out.append((x * step + step / 2, y * step + step / 2, mx / 255.0))
         cv2.rectangle(blur, (x - k, y - k), (x + k, y + k), 0, -1)
@@ -223,7 +227,7 @@ def _ray_point(K: np.ndarray, u: float, v: float, z: float) -> np.ndarray:
 def hypothesis_centres(job: Job, diameter: float, radius: float, app: Appearance | None,
                        max_centres: int = 5, wide: bool = True) -> list[np.ndarray]:
     """Object centres (camera frame) worth trying, most plausible first: the last position and where
-    the velocity carries it, then depth segments and colour regions ranked by distance to those."""
+    the velocity carries it, then colour regions, then depth segments ranked by distance to those."""
     K = job.K
     c_last = job.T_last[:3, 3]
     preds = [c_last]
@@ -235,9 +239,8 @@ def hypothesis_centres(job: Job, diameter: float, radius: float, app: Appearance
 
     def dist(c):
         return min(np.linalg.norm(c - p) for p in preds)
-    found = []
-    for u, v, z in depth_segments(job.depth, K, diameter, seed=job.round):
-        found.append(_ray_point(K, u, v, z + radius * 0.5))
+    # colour regions first (they say "looks like the model"), then depth segments nearest the prediction
+    coloured, segments = [], []
     if app is not None:
         z_ref = max(float(c_last[2]), 0.1)
         obj_px = diameter * K[0, 0] / z_ref
@@ -246,8 +249,11 @@ def hypothesis_centres(job: Job, diameter: float, radius: float, app: Appearance
             win = job.depth[max(vi - 4, 0):vi + 5, max(ui - 4, 0):ui + 5]
             win = win[win > 0]
             if len(win):
-                found.append(_ray_point(K, u, v, float(np.median(win)) + radius * 0.5))
-    found.sort(key=dist)
+                coloured.append(_ray_point(K, u, v, float(np.median(win)) + radius * 0.5))
+    for u, v, z in depth_segments(job.depth, K, diameter, seed=job.round):
+        segments.append(_ray_point(K, u, v, z + radius * 0.5))
+    segments.sort(key=dist)
+    found = coloured + segments
     out = list(preds)
     for c in found:
         if all(np.linalg.norm(c - o) > 0.3 * diameter for o in out):

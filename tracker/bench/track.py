@@ -332,5 +332,8 @@ def soak(rec: Path, tcfg, refiner, frames: int, out: Path) -> dict:
     st = Pipeline(cfg, sinks=sinks, refiner=refiner).run()
     n_log = len(read_pose_log(log))
     base = samples[min(2, len(samples) - 1)] if samples else _rss_mb()
+    import threading
+    left = [t.name for t in threading.enumerate() if t.name.startswith("any6d-recovery")]
     return {"frames": st.frames, "rss_mb_start": base, "rss_mb_end": _rss_mb(),
-            "rss_growth": (_rss_mb() - base) / base if base else 0.0, "lost_poses": st.frames - n_log}
+            "rss_growth": (_rss_mb() - base) / base if base else 0.0, "lost_poses": st.frames - n_log,
+            "states": st.states, "recovery_threads_left": left}

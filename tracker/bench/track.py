@@ -269,6 +269,9 @@ def run(args) -> int:
     if not args.no_gt_init:
         g, _, _ = _case(recs, lambda m: Tracker(m, refiner, tcfg), None, "gt", pace)
         results["accuracy_gt_init"] = g
+    # offline evaluation: each LOST frame waits for its search (what the tracker can do when time is free)
+    w, _, _ = _case(recs, lambda m: Tracker(m, refiner, replace(tcfg, recovery="wait")), None, "register", False)
+    results["accuracy_offline_wait"] = w
     p, _, speed_p = _case(recs, IcpTracker, None, "gt", False)
     p["speed"] = {"latency_ms": speed_p["latency_ms"], "cpu_ms_per_frame": speed_p["cpu_ms_per_frame"]}
     results["peer_icp"] = p
@@ -289,7 +292,7 @@ def run(args) -> int:
     results["speed"]["rss_mb"] = _rss_mb()
     results["speed"]["rss_mb_before"] = rss0
     if args.soak:
-        results["soak"] = soak(recs[0], tcfg, refiner, args.soak_frames, out)
+        results["soak"] = soak(recs[0], tcfg, refiner, args.soak_frames, out, realtime=not args.no_pace)
     emit("track", {"objects": list(OBJECTS[: args.objects]), "frames": args.frames, "profile": "mixed (smooth, fast "
                    "up to 0.5 m/s and 180 deg/s, smooth, partial exit), 2 hand/gripper passes, one 30-frame full "
                    "occlusion, lighting change, stereo depth noise",
@@ -304,14 +307,16 @@ def run(args) -> int:
     return 0
 
 
-def soak(rec: Path, tcfg, refiner, frames: int, out: Path) -> dict:
-    """Loop the recording through the full pipeline for `frames` frames: RSS growth and lost poses."""
+def soak(rec: Path, tcfg, refiner, frames: int, out: Path, realtime: bool = True) -> dict:
+    """Loop the recording through the full pipeline for `frames` frames (at the camera rate, dropping
+    stale frames, with the recovery worker on): RSS growth, lost poses, states, leftover threads."""
     from tracker.pipeline import Pipeline, PipelineConfig, SinkConfig
     from tracker.sinks.posefile import read_pose_log
     log = out / "soak_poses.jsonl"
     if log.exists():
         log.unlink()
-    cfg = PipelineConfig(source=f"replay:{rec}", loop=True, shape=f"cad:{rec / 'object.glb'}", mask="recording",
+    cfg = PipelineConfig(source=f"replay:{rec}", loop=True, realtime=realtime, shape=f"cad:{rec / 'object.glb'}",
+                         mask="recording",
                          save_model=None, progress=False, max_frames=frames, tracker=tcfg,
                          sinks=SinkConfig(pose_log=str(log), video=None, zenoh=False))
     samples = []
@@ -336,4 +341,4 @@ def soak(rec: Path, tcfg, refiner, frames: int, out: Path) -> dict:
     left = [t.name for t in threading.enumerate() if t.name.startswith("any6d-recovery")]
     return {"frames": st.frames, "rss_mb_start": base, "rss_mb_end": _rss_mb(),
             "rss_growth": (_rss_mb() - base) / base if base else 0.0, "lost_poses": st.frames - n_log,
-            "states": st.states, "recovery_threads_left": left}
+            "states": st.states, "dropped": st.dropped, "recovery_threads_left": left}

@@ -1,8 +1,11 @@
 """Anchor registration from damaged image-to-3D-like meshes (size, ADD-S, chamfer), relative pose across
-large viewpoint changes (ADD / ADD-S AUC), the paper's ablations, timing, and the real DexYCB frame."""
+large viewpoint changes (ADD / ADD-S AUC), the paper's ablations, timing, symmetric-shape / asymmetric-
+texture twins (rotation error, confidence gap right vs wrong twin), and the real frames behind explicit
+paths: DexYCB (mesh: size), YCB-V frame 2 (object 9, textured cad:), LM-O scene 2 frame 3 (cad: per object)."""
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +20,13 @@ def add_arguments(p) -> None:
     p.add_argument("--cases", type=int, default=2, help="anchors per object")
     p.add_argument("--pairs", type=int, default=2, help="relative-pose pairs per object")
     p.add_argument("--dexycb", default=None, help="../shared/data/real/dexycb_mustard")
+    p.add_argument("--twins", type=int, default=24, help="anchors in the twins case (0 skips it)")
+    p.add_argument("--only", default=None,
+                   help="comma list of cases to run: synthetic (with ablations and relative), twins, real")
+    p.add_argument("--ycbv-frame", default=None, help="../shared/data/real/ycbv_frame2 (object 9, textured mesh)")
+    p.add_argument("--ycbv-mesh", default=None, help="textured mesh of object 9 in cm (default: "
+                   "FRAME/../../meshes/ycb_textured/010_potted_meat_can/textured.obj)")
+    p.add_argument("--lmo", default=None, help="../shared/data/real/lmo_scene2_frame3 (cad: per object)")
     p.add_argument("--with-refiner", action="store_true", help="put the ONNX refiner in the stage (off by default)")
     p.add_argument("--seed", type=int, default=0)
 
@@ -54,22 +64,50 @@ def _chamfer(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def run(args) -> int:
-    from tracker.anchor import RegisterConfig, estimate, register
-    from tracker.bench._scenes import make_scene
-    from tracker.geometry import inv_T, make_T, rotvec_to_mat
-    from tracker.meshes import HELDOUT_SEED0, HELDOUT_YCB, textured_shape, textured_ycb
-    from tracker.object_model import ObjectModel
     from tracker.refiner import Refiner
     from tracker.render import Renderer
-    from tracker.shape import MeshShape
-    from tracker.eval.metrics import auc_vocap
 
     rng = np.random.default_rng(args.seed)
     renderer = Renderer()
     refiner = Refiner(renderer=renderer) if args.with_refiner else None
+    only = set((args.only or "synthetic,twins,real").split(","))
+    res = {}
+    if "synthetic" in only:
+        res.update(synthetic(args, rng, renderer, refiner))
+    if "twins" in only and args.twins > 0:
+        res["twins"] = twins_case(args.twins, np.random.default_rng(args.seed + 1), renderer)
+    if "real" in only:
+        if args.dexycb:
+            res["dexycb"] = dexycb(Path(args.dexycb), refiner)
+        if args.ycbv_frame:
+            res["ycbv_frame2"] = ycbv_frame(Path(args.ycbv_frame), args.ycbv_mesh, renderer)
+        if args.lmo:
+            res["lmo"] = lmo_frame(Path(args.lmo), renderer)
+    emit("register", {"objects": [n for n, _ in _synthetic_objects(args)], "cases_per_object": args.cases,
+                      "refiner": refiner is not None, "cases": sorted(only), "twins_anchors": args.twins,
+                      "twins_objects": [n for n, _ in twins_objects()],
+                      "twins_camera": "blur 0.8-1.8 px, gamma 0.7-1.4, exposure x0.7-1.3, white balance, glare band, noise",
+                      "damage": "random frame, +-10% per-axis stretch, laplacian smoothing, vertex noise, [-1,1]",
+                      "relative": ">= 90 deg viewpoint change, 25-35% query occlusion"}, res, args.json_path)
+    return 0
+
+
+def _synthetic_objects(args):
+    from tracker.meshes import HELDOUT_SEED0, HELDOUT_YCB, textured_shape, textured_ycb
     objs = [(n, textured_ycb(n, seed=11)) for n in HELDOUT_YCB[: args.objects]]
     objs += [(f"{k}_{HELDOUT_SEED0 + 20 + i}", textured_shape(k, HELDOUT_SEED0 + 20 + i))
              for i, k in enumerate(("box", "bottle"))]
+    return objs
+
+
+def synthetic(args, rng, renderer, refiner) -> dict:
+    from tracker.anchor import RegisterConfig, estimate, register
+    from tracker.bench._scenes import make_scene
+    from tracker.geometry import inv_T, make_T, rotvec_to_mat
+    from tracker.object_model import ObjectModel
+    from tracker.shape import MeshShape
+    from tracker.eval.metrics import auc_vocap
+    objs = _synthetic_objects(args)
     variants = {"full": RegisterConfig(use_refiner=refiner is not None), "coarse_only": RegisterConfig(coarse_keep=1, inplane_deg=(0.0,), viewpoints=0,
                                                                          use_refiner=False, use_icp=False,
                                                                          use_size_refinement=False),
@@ -132,12 +170,7 @@ def run(args) -> int:
                        "pairs": len(rel_add["full"]), "add_mm_median": float(np.median(rel_add["full"]) * 1000)}
     res["timing"] = {"register_s_p50": float(np.median(stats["full"]["time"])),
                      "estimate_s_p50": float(np.median(est_times)) if est_times else None}
-    if args.dexycb:
-        res["dexycb"] = dexycb(Path(args.dexycb), refiner)
-    emit("register", {"objects": [n for n, _ in objs], "cases_per_object": args.cases, "refiner": refiner is not None,
-                      "damage": "random frame, +-10% per-axis stretch, laplacian smoothing, vertex noise, [-1,1]",
-                      "relative": ">= 90 deg viewpoint change, 25-35% query occlusion"}, res, args.json_path)
-    return 0
+    return res
 
 
 def dexycb(root: Path, refiner) -> dict:
@@ -168,3 +201,159 @@ def dexycb(root: Path, refiner) -> dict:
                      "chamfer_mm": _chamfer(est, gt_pts) * 1000, "seconds": time.perf_counter() - t0,
                      "confidence": reg.confidence}
     return out
+
+
+def twins_objects():
+    """Shapes with symmetries (cans, boxes, cartons, procedural cylinders and boxes) under asymmetric
+    procedural textures: only the texture tells a pose from its twins."""
+    from tracker.meshes import HELDOUT_SEED0, textured_shape, textured_ycb
+    objs = [(n, textured_ycb(n, seed=31 + i)) for i, n in enumerate(
+        ("002_master_chef_can", "005_tomato_soup_can", "007_tuna_fish_can", "010_potted_meat_can",
+         "003_cracker_box", "004_sugar_box", "036_wood_block", "061_foam_brick"))]
+    objs += [(f"{k}_{HELDOUT_SEED0 + 40 + i}", textured_shape(k, HELDOUT_SEED0 + 40 + i))
+             for i, k in enumerate(("box", "cylinder", "box", "cylinder"))]
+    return objs
+
+
+def camera_look(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """What a real camera adds on top of the simulator's image: defocus / motion blur, a tone curve
+    (gamma), exposure and white-balance gains, a soft specular-like glare band, and noise."""
+    import cv2
+    img = rgb.astype(np.float32) / 255.0
+    sig = rng.uniform(0.8, 1.8)
+    img = cv2.GaussianBlur(img, (0, 0), sig)
+    img = np.clip(img * rng.uniform(0.7, 1.3) * rng.uniform(0.85, 1.15, 3), 0, 1) ** rng.uniform(0.7, 1.4)
+    h, w = img.shape[:2]
+    yy, xx = np.mgrid[:h, :w]
+    ang = rng.uniform(0, np.pi)
+    band = np.cos(ang) * (xx - rng.uniform(0, w)) + np.sin(ang) * (yy - rng.uniform(0, h))
+    img = img + rng.uniform(0.05, 0.25) * np.exp(-(band / rng.uniform(10, 40)) ** 2)[..., None]
+    img = img + rng.normal(0, 0.015, img.shape)
+    return (np.clip(img, 0, 1) * 255).astype(np.uint8)
+
+
+def twin_gap(model, sc, renderer) -> float:
+    """Registration confidence at the right pose minus the best of its 180 deg twins (each polished
+    the way registration polishes): how well the confidence separates the right twin from the wrong."""
+    from tracker.anchor import Aligner
+    from tracker.twins import box_turns, twins_of
+    al = Aligner(None, renderer)
+    P = al.polish(model, sc.depth, sc.K, twins_of(sc.T_gt, box_turns(model.mesh)), sc.visible)
+    s = al.score(model, sc.rgb, sc.depth, sc.K, P, sc.visible)
+    return float(s[0] - np.max(s[1:]))
+
+
+def twins_case(n: int, rng: np.random.Generator, renderer) -> dict:
+    from tracker.anchor import register
+    from tracker.bench._scenes import make_scene
+    from tracker.geometry import rotation_error_deg
+    from tracker.object_model import ObjectModel
+    from tracker.shape import CadShape
+    objs = twins_objects()
+    tmp = Path("out/bench/register_twins")
+    tmp.mkdir(parents=True, exist_ok=True)
+    rot, trans, gaps, amb, times, names = [], [], [], [], [], []
+    for i in range(n):
+        name, mesh = objs[i % len(objs)]
+        path = tmp / f"{name}.glb"
+        if not path.is_file():
+            mesh.export(str(path))
+        sc = make_scene(mesh, rng, renderer, occlusion=(0.0, 0.15))
+        sc = replace(sc, rgb=camera_look(sc.rgb, rng))
+        t0 = time.perf_counter()
+        reg = register(sc.rgb, sc.depth, sc.K, sc.visible, CadShape(str(path)), None)
+        times.append(time.perf_counter() - t0)
+        rot.append(rotation_error_deg(reg.T_cam_obj[:3, :3], sc.T_gt[:3, :3]))
+        trans.append(float(np.linalg.norm(reg.T_cam_obj[:3, 3] - sc.T_gt[:3, 3])) * 1000)
+        gaps.append(twin_gap(ObjectModel(name, mesh), sc, renderer))
+        amb.append(bool(getattr(reg, "ambiguous", False)))
+        names.append(name)
+    rot = np.array(rot)
+    return {"rot_success": float(np.mean(rot < 10.0)), "rot_err_deg_median": float(np.median(rot)),
+            "flips": int(np.sum(rot > 90.0)), "trans_err_mm_median": float(np.median(trans)),
+            "conf_gap_median": float(np.median(gaps)), "conf_gap_min": float(np.min(gaps)),
+            "ambiguous": float(np.mean(amb)), "register_s_p50": float(np.median(times)), "n": n,
+            "failures": [{"object": names[i], "rot_err_deg": round(float(rot[i]), 1)} for i in np.nonzero(rot >= 10)[0]]}
+
+
+def _bop_frame(root: Path, frame_id: str):
+    import json
+    import cv2
+    rgb = cv2.cvtColor(cv2.imread(str(root / "rgb.png")), cv2.COLOR_BGR2RGB)
+    cam = json.loads((root / "camera.json").read_text())
+    depth = cv2.imread(str(root / "depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) * float(
+        cam.get("depth_scale", 1.0)) / 1000.0
+    K = np.array(cam["cam_K"], float).reshape(3, 3)
+    gts = {}
+    for g in json.loads((root / "scene_gt.json").read_text())[frame_id]:
+        T = np.eye(4)
+        T[:3, :3] = np.array(g["cam_R_m2c"], float).reshape(3, 3)
+        T[:3, 3] = np.array(g["cam_t_m2c"], float) / 1000.0
+        gts[int(g["obj_id"])] = T
+    return rgb, depth, K, gts
+
+
+def _mask(root: Path, oid: int) -> np.ndarray:
+    import cv2
+    return cv2.imread(str(root / "masks" / f"obj_{oid:06d}.png"), cv2.IMREAD_GRAYSCALE) > 0
+
+
+def _register_real(rgb, depth, K, mask, shape):
+    from tracker.anchor import register
+    t0 = time.perf_counter()
+    reg = register(rgb, depth, K, mask, shape, None)
+    return reg, time.perf_counter() - t0
+
+
+def ycbv_frame(root: Path, mesh_path: str | None, renderer) -> dict:
+    """YCB-V frame 2, object 9 (potted meat can) with its textured cm mesh, as `cad:MESH@cm`."""
+    from tracker.geometry import rotation_error_deg
+    from tracker.shape import CadShape
+    mesh_path = mesh_path or str(root.parent.parent / "meshes" / "ycb_textured" / "010_potted_meat_can" /
+                                 "textured.obj")
+    rgb, depth, K, gts = _bop_frame(root, "2")
+    reg, dt = _register_real(rgb, depth, K, _mask(root, 9), CadShape(mesh_path, units="cm"))
+    T_gt = gts[9]
+    return {"object": 9, "rot_err_deg": rotation_error_deg(reg.T_cam_obj[:3, :3], T_gt[:3, :3]),
+            "trans_err_mm": float(np.linalg.norm(reg.T_cam_obj[:3, 3] - T_gt[:3, 3]) * 1000),
+            "confidence": reg.confidence, "ambiguous": bool(getattr(reg, "ambiguous", False)), "seconds": dt}
+
+
+def lmo_frame(root: Path, renderer) -> dict:
+    """LM-O scene 2 frame 3: every object registered from its visible mask with its mm model; ADD (ADD-S
+    for the symmetric 10 and 11) against 0.1 d, and the visible fraction of each."""
+    from tracker.eval.metrics import add, adds
+    from tracker.geometry import rotation_error_deg
+    from tracker.object_model import ObjectModel, load_mesh
+    from tracker.shape import CadShape
+    rgb, depth, K, gts = _bop_frame(root, "3")
+    out = {}
+    ok = []
+    for oid in sorted(gts):
+        mp = root / "models" / f"obj_{oid:06d}.ply"
+        if not mp.is_file() or not (root / "masks" / f"obj_{oid:06d}.png").is_file():
+            continue
+        mask = _mask(root, oid)
+        gt_model = ObjectModel(str(oid), load_mesh(mp, units="mm"))
+        full = renderer.render(gt_model.mesh, gts[oid], K, image_size=(rgb.shape[1], rgb.shape[0]), shade=False).mask[0]
+        visible = float(mask.sum() / max(full.sum(), 1))
+        pts = gt_model.sample_points(2000)
+        sym = oid in (10, 11)
+        try:
+            reg, dt = _register_real(rgb, depth, K, mask, CadShape(str(mp), units="mm"))
+        except Exception as e:  # a refusal is a result here
+            out[str(oid)] = {"visible": visible, "error": f"{type(e).__name__}: {e}"}
+            if visible >= 0.4:
+                ok.append(False)
+            continue
+        err = (adds if sym else add)(reg.T_cam_obj, gts[oid], pts)
+        d = gt_model.diameter
+        good = bool(err < 0.1 * d)
+        out[str(oid)] = {"visible": round(visible, 3), "metric": "ADD-S" if sym else "ADD",
+                         "err_mm": err * 1000, "within_0.1d": good, "diameter_mm": d * 1000,
+                         "rot_err_deg": rotation_error_deg(reg.T_cam_obj[:3, :3], gts[oid][:3, :3]),
+                         "confidence": reg.confidence, "ambiguous": bool(getattr(reg, "ambiguous", False)),
+                         "seconds": dt}
+        if visible >= 0.4:
+            ok.append(good)
+    return {"objects": out, "success_visible40": float(np.mean(ok)) if ok else None}

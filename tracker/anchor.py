@@ -8,7 +8,11 @@ register(): anchor RGB-D + mask + shape source -> metric ObjectModel and the anc
   3. fine: hypotheses (top coarse rotations x in-plane turns) refined by the ONNX refiner, picked by
      the absolute render-and-compare score times silhouette IoU with the anchor mask;
   4. size: per-axis scales sampled in [0.6, 1.4], each refined and scored, the best kept;
-  5. final refine (refiner + point-to-plane polish).
+  5. final refine (refiner + point-to-plane polish);
+  6. twins: the pose's symmetric twins (tracker/twins.py) are polished and scored; appearance decides,
+     or the result says `ambiguous` and lists the twins;
+  7. a `cad:` mesh is checked against the observed size (UnitError names the likely unit), its pose is
+     given in the CAD file's frame, and a result below the confidence floor is refused.
 estimate(): a registered model in a new frame (with a mask): hypotheses from viewpoints around the
   object centre, refined and scored the same way; also the relative pose anchor -> query.
 """
@@ -31,12 +35,25 @@ from tracker.refiner import Refiner
 from tracker.render import Renderer, default_renderer
 from tracker.score import ScoreConfig, score_poses
 from tracker.shape import Shape, ShapeSource, remove_outliers
+from tracker.twins import TwinConfig, appearance, choose, twin_transforms, twins_of
 
 log = logging.getLogger(__name__)
 
 
 class RegistrationError(ValueError):
     """Registration cannot proceed: bad mask, no depth on the object, degenerate mesh."""
+
+
+class LowConfidenceError(RegistrationError):
+    """Registration ran but its best pose scores below the confidence floor: it is not believed."""
+
+    def __init__(self, msg: str, registration=None):
+        super().__init__(msg)
+        self.registration = registration
+
+
+class UnitError(RegistrationError):
+    """A metric (cad:) mesh whose size disagrees with the observed object: most likely a wrong unit."""
 
 
 @dataclass(frozen=True)
@@ -56,6 +73,9 @@ class RegisterConfig:
     use_size_refinement: bool = True
     use_refiner: bool = False      # measured: on, anchor ADD-S success fell 100% -> 45% (MODEL_CARD.md)
     use_icp: bool = True
+    use_twins: bool = True         # always score the pose's symmetric twins, decided by appearance
+    min_confidence: float = 0.08   # below this the registration is refused (LowConfidenceError)
+    unit_ratio: tuple[float, float] = (0.45, 6.0)  # plausible cad: diameter / observed extent
     seed: int = 0
 
 
@@ -66,6 +86,9 @@ class Registration:
     confidence: float
     scale: np.ndarray
     timings_s: dict = field(default_factory=dict)
+    ambiguous: bool = False                # the shape has twins the texture cannot tell apart
+    twin_poses: np.ndarray | None = None   # when ambiguous: T_cam_obj of the equally good twins (first = T_cam_obj)
+    twin_scores: np.ndarray | None = None  # their confidences
 
 
 # ------------------------------------------------------------------------------------ helpers
@@ -241,9 +264,75 @@ def _inplane(R: np.ndarray, t: np.ndarray, angles_deg) -> list[np.ndarray]:
 
 # ------------------------------------------------------------------------------------ register
 
+def check_units(shape: Shape, cloud: np.ndarray, ratio: tuple[float, float]) -> None:
+    """A metric mesh must be about as big as the object the mask shows; else name the likely unit."""
+    _, _, ea = oriented_box(cloud)
+    seen = float(np.max(ea))
+    diam = float(np.linalg.norm(shape.mesh.extents))
+    lo, hi = ratio
+    if seen <= 0 or lo <= diam / seen <= hi:
+        return
+    per_unit = diam / shape.unit_scale   # the mesh's size in its file's own numbers
+    fits = [(abs(np.log(per_unit * f / seen / 1.3)), u) for u, f in (("mm", 1e-3), ("cm", 1e-2), ("m", 1.0))
+            if lo <= per_unit * f / seen <= hi]
+    where = shape.path or shape.name
+    msg = (f"{where}: read as {shape.units} the mesh is {diam * 100:.3g} cm across, but the object in the mask "
+           f"spans {seen * 100:.3g} cm")
+    if fits:
+        u = min(fits)[1]
+        raise UnitError(f"{msg}; the mesh is most likely in {u}: give cad:{where}@{u} (or --units {u})")
+    raise UnitError(f"{msg}; no unit (mm, cm, m) makes it fit: check the mesh and the mask")
+
+
+def resolve_twins(aligner: "Aligner", model: ObjectModel, rgb, depth, K, T: np.ndarray, mask, turns, exact,
+                  tw_cfg: TwinConfig = TwinConfig()):
+    """Score the pose and its symmetric twins by the full score, decide by appearance: (poses, scores,
+    verdict), poses[0] = T. Twins under an inexact symmetry are polished first; exact ones fit as T does."""
+    P = twins_of(T, turns)
+    inexact = np.nonzero(~np.asarray(exact, bool))[0] + 1
+    if len(inexact):
+        P[inexact] = aligner.polish(model, depth, K, P[inexact], mask)
+    sc = aligner.score(model, rgb, depth, K, P, mask)
+    app = appearance(model, rgb, K, P, aligner.renderer, mask, tw_cfg)
+    return P, sc, choose(sc, app, P, tw_cfg)
+
+
+def appearance_search(aligner: "Aligner", model, rgb, depth, K, T, mask, tw_cfg: TwinConfig = TwinConfig(),
+                      steps_deg=(6.0, 2.5), n: int = 8, seed: int = 1):
+    """Local rotations about the object centre, kept when score + weight x appearance improves: the
+    score's colour term saturates, so a turn about a symmetry axis needs the finer appearance term."""
+    rng = np.random.default_rng(seed)
+
+    def objective(P):
+        sc = aligner.score(model, rgb, depth, K, P, mask)
+        a = np.array([x.score for x in appearance(model, rgb, K, P, aligner.renderer, mask, tw_cfg)])
+        return sc, sc + tw_cfg.appearance_weight * np.clip(a, 0, 1)
+
+    sc, ob = objective(T[None])
+    s, o = float(sc[0]), float(ob[0])
+    c = model.mesh.bounds.mean(axis=0)
+    for step in steps_deg:
+        axes = rng.normal(size=(n, 3))
+        axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+        H = []
+        for a in axes:
+            R = rotvec_to_mat(a * np.radians(step))
+            p = T[:3, :3] @ c + T[:3, 3]           # turn about the box centre, which stays put
+            Rn = R @ T[:3, :3]
+            H.append(make_T(Rn, p - Rn @ c))
+        H = aligner.polish(model, depth, K, np.stack(H), mask, quick=True)
+        sc, ob = objective(H)
+        k = int(np.argmax(ob))
+        if ob[k] > o:
+            T, s, o = H[k], float(sc[k]), float(ob[k])
+    return T, s
+
+
 def register(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.ndarray, shape_source: ShapeSource,
              refiner: Refiner | None, cfg: RegisterConfig = RegisterConfig(), name: str | None = None,
              stamp_ns: int = 0) -> Registration:
+    """Register the shape to the anchor. Raises RegistrationError (UnitError for a cad: mesh in the wrong
+    unit, LowConfidenceError below cfg.min_confidence) rather than return a pose it does not believe."""
     t_start = time.perf_counter()
     times = {}
     check_anchor(depth, mask, cfg.min_valid_px)
@@ -255,6 +344,8 @@ def register(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.ndarray
         shape: Shape = shape_source.build(rgb, depth, K, mask)
     except MeshError as e:
         raise RegistrationError(str(e)) from None
+    if shape.kind == "cad":
+        check_units(shape, cloud, cfg.unit_ratio)
     times["shape"] = time.perf_counter() - t_start
     aligner = Aligner(refiner if cfg.use_refiner else None, use_icp=cfg.use_icp)
     obj_name = name or shape.name
@@ -264,7 +355,9 @@ def register(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.ndarray
         T = aligner.polish(model, depth, K, shape.T_cam_obj[None], mask)[0]
         conf = float(aligner.score(model, rgb, depth, K, T[None], mask)[0])
         times["total"] = time.perf_counter() - t_start
-        return Registration(ObjectModel(obj_name, shape.mesh, provenance=prov, T_anchor=T), T, conf, np.ones(3), times)
+        reg = Registration(ObjectModel(obj_name, shape.mesh, provenance=prov, T_anchor=T), T, conf, np.ones(3), times)
+        _check_floor(reg, cfg)
+        return reg
 
     t0 = time.perf_counter()
     cands = coarse_alignment(cloud, shape.mesh, shape.metric, cfg.use_axis_alignment)
@@ -308,10 +401,44 @@ def register(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.ndarray
     T = aligner.refine(model, rgb, depth, K, T[None], 2)
     T = aligner.polish(model, depth, K, T, mask)[0]
     conf = float(aligner.score(model, rgb, depth, K, T[None], mask)[0])
+    ambiguous, twin_poses, twin_scores = False, None, None
+    if cfg.use_twins:
+        t0 = time.perf_counter()
+        tw_cfg = TwinConfig()
+        turns, exact = twin_transforms(model.mesh, tw_cfg)
+        P, sc, verdict = resolve_twins(aligner, model, rgb, depth, K, T, mask, turns, exact, tw_cfg)
+        if verdict.best != 0:
+            log.info("registration: twin %d scores %.3f against %.3f (appearance %.2f vs %.2f): turned to it",
+                     verdict.best, sc[verdict.best], sc[0], verdict.appearance[verdict.best], verdict.appearance[0])
+        T, conf = appearance_search(aligner, model, rgb, depth, K, P[verdict.best], mask, tw_cfg)
+        ambiguous = verdict.ambiguous
+        if ambiguous:
+            idx = verdict.candidates
+            twin_poses = np.concatenate([T[None], P[idx[1:]]])
+            twin_scores = np.concatenate([[conf], sc[idx[1:]]])
+        times["twins"] = time.perf_counter() - t0
     prov["scale"] = np.asarray(scale).tolist()
+    mesh = model.mesh
+    if shape.offset is not None:
+        # back to the frame of the user's file: the internal mesh is the file's, moved by -offset
+        off = make_T(np.eye(3), -np.asarray(shape.offset, float))
+        T = T @ off
+        twin_poses = None if twin_poses is None else twin_poses @ off
+        mesh = mesh.copy()
+        mesh.apply_translation(shape.offset)
+        prov["frame"] = "cad file"
     times["total"] = time.perf_counter() - t_start
-    model = ObjectModel(obj_name, model.mesh, provenance=prov, T_anchor=T)
-    return Registration(model, T, conf, np.asarray(scale), times)
+    model = ObjectModel(obj_name, mesh, provenance=prov, T_anchor=T)
+    reg = Registration(model, T, conf, np.asarray(scale), times, ambiguous, twin_poses, twin_scores)
+    _check_floor(reg, cfg)
+    return reg
+
+
+def _check_floor(reg: Registration, cfg: RegisterConfig) -> None:
+    if reg.confidence < cfg.min_confidence:
+        raise LowConfidenceError(
+            f"registration confidence {reg.confidence:.3f} is below the floor {cfg.min_confidence:.2f}: the best "
+            "pose is not believed (check the mask, the shape and its units)", reg)
 
 
 # ------------------------------------------------------------------------------------ estimate

@@ -5,11 +5,13 @@ Inside the crop the rendered object is compared with the observation pixel by pi
   contradicting when we see *behind* where the surface should be (the pose is wrong there);
 - visibility: enough consistent pixels, relative to the rendered silhouette;
 - normals: observed normals (from depth gradients) agree with rendered ones;
-- colour: zero-mean normalised cross-correlation of intensity over consistent pixels (light-invariant).
+- colour: `tracker.twins.appearance_crop` over consistent pixels: locally normalised cross-correlation
+  of the blurred colour channels (robust to exposure, white balance, shading and blur), the same term
+  that decides between symmetric twins.
 - separation: just outside the silhouette, the observed surface does not continue at the same depth.
 confidence = depth_ratio * visibility * (0.2 + 0.15 normal + 0.65 colour') * (0.3 + 0.7 separation'),
-with separation' = clip((separation - 0.5) / 0.4, 0, 1), colour' = clip((ncc - 0.3) / 0.5, 0, 1) on the rendered albedo, blended towards a neutral 0.6
-as the model's texture (grey-level spread) vanishes.
+with separation' = clip((separation - 0.5) / 0.4, 0, 1), colour' = clip((lncc - 0.05) / 0.45, 0, 1) on the rendered albedo, blended towards a neutral 0.6
+as the model's texture (local grey-level contrast) vanishes.
 """
 from __future__ import annotations
 
@@ -20,6 +22,9 @@ import numpy as np
 
 from tracker.crop import crop_observed, crop_windows
 from tracker.render import Renderer, default_renderer
+from tracker.twins import TwinConfig, appearance_crop
+
+_TWIN_CFG = TwinConfig()
 
 
 @dataclass(frozen=True)
@@ -90,13 +95,9 @@ def _score_one(r_depth, r_nrm, r_rgb, r_mask, o_xyz, o_rgb, o_valid, tau, cfg: S
     on = _obs_normals(o_xyz)
     cosang = np.abs(np.sum(on[consistent] * r_nrm[consistent], axis=1))
     normal = float(np.mean(cosang > 0.8))
-    g_obs = cv2.cvtColor(o_rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)[consistent]
-    g_ren = cv2.cvtColor(r_rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)[consistent]
-    a, b = g_obs - g_obs.mean(), g_ren - g_ren.mean()
-    den = np.sqrt((a * a).sum() * (b * b).sum())
-    colour = float(np.clip((a * b).sum() / den, 0.0, 1.0)) if den > 1e-6 else 0.5
-    # colour can only vouch for a pose when the model has texture to compare
-    texture = float(np.clip((b.std() - 4.0) / 16.0, 0.0, 1.0))
+    # colour: the same exposure / white-balance / shading-robust comparison that decides symmetric twins
+    app = appearance_crop(r_rgb, r_mask, o_rgb, consistent, _TWIN_CFG)
+    colour, texture = app.score, app.texture
     # just outside the silhouette the observation should step away (background) or towards us
     # (occluder); a surface that continues at the same depth means the model sits inside a bigger one
     ring = cv2.dilate(r_mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
@@ -107,7 +108,7 @@ def _score_one(r_depth, r_nrm, r_rgb, r_mask, o_xyz, o_rgb, o_valid, tau, cfg: S
         separation = 1.0 - float(cont.mean())
     else:
         separation = 1.0
-    colour_f = texture * float(np.clip((colour - 0.3) / 0.5, 0.0, 1.0)) + (1.0 - texture) * 0.6
+    colour_f = texture * float(np.clip((colour - 0.05) / 0.45, 0.0, 1.0)) + (1.0 - texture) * 0.6
     sep_f = float(np.clip((separation - 0.5) / 0.4, 0.0, 1.0))
     conf = depth_ratio * visibility * (0.2 + 0.15 * normal + 0.65 * colour_f) * (0.3 + 0.7 * sep_f)
     return Score(float(conf), float(depth_ratio), float(visibility), normal, colour, n_ren, n_con, separation)

@@ -1,7 +1,8 @@
 """Shape sources for registration: where the object's geometry comes from.
 
 - `mesh:PATH`  a mesh of unknown scale and frame (e.g. image-to-3D output); normalised to [-1, 1].
-- `cad:PATH`   a metric model; size estimation is skipped.
+- `cad:PATH[@UNIT]`  a metric model (UNIT m, cm or mm; default: guessed from its size); size estimation
+               is skipped; poses and the saved model stay in the file's frame.
 - `depth`      a closed, coloured mesh built from the anchor frame alone: the masked depth as a front
                surface, the hidden side mirrored through a plane at the silhouette depth, side walls
                stitched along the mask outline. Limits: the back is a guess (a mirror of the front), so
@@ -21,7 +22,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from tracker.geometry import backproject
-from tracker.object_model import MeshError, check_mesh, load_mesh
+from tracker.object_model import _UNIT_SCALE, MeshError, check_mesh, detect_unit_scale, load_mesh
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,10 @@ class Shape:
     metric: bool
     kind: str
     T_cam_obj: np.ndarray | None = None
+    offset: np.ndarray | None = None   # cad: where the internal (centred) origin sits in the file's frame
+    units: str = "m"                   # cad: the unit the file was read in
+    unit_scale: float = 1.0            # cad: metres per file unit as read
+    path: str = ""
 
 
 class ShapeSource(Protocol):
@@ -58,15 +63,29 @@ class MeshShape:
         return Shape(Path(self.path).stem, normalise(mesh), False, "mesh")
 
 
+UNITS = ("m", "cm", "mm", "auto")
+
+
 @dataclass(frozen=True)
 class CadShape:
+    """A metric mesh. Registration works on it centred at its box centre and reports poses and the
+    saved model in the file's own frame (Shape.offset carries the shift)."""
+
     path: str
     units: str = "auto"
 
     def build(self, rgb, depth, K, mask) -> Shape:
-        mesh = load_mesh(self.path, units=self.units)
-        mesh.vertices = mesh.vertices - mesh.bounds.mean(axis=0)
-        return Shape(Path(self.path).stem, mesh, True, "cad")
+        if self.units not in UNITS:
+            raise MeshError(f"{self.path}: unknown units {self.units!r}; use m, cm, mm or auto")
+        mesh = load_mesh(self.path, units="m")   # as the file's numbers; scaled below
+        scale = _UNIT_SCALE[self.units] if self.units != "auto" else detect_unit_scale(mesh)
+        units = self.units if self.units != "auto" else ("mm" if scale == 1e-3 else "m")
+        if scale != 1.0:
+            mesh.apply_scale(scale)
+        offset = mesh.bounds.mean(axis=0).copy()
+        mesh.vertices = mesh.vertices - offset
+        return Shape(Path(self.path).stem, mesh, True, "cad", offset=offset, units=units, unit_scale=scale,
+                     path=self.path)
 
 
 def _decimate(mesh: trimesh.Trimesh, faces: int) -> trimesh.Trimesh:
@@ -145,13 +164,20 @@ class DepthShape:
         return Shape(self.name, mesh, True, "depth", T)
 
 
-def parse_shape(spec: str) -> ShapeSource:
-    """'mesh:PATH' | 'cad:PATH' | 'depth'."""
+def parse_shape(spec: str, units: str | None = None) -> ShapeSource:
+    """'mesh:PATH' | 'cad:PATH[@UNIT]' | 'depth'; UNIT (or `units`) is m, cm, mm or auto."""
     kind, _, arg = spec.partition(":")
     if kind == "mesh" and arg:
         return MeshShape(arg)
     if kind == "cad" and arg:
-        return CadShape(arg)
+        path, at, u = arg.rpartition("@")
+        if at and u in UNITS:
+            if units and units != u:
+                raise ValueError(f"{spec}: unit @{u} disagrees with --units {units}")
+            return CadShape(path, u)
+        if units and units not in UNITS:
+            raise ValueError(f"unknown unit {units!r}: use m, cm, mm or auto")
+        return CadShape(arg, units or "auto")
     if kind == "depth":
         return DepthShape()
-    raise ValueError(f"unknown shape source {spec!r}: use mesh:PATH, cad:PATH or depth")
+    raise ValueError(f"unknown shape source {spec!r}: use mesh:PATH, cad:PATH[@m|cm|mm] or depth")

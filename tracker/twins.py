@@ -3,13 +3,14 @@
 A shape with a symmetry (a box turned 180 deg about a principal axis, a can turned about its axis)
 fits the depth equally well in several poses: its *twins*. Only the texture can tell them apart.
 This module holds, as pure functions, the two things registration and tracking both need:
-- `shape_symmetries(mesh)`: the object-frame turns that map the shape onto itself (180 deg about each
+- `twin_transforms(mesh)`: the object-frame turns whose twins are always scored (180 deg about each
   principal axis of the oriented box, and steps about the axis of a body of revolution);
 - `appearance(...)`: how well the rendered albedo agrees with the observed image, robust to exposure,
-  white balance, shading and blur: gradient-orientation agreement on blurred, per-channel normalised
-  images, weighted by the rendered texture's gradient strength (shading is smooth, so it barely moves
-  the orientations; gains and offsets cancel). It lies in [-1, 1]; 0 means no agreement;
-- `decide(...)`: the twins of a pose ranked by appearance, with a verdict: decided or ambiguous.
+  white balance, shading and blur: locally normalised cross-correlation of the blurred colour channels
+  (measured against gradient-orientation agreement and plain NCC on the real YCB-V and LM-O frames: it
+  separated the right twin best). It lies in [-1, 1]; 0 means no agreement;
+- `choose(...)`: given each twin's full score and appearance, the one to keep and whether the
+  texture decided (or the answer is ambiguous).
 """
 from __future__ import annotations
 
@@ -32,7 +33,9 @@ class TwinConfig:
     min_texture: float = 0.04     # rendered texture strength below which appearance cannot decide
     decide_margin: float = 0.08   # appearance gap between the best twin and the runner-up to decide
     sym_tol: float = 0.025        # shape self-match tolerance, fraction of the diameter
-    revolution_steps: int = 8     # turns tried about the axis of a body of revolution
+    revolution_steps: int = 24    # turns tried about the axis of a body of revolution (15 deg)
+    square_tol: float = 0.15      # a cross-section this close to square also gets its 90 deg turns
+    appearance_weight: float = 0.3  # share of the fine appearance term in choosing among twins
     local_sigma: float = 4.0      # local normalisation window (crop pixels at S = 96)
 
 
@@ -45,12 +48,12 @@ class Appearance:
 
 @dataclass(frozen=True)
 class TwinVerdict:
-    poses: np.ndarray          # N x 4 x 4 twins of the input pose (index 0 = the input pose itself)
-    scores: np.ndarray         # appearance score of each
+    candidates: np.ndarray     # indices: the best twin, then its rivals (full score within the ratio)
+    appearance: np.ndarray     # appearance score of every twin
     best: int                  # index of the best twin
-    margin: float              # best minus the runner-up (inf with no twins)
+    margin: float              # appearance of the best minus its best rival (inf with no rivals)
     texture: float
-    ambiguous: bool            # the shape has twins and the texture cannot decide between them
+    ambiguous: bool            # rivals exist and the texture cannot decide between them
 
 
 # --------------------------------------------------------------------------------- symmetries
@@ -62,32 +65,52 @@ def principal_frame(mesh: trimesh.Trimesh):
     return T[:3, :3], T[:3, 3], np.asarray(ext, float)
 
 
-def shape_symmetries(mesh: trimesh.Trimesh, cfg: TwinConfig = TwinConfig(), points: np.ndarray | None = None):
-    """Object-frame 4x4 transforms S (not the identity) with mesh ~= S(mesh): candidate turns about the
-    box centre, kept when the turned surface lies within sym_tol x diameter of the original."""
+def _self_match(points, tree, S, tol) -> bool:
+    moved = points @ S[:3, :3].T + S[:3, 3]
+    return bool(np.percentile(tree.query(moved)[0], 90) < tol)
+
+
+def twin_transforms(mesh: trimesh.Trimesh, cfg: TwinConfig = TwinConfig()) -> tuple[list[np.ndarray], np.ndarray]:
+    """Object-frame 4x4 turns (not the identity) whose twins registration must always score, and for
+    each whether it maps the shape exactly onto itself (then polishing the twin is pointless): the three
+    180 deg turns about the principal axes through the box centre; where the shape is a body of
+    revolution about an axis, steps of 360/revolution_steps deg about it; where the cross-section is
+    near-square, 90 deg turns; and these combined with the 180 deg turns. Near-symmetric shapes keep
+    their 180 deg turns: the score decides."""
     from scipy.spatial import cKDTree
     R_b, c, ext = principal_frame(mesh)
-    if points is None:
-        points = np.asarray(trimesh.sample.sample_surface(mesh, 1500, seed=0)[0])
-    diam = float(np.linalg.norm(ext))
-    tree = cKDTree(points)
-    cands = []
+    # a dense reference sample, so the test measures the shape and not the sampling
+    dense = np.asarray(trimesh.sample.sample_surface(mesh, 20000, seed=0)[0])
+    points = dense[:800]
+    tree = cKDTree(dense)
+    tol = cfg.sym_tol * float(np.linalg.norm(ext))
+
+    def turn(axis, ang):
+        R = rotvec_to_mat(axis * ang)
+        return make_T(R, c - R @ c)
+
+    flips = [turn(R_b[:, k], np.pi) for k in range(3)]
+    flip_exact = [_self_match(points, tree, F, tol) for F in flips]
+    group = [(F, e) for F, e in zip(flips, flip_exact)]
     for k in range(3):
-        axis = R_b[:, k]
-        cands.append(axis * np.pi)
-        for j in range(1, cfg.revolution_steps):
-            ang = 2 * np.pi * j / cfg.revolution_steps
-            if abs(ang - np.pi) > 1e-9:
-                cands.append(axis * ang)
-    out = []
-    for rv in cands:
-        R = rotvec_to_mat(rv)
-        S = make_T(R, c - R @ c)
-        moved = points @ R.T + S[:3, 3]
-        d = tree.query(moved)[0]
-        if np.percentile(d, 90) < cfg.sym_tol * diam:
+        others = np.delete(ext, k)
+        if _self_match(points, tree, turn(R_b[:, k], np.pi / 4), tol):
+            n, exact = cfg.revolution_steps, True
+        elif others.min() > (1 - cfg.square_tol) * others.max():
+            n, exact = 4, _self_match(points, tree, turn(R_b[:, k], np.pi / 2), tol)
+        else:
+            continue
+        steps = [turn(R_b[:, k], 2 * np.pi * j / n) for j in range(1, n)]
+        group += [(S, exact) for S in steps]
+        group += [(F @ S, exact and fe) for F, fe in zip(flips, flip_exact) for S in steps]
+    out, ex = [], []
+    for S, e in group:
+        if np.allclose(S[:3, :3], np.eye(3), atol=1e-6):
+            continue
+        if not any(np.allclose(S[:3, :3], U[:3, :3], atol=1e-3) for U in out):
             out.append(S)
-    return out
+            ex.append(e)
+    return out, np.array(ex, bool)
 
 
 def box_turns(mesh: trimesh.Trimesh) -> list[np.ndarray]:
@@ -185,14 +208,20 @@ def appearance(model, rgb: np.ndarray, K: np.ndarray, T: np.ndarray, renderer, o
     return out
 
 
-def decide(model, rgb: np.ndarray, K: np.ndarray, T: np.ndarray, symmetries, renderer,
-           obs_mask: np.ndarray | None = None, cfg: TwinConfig = TwinConfig()) -> TwinVerdict:
-    """Rank the pose and its twins by appearance and say whether the texture decides between them."""
-    poses = twins_of(T, symmetries)
-    app = appearance(model, rgb, K, poses, renderer, obs_mask, cfg)
-    sc = np.array([a.score for a in app])
-    tex = float(np.median([a.texture for a in app]))
-    best = int(np.argmax(sc))
-    margin = float(sc[best] - np.max(np.delete(sc, best))) if len(sc) > 1 else float("inf")
-    ambiguous = len(sc) > 1 and (tex < cfg.min_texture or margin < cfg.decide_margin)
-    return TwinVerdict(poses, sc, best, margin, tex, bool(ambiguous))
+def choose(scores: np.ndarray, app: list[Appearance], poses: np.ndarray, cfg: TwinConfig = TwinConfig(),
+           rival_ratio: float = 0.8, distinct_deg: float = 25.0) -> TwinVerdict:
+    """Pick among twins by their full scores (depth, silhouette, appearance) plus a share of the finer
+    appearance term (the score's colour term saturates). Twins at least distinct_deg from the best
+    and scoring within rival_ratio of it are its rivals; the answer is ambiguous when a rival's
+    appearance is within decide_margin of the best's, or the texture is too weak to compare."""
+    scores = np.asarray(scores, float)
+    a = np.array([x.score for x in app])
+    best = int(np.argmax(scores + cfg.appearance_weight * np.clip(a, 0, 1)))
+    R0 = poses[best][:3, :3]
+    far = [np.degrees(np.arccos(np.clip((np.trace(R0.T @ P[:3, :3]) - 1) / 2, -1, 1))) >= distinct_deg
+           for P in poses]
+    rivals = [j for j in range(len(scores)) if j != best and far[j] and scores[j] >= rival_ratio * scores[best]]
+    tex = float(app[best].texture)
+    margin = float(a[best] - max(a[j] for j in rivals)) if rivals else float("inf")
+    ambiguous = bool(rivals) and (tex < cfg.min_texture or margin < cfg.decide_margin)
+    return TwinVerdict(np.array([best] + rivals), a, best, margin, tex, ambiguous)

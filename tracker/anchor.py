@@ -7,7 +7,9 @@ register(): anchor RGB-D + mask + shape source -> metric ObjectModel and the anc
      object centre from the oriented box, pushed back along the view ray by the hidden depth;
   3. fine: hypotheses (top coarse rotations x in-plane turns) refined by the ONNX refiner, picked by
      the absolute render-and-compare score times silhouette IoU with the anchor mask;
-  4. size: per-axis scales sampled in [0.6, 1.4], each refined and scored, the best kept;
+  4. size (mesh:): a coordinate search over per-axis log size in [0.6, 1.4] x the coarse scale, each
+     candidate ICP-polished and judged by the soft silhouette IoU, the depth error and the texture
+     agreement (anchor.size_fit), with a weak prior towards the mesh's own proportions;
   5. final refine (refiner + point-to-plane polish);
   6. twins: the pose's symmetric twins (tracker/twins.py) are polished and scored; appearance decides,
      or the result says `ambiguous` and lists the twins;
@@ -35,7 +37,7 @@ from tracker.refiner import Refiner
 from tracker.render import Renderer, default_renderer
 from tracker.score import ScoreConfig, score_poses
 from tracker.shape import Shape, ShapeSource, remove_outliers
-from tracker.twins import TwinConfig, appearance, choose, twin_transforms, twins_of
+from tracker.twins import TwinConfig, principal_frame, appearance, appearance_crop, choose, twin_transforms, twins_of
 
 log = logging.getLogger(__name__)
 
@@ -66,7 +68,9 @@ class RegisterConfig:
     viewpoints: int = 12
     viewpoint_inplane: int = 4
     triage: int = 16
-    size_samples: int = 12
+    size_samples: int = 12         # unused since the coordinate search (kept so old configs load)
+    size_steps: tuple[float, ...] = (0.12, 0.05, 0.02)   # log-size steps of the coordinate search
+    size_axes: str = "mesh"        # stretch along the mesh's own axes ("mesh", measured better) or its principal ones
     size_range: tuple[float, float] = (0.6, 1.4)
     size_rounds: int = 2
     use_axis_alignment: bool = True
@@ -266,7 +270,9 @@ def _inplane(R: np.ndarray, t: np.ndarray, angles_deg) -> list[np.ndarray]:
 
 def check_units(shape: Shape, cloud: np.ndarray, ratio: tuple[float, float]) -> None:
     """A metric mesh must be about as big as the object the mask shows; else name the likely unit."""
-    _, _, ea = oriented_box(cloud)
+    Ra, ca, _ = oriented_box(cloud)
+    local = (cloud - ca) @ Ra   # robust extents along the box axes: mask edges bleed into the background
+    ea = np.percentile(local, 98, axis=0) - np.percentile(local, 2, axis=0)
     seen = float(np.max(ea))
     diam = float(np.linalg.norm(shape.mesh.extents))
     lo, hi = ratio
@@ -282,6 +288,82 @@ def check_units(shape: Shape, cloud: np.ndarray, ratio: tuple[float, float]) -> 
         u = min(fits)[1]
         raise UnitError(f"{msg}; the mesh is most likely in {u}: give cad:{where}@{u} (or --units {u})")
     raise UnitError(f"{msg}; no unit (mm, cm, m) makes it fit: check the mesh and the mask")
+
+
+def size_fit(model: ObjectModel, rgb, depth, K, T: np.ndarray, mask: np.ndarray, renderer: Renderer,
+             S: int = 128, tau: float = 0.01) -> tuple[float, float, float, np.ndarray]:
+    """(silhouette IoU, depth error, appearance, pose) of a model at a pose moved along its view ray
+    to meet the observed depth. The IoU is soft: both masks are area-resampled from twice the crop
+    resolution, so it moves with the sub-pixel contour. The depth error is the mean truncated
+    |observed - rendered| / tau over the rendered pixels inside the mask."""
+    win = crop_windows(T[None], K, model.diameter, 1.3)
+    ren = renderer.render(model.mesh, T[None], K, window=win, size=(2 * S, 2 * S),
+                          image_size=(mask.shape[1], mask.shape[0]), shade=False)
+    r_soft = cv2.resize(ren.mask[0].astype(np.float32), (S, S), interpolation=cv2.INTER_AREA)
+    o_soft = crop_image(mask.astype(np.float32), win[0], S, cv2.INTER_AREA if win[0][2] > S else cv2.INTER_LINEAR)
+    iou = float(np.minimum(r_soft, o_soft).sum() / max(np.maximum(r_soft, o_soft).sum(), 1e-6))
+    r_dep = ren.depth[0][::2, ::2] * ren.mask[0][::2, ::2]
+    o_dep = crop_image(depth, win[0], S)
+    both = (r_dep > 0) & (o_dep > 0) & (o_soft > 0.5)
+    if both.sum() > 20:
+        dz = float(np.median(o_dep[both] - r_dep[both]))
+        derr = float(np.mean(np.minimum(np.abs(o_dep[both] - r_dep[both] - dz), tau)) / tau)
+        ray = T[:3, 3] / T[2, 3]
+        T = T.copy()
+        T[:3, 3] += ray * dz
+    else:
+        derr = 1.0
+    r_rgb = cv2.resize(ren.rgb[0], (S, S), interpolation=cv2.INTER_AREA)
+    o_rgb = crop_image(rgb, win[0], S, cv2.INTER_AREA if win[0][2] > S else cv2.INTER_LINEAR)
+    app = appearance_crop(r_rgb, r_soft > 0.5, o_rgb, o_soft > 0.5)
+    return iou, derr, app.texture * max(app.score, 0.0), T
+
+
+def scaled_along(model: ObjectModel, scale, R: np.ndarray) -> ObjectModel:
+    """The model stretched by scale[i] along the axis R[:, i] (object frame), frame unchanged."""
+    A = R @ np.diag(np.broadcast_to(np.asarray(scale, float), (3,))) @ R.T
+    m = model.mesh.copy()
+    m.vertices = np.asarray(model.mesh.vertices) @ A.T
+    out = model.with_mesh(m)
+    out.__dict__["hull_points"] = model.hull_points @ A.T
+    return out
+
+
+def size_search(aligner: "Aligner", base: ObjectModel, s0: float, T: np.ndarray, rgb, depth, K, mask,
+                cfg: RegisterConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Per-axis size factors (of s0, along cfg.size_axes) and the pose: a coordinate search in log size
+    maximising silhouette IoU - depth error + texture agreement, with a weak prior towards the mesh's
+    own proportions (one view cannot see the hidden depth); each candidate slides along the view ray to
+    the observed depth, and the winner is ICP-polished."""
+    lo, hi = cfg.size_range
+
+    R = principal_frame(base.mesh)[0] if cfg.size_axes == "principal" else np.eye(3)
+
+    def evaluate(f):
+        m = scaled_along(base, s0 * f, R)
+        Tf = aligner.polish(m, depth, K, T[None], mask, quick=True)[0]
+        iou, derr, app, Tf = size_fit(m, rgb, depth, K, Tf, mask, aligner.renderer)
+        lf = np.log(f)
+        prior = float(np.sum((lf - lf.mean()) ** 2)) / 0.15 ** 2
+        return iou - 0.5 * derr + 0.3 * app - 0.02 * prior, Tf
+
+    f = np.ones(3)
+    best, T = evaluate(f)
+    dirs = [np.ones(3)] + [np.eye(3)[i] for i in range(3)]
+    for step in cfg.size_steps:
+        improved, passes = True, 0
+        while improved and passes < 2:
+            improved, passes = False, passes + 1
+            for d in dirs:
+                for sgn in (1.0, -1.0):
+                    g = np.clip(f * np.exp(sgn * step * d), lo, hi)
+                    if np.allclose(g, f):
+                        continue
+                    v, Tg = evaluate(g)
+                    if v > best + 1e-4:
+                        best, f, T, improved = v, g, Tg, True
+                        break
+    return f, T
 
 
 def resolve_twins(aligner: "Aligner", model: ObjectModel, rgb, depth, K, T: np.ndarray, mask, turns, exact,
@@ -379,24 +461,11 @@ def register(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.ndarray
     scale = np.full(3, s0)
     if not shape.metric and cfg.use_size_refinement:
         t0 = time.perf_counter()
-        rng = np.random.default_rng(cfg.seed)
-        lo, hi = cfg.size_range
-        cur = np.ones(3)
-        for rnd in range(cfg.size_rounds):
-            width = (hi - lo) / 2 / (1 + 2 * rnd)
-            samples = [cur] + [np.clip(cur * rng.uniform(1 - width, 1 + width, 3), lo, hi)
-                               for _ in range(cfg.size_samples - 1)]
-            best = (conf, cur, T)
-            for f in samples[1:]:
-                m = base.scaled(s0 * f)
-                Tf = aligner.refine(m, rgb, depth, K, T[None], 1)
-                Tf = aligner.polish(m, depth, K, Tf, mask)
-                sf = float(aligner.score(m, rgb, depth, K, Tf, mask)[0])
-                if sf > best[0]:
-                    best = (sf, f, Tf[0])
-            conf, cur, T = best
-        scale = s0 * cur
-        model = base.scaled(scale)
+        f, T = size_search(aligner, base, s0, T, rgb, depth, K, mask, cfg)
+        R_size = principal_frame(base.mesh)[0] if cfg.size_axes == "principal" else np.eye(3)
+        scale = s0 * f
+        model = scaled_along(base, scale, R_size)
+        prov["scale_axes"] = np.round(R_size, 6).tolist()
         times["size"] = time.perf_counter() - t0
     T = aligner.refine(model, rgb, depth, K, T[None], 2)
     T = aligner.polish(model, depth, K, T, mask)[0]
@@ -418,6 +487,7 @@ def register(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.ndarray
             twin_scores = np.concatenate([[conf], sc[idx[1:]]])
         times["twins"] = time.perf_counter() - t0
     prov["scale"] = np.asarray(scale).tolist()
+    prov["ambiguous"] = bool(ambiguous)
     mesh = model.mesh
     if shape.offset is not None:
         # back to the frame of the user's file: the internal mesh is the file's, moved by -offset
@@ -427,6 +497,8 @@ def register(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.ndarray
         mesh = mesh.copy()
         mesh.apply_translation(shape.offset)
         prov["frame"] = "cad file"
+    if twin_poses is not None:
+        prov["twin_poses"] = np.round(twin_poses, 6).tolist()
     times["total"] = time.perf_counter() - t_start
     model = ObjectModel(obj_name, mesh, provenance=prov, T_anchor=T)
     reg = Registration(model, T, conf, np.asarray(scale), times, ambiguous, twin_poses, twin_scores)

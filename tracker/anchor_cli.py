@@ -19,7 +19,9 @@ def add_mask_arguments(p) -> None:
 def add_arguments(p) -> None:
     p.add_argument("--anchor", required=True, help="RECORDING[:index] (native, BOP scene or frame, YCBInEOAT)")
     add_mask_arguments(p)
-    p.add_argument("--shape", required=True, help="mesh:PATH | cad:PATH | depth")
+    p.add_argument("--shape", required=True, help="mesh:PATH | cad:PATH[@m|cm|mm] | depth")
+    p.add_argument("--units", choices=("m", "cm", "mm", "auto"), help="units of a cad: mesh (default: auto, "
+                   "from its size; a size that disagrees with the observed object is an error naming the unit)")
     p.add_argument("--out", required=True, help="model directory to write")
     p.add_argument("--name", help="object name (default: from the shape)")
     p.add_argument("--refiner", help="use this ONNX refiner in the fine alignment (default: geometric and "
@@ -67,23 +69,27 @@ def pose_json(T: np.ndarray) -> dict:
 
 
 def run(args) -> int:
-    from tracker.anchor import RegistrationError, register
+    import sys
+    from devices import SourceError
+    from tracker.anchor import RegisterConfig, RegistrationError, register
     from tracker.masks import MaskError
     from tracker.shape import parse_shape
-    frame = load_frame(args.anchor)
     try:
+        frame = load_frame(args.anchor)
         mask = resolve_mask(args, frame)
-        from tracker.anchor import RegisterConfig
         ref = _refiner(args)
-        reg = register(frame.rgb, frame.depth, frame.intrinsics.K, mask, parse_shape(args.shape), ref,
+        reg = register(frame.rgb, frame.depth, frame.intrinsics.K, mask, parse_shape(args.shape, args.units), ref,
                        RegisterConfig(use_refiner=ref is not None), name=args.name, stamp_ns=frame.stamp_ns)
-    except (RegistrationError, MaskError, ValueError) as e:
-        raise SystemExit(f"any6d register: {e} (no model written)")
+    except (RegistrationError, MaskError, SourceError, ValueError) as e:
+        print(f"any6d register: {type(e).__name__}: {e} (no model written)", file=sys.stderr)
+        return 2
     reg.model.save(args.out)
     if args.overlay:
         from tracker.sinks.overlay import write_overlay_png
         write_overlay_png(args.overlay, frame.rgb, reg.model, reg.T_cam_obj, frame.intrinsics.K, confidence=reg.confidence)
     print(json.dumps({"model": args.out, "name": reg.model.name, "extents_m": np.round(reg.model.extents, 5).tolist(),
                       "confidence": round(reg.confidence, 3), "T_cam_obj_anchor": pose_json(reg.T_cam_obj),
+                      "ambiguous": reg.ambiguous,
+                      "twin_poses": None if reg.twin_poses is None else [pose_json(T) for T in reg.twin_poses],
                       "seconds": {k: round(v, 3) for k, v in reg.timings_s.items()}}, indent=2))
     return 0

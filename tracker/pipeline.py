@@ -22,7 +22,7 @@ import numpy as np
 import yaml
 
 from devices import SourceError
-from tracker.anchor import RegisterConfig, RegistrationError, register
+from tracker.anchor import RegisterConfig, RegistrationError, UnitError, register
 from tracker.object_model import ObjectModel
 from tracker.track import Tracker, TrackerConfig
 from tracker.types import PoseEstimate, TrackState
@@ -209,6 +209,8 @@ class Pipeline:
                 raise RegistrationError("no anchor mask: pass --mask, --bbox or --click (or a model)")
             reg = register(frame.rgb, frame.depth, frame.intrinsics.K, mask, parse_shape(cfg.shape),
                            self._refiner_or_none(), cfg.register, name=cfg.object, stamp_ns=frame.stamp_ns)
+        except UnitError:
+            raise  # the user's mesh is in the wrong unit: no later frame will fix that
         except (RegistrationError, ValueError) as e:
             self.stats.register_failures += 1
             log.warning("frame %d: registration failed (%s); trying the next frame", frame.index, e)
@@ -432,6 +434,10 @@ def run(args) -> int:
     cfg = config_from_args(args)
     if not cfg.model and not cfg.shape:
         raise SystemExit("any6d run: give --model DIR, or --shape (with --mask/--bbox/--click) to register")
-    st = Pipeline(cfg).run()
+    try:
+        st = Pipeline(cfg).run()
+    except UnitError as e:
+        print(f"any6d run: UnitError: {e}", file=sys.stderr)
+        return 2
     print(json.dumps(summary(st), indent=2))
     return 0 if st.frames > 0 else 1

@@ -108,7 +108,7 @@ def _score_one(r_depth, r_nrm, r_rgb, r_mask, o_xyz, o_rgb, o_valid, tau, cfg: S
         separation = 1.0 - float(cont.mean())
     else:
         separation = 1.0
-    colour_f = texture * float(np.clip((colour - 0.05) / 0.45, 0.0, 1.0)) + (1.0 - texture) * 0.6
+    colour_f = texture * float(np.clip((colour - 0.1) / 0.5, 0.0, 1.0)) + (1.0 - texture) * 0.6
     sep_f = float(np.clip((separation - 0.5) / 0.4, 0.0, 1.0))
     conf = depth_ratio * visibility * (0.2 + 0.15 * normal + 0.65 * colour_f) * (0.3 + 0.7 * sep_f)
     return Score(float(conf), float(depth_ratio), float(visibility), normal, colour, n_ren, n_con, separation)

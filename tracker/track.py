@@ -54,6 +54,9 @@ class TrackerConfig:
     global_keep: int = 3
     global_viewpoints: int = 8
     velocity_damping: float = 0.9
+    twin_every: int = 15           # frames between checks of the pose's symmetric twins (0: never)
+    twin_drop: float = 0.85        # ...and a check when the confidence falls below this x its running level
+    twin_min_gap: int = 5          # frames between two checks at least
     seed: int = 0
 
 
@@ -181,7 +184,44 @@ class Tracker:
                 return T, conf
         else:
             self._low = 0
+        if self.cfg.twin_every:
+            T, conf = self._check_twins(rgb, depth, K, frame, T, conf, stages)
         self._accept(T, frame.stamp_ns)
+        return T, conf
+
+    def _check_twins(self, rgb, depth, K, frame, T: np.ndarray, conf: float, stages):
+        """Every twin_every frames, or when the confidence drops below twin_drop x its running level,
+        score the pose's symmetric twins with the appearance term registration uses (tracker/twins.py)
+        and switch to one that is clearly better in both score and appearance; log the switch."""
+        from tracker.twins import TwinConfig, appearance, twin_transforms, twins_of
+        cfg, tw = self.cfg, TwinConfig()
+        ref = getattr(self, "_twin_ref", conf)
+        self._twin_ref = 0.9 * ref + 0.1 * conf
+        last = getattr(self, "_twin_last", -cfg.twin_min_gap)
+        n = self.stats.frames
+        if n - last < cfg.twin_min_gap or not (n % cfg.twin_every == 0 or conf < cfg.twin_drop * ref):
+            return T, conf
+        self._twin_last = n
+        if getattr(self, "_twin_turns", None) is None:
+            self._twin_turns = twin_transforms(self.model.mesh)
+        turns, exact = self._twin_turns
+        if not turns:
+            return T, conf
+        t = time.perf_counter()
+        P = twins_of(T, turns)
+        for i in np.nonzero(~exact)[0] + 1:
+            P[i] = icp(self.model, depth, K, P[i], self._quick_icp, self.renderer).T
+        sc = self._score(rgb, depth, K, P, stages)
+        app = np.array([a.score for a in appearance(self.model, rgb, K, P, self.renderer)])
+        self.twin_checks = getattr(self, "twin_checks", 0) + 1
+        b = int(np.argmax(sc + tw.appearance_weight * np.clip(app, 0, 1)))
+        if b != 0 and sc[b] >= sc[0] + 0.05 and app[b] >= app[0] + tw.decide_margin:
+            self.twin_switches = getattr(self, "twin_switches", 0) + 1
+            log.info("frame %d: switched to a symmetric twin of the pose (score %.2f -> %.2f, appearance "
+                     "%.2f -> %.2f)", frame.index, sc[0], sc[b], app[0], app[b])
+            self.T = self.T @ turns[b - 1]   # keep the velocity: the previous pose turns with it
+            T, conf = P[b], float(sc[b])
+        stages["twins"] = stages.get("twins", 0.0) + (time.perf_counter() - t) * 1e3
         return T, conf
 
     def _accept(self, T: np.ndarray, stamp_ns: int) -> None:

@@ -51,6 +51,16 @@ def damage(mesh: trimesh.Trimesh, rng: np.random.Generator):
     return n, 1.0 / (k * stretch)
 
 
+def _register(*a, **kw):
+    """register(), but a refusal below the confidence floor still yields its pose for the figures:
+    (registration, refused)."""
+    from tracker.anchor import LowConfidenceError, register
+    try:
+        return register(*a, **kw), False
+    except LowConfidenceError as e:
+        return e.registration, True
+
+
 def _posed(points: np.ndarray, T: np.ndarray) -> np.ndarray:
     return points @ T[:3, :3].T + T[:3, 3]
 
@@ -113,7 +123,7 @@ def synthetic(args, rng, renderer, refiner) -> dict:
                                                                          use_size_refinement=False),
                 "no_axis_alignment": RegisterConfig(use_axis_alignment=False),
                 "no_size_refinement": RegisterConfig(use_size_refinement=False)}
-    stats = {v: {"size": [], "adds_ok": [], "chamfer": [], "time": []} for v in variants}
+    stats = {v: {"size": [], "adds_ok": [], "chamfer": [], "time": [], "refused": []} for v in variants}
     rel_add, rel_adds, est_times = {v: [] for v in ("full",)}, {"full": []}, []
     tmp = Path("out/bench/register_meshes")
     tmp.mkdir(parents=True, exist_ok=True)
@@ -129,8 +139,8 @@ def synthetic(args, rng, renderer, refiner) -> dict:
             o_n.export(str(path))
             for v, cfg in variants.items():
                 t0 = time.perf_counter()
-                reg = register(sc.rgb, sc.depth, sc.K, sc.visible, MeshShape(str(path)),
-                               refiner if cfg.use_refiner else None, cfg)
+                reg, refused = _register(sc.rgb, sc.depth, sc.K, sc.visible, MeshShape(str(path)),
+                                         refiner if cfg.use_refiner else None, cfg)
                 dt = time.perf_counter() - t0
                 est_pts = _posed(reg.model.sample_points(1500), reg.T_cam_obj)
                 gt_posed = _posed(gt_pts, sc.T_gt)
@@ -141,6 +151,7 @@ def synthetic(args, rng, renderer, refiner) -> dict:
                 s["adds_ok"].append(_adds_between(est_pts, gt_posed) < 0.1 * d)
                 s["chamfer"].append(_chamfer(est_pts, gt_posed) * 1000)
                 s["time"].append(dt)
+                s["refused"].append(refused)
                 if v == "full":
                     full_reg, anchor = reg, sc
         # relative pose: anchor (registered above) -> a query seen from >= 90 deg away with 30% occlusion
@@ -165,7 +176,8 @@ def synthetic(args, rng, renderer, refiner) -> dict:
         res[v if v != "full" else "synthetic"] = {"size_err_median": float(np.median(s["size"])),
                                                   "adds_success": float(np.mean(s["adds_ok"])),
                                                   "chamfer_mm_median": float(np.median(s["chamfer"])),
-                                                  "register_s_p50": float(np.median(s["time"])), "n": len(s["size"])}
+                                                  "register_s_p50": float(np.median(s["time"])), "n": len(s["size"]),
+                                                  "refused": float(np.mean(s["refused"]))}
     res["relative"] = {"adds_auc": float(auc_vocap(rel_adds["full"])), "add_auc": float(auc_vocap(rel_add["full"])),
                        "pairs": len(rel_add["full"]), "add_mm_median": float(np.median(rel_add["full"]) * 1000)}
     res["timing"] = {"register_s_p50": float(np.median(stats["full"]["time"])),
@@ -193,13 +205,13 @@ def dexycb(root: Path, refiner) -> dict:
     out = {}
     for kind, shape in (("mesh", MeshShape(str(root / "mustard_image_to_3d.obj"))), ("depth", DepthShape())):
         t0 = time.perf_counter()
-        reg = register(rgb, depth, K, seg == 5, shape, refiner)
+        reg, refused = _register(rgb, depth, K, seg == 5, shape, refiner)
         est = _posed(reg.model.sample_points(3000), reg.T_cam_obj)
         ext = np.sort(trimesh.bounds.oriented_bounds(reg.model.mesh.vertices)[1])
         out[kind] = {"size_err_per_axis": (ext / gt_ext - 1).round(3).tolist(),
                      "size_err_median": float(np.median(np.abs(ext / gt_ext - 1))),
                      "chamfer_mm": _chamfer(est, gt_pts) * 1000, "seconds": time.perf_counter() - t0,
-                     "confidence": reg.confidence}
+                     "confidence": reg.confidence, "refused": refused}
     return out
 
 
@@ -253,6 +265,7 @@ def twins_case(n: int, rng: np.random.Generator, renderer) -> dict:
     tmp = Path("out/bench/register_twins")
     tmp.mkdir(parents=True, exist_ok=True)
     rot, trans, gaps, amb, times, names = [], [], [], [], [], []
+    n_refused = 0
     for i in range(n):
         name, mesh = objs[i % len(objs)]
         path = tmp / f"{name}.glb"
@@ -261,7 +274,8 @@ def twins_case(n: int, rng: np.random.Generator, renderer) -> dict:
         sc = make_scene(mesh, rng, renderer, occlusion=(0.0, 0.15))
         sc = replace(sc, rgb=camera_look(sc.rgb, rng))
         t0 = time.perf_counter()
-        reg = register(sc.rgb, sc.depth, sc.K, sc.visible, CadShape(str(path)), None)
+        reg, refused = _register(sc.rgb, sc.depth, sc.K, sc.visible, CadShape(str(path)), None)
+        n_refused += refused
         times.append(time.perf_counter() - t0)
         rot.append(rotation_error_deg(reg.T_cam_obj[:3, :3], sc.T_gt[:3, :3]))
         trans.append(float(np.linalg.norm(reg.T_cam_obj[:3, 3] - sc.T_gt[:3, 3])) * 1000)
@@ -272,7 +286,7 @@ def twins_case(n: int, rng: np.random.Generator, renderer) -> dict:
     return {"rot_success": float(np.mean(rot < 10.0)), "rot_err_deg_median": float(np.median(rot)),
             "flips": int(np.sum(rot > 90.0)), "trans_err_mm_median": float(np.median(trans)),
             "conf_gap_median": float(np.median(gaps)), "conf_gap_min": float(np.min(gaps)),
-            "ambiguous": float(np.mean(amb)), "register_s_p50": float(np.median(times)), "n": n,
+            "ambiguous": float(np.mean(amb)), "refused": n_refused / n, "register_s_p50": float(np.median(times)), "n": n,
             "failures": [{"object": names[i], "rot_err_deg": round(float(rot[i]), 1)} for i in np.nonzero(rot >= 10)[0]]}
 
 
@@ -299,10 +313,9 @@ def _mask(root: Path, oid: int) -> np.ndarray:
 
 
 def _register_real(rgb, depth, K, mask, shape):
-    from tracker.anchor import register
     t0 = time.perf_counter()
-    reg = register(rgb, depth, K, mask, shape, None)
-    return reg, time.perf_counter() - t0
+    reg, refused = _register(rgb, depth, K, mask, shape, None)
+    return reg, time.perf_counter() - t0, refused
 
 
 def ycbv_frame(root: Path, mesh_path: str | None, renderer) -> dict:
@@ -312,11 +325,12 @@ def ycbv_frame(root: Path, mesh_path: str | None, renderer) -> dict:
     mesh_path = mesh_path or str(root.parent.parent / "meshes" / "ycb_textured" / "010_potted_meat_can" /
                                  "textured.obj")
     rgb, depth, K, gts = _bop_frame(root, "2")
-    reg, dt = _register_real(rgb, depth, K, _mask(root, 9), CadShape(mesh_path, units="cm"))
+    reg, dt, refused = _register_real(rgb, depth, K, _mask(root, 9), CadShape(mesh_path, units="cm"))
     T_gt = gts[9]
     return {"object": 9, "rot_err_deg": rotation_error_deg(reg.T_cam_obj[:3, :3], T_gt[:3, :3]),
             "trans_err_mm": float(np.linalg.norm(reg.T_cam_obj[:3, 3] - T_gt[:3, 3]) * 1000),
-            "confidence": reg.confidence, "ambiguous": bool(getattr(reg, "ambiguous", False)), "seconds": dt}
+            "confidence": reg.confidence, "ambiguous": bool(getattr(reg, "ambiguous", False)), "refused": refused,
+            "seconds": dt}
 
 
 def lmo_frame(root: Path, renderer) -> dict:
@@ -340,7 +354,7 @@ def lmo_frame(root: Path, renderer) -> dict:
         pts = gt_model.sample_points(2000)
         sym = oid in (10, 11)
         try:
-            reg, dt = _register_real(rgb, depth, K, mask, CadShape(str(mp), units="mm"))
+            reg, dt, refused = _register_real(rgb, depth, K, mask, CadShape(str(mp), units="mm"))
         except Exception as e:  # a refusal is a result here
             out[str(oid)] = {"visible": visible, "error": f"{type(e).__name__}: {e}"}
             if visible >= 0.4:
@@ -353,7 +367,7 @@ def lmo_frame(root: Path, renderer) -> dict:
                          "err_mm": err * 1000, "within_0.1d": good, "diameter_mm": d * 1000,
                          "rot_err_deg": rotation_error_deg(reg.T_cam_obj[:3, :3], gts[oid][:3, :3]),
                          "confidence": reg.confidence, "ambiguous": bool(getattr(reg, "ambiguous", False)),
-                         "seconds": dt}
+                         "refused": refused, "seconds": dt}
         if visible >= 0.4:
             ok.append(good)
     return {"objects": out, "success_visible40": float(np.mean(ok)) if ok else None}

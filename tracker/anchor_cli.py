@@ -26,6 +26,8 @@ def add_arguments(p) -> None:
     p.add_argument("--name", help="object name (default: from the shape)")
     p.add_argument("--refiner", help="use this ONNX refiner in the fine alignment (default: geometric and "
                    "photometric alignment only, see models/MODEL_CARD.md)")
+    p.add_argument("--min-confidence", type=float, default=None,
+                   help="refuse (exit 2, nothing written) below this confidence (default: the registration's floor)")
     p.add_argument("--overlay", help="also write an overlay PNG of the anchor pose")
 
 
@@ -70,6 +72,7 @@ def pose_json(T: np.ndarray) -> dict:
 
 def run(args) -> int:
     import sys
+    from dataclasses import replace
     from devices import SourceError
     from tracker.anchor import RegisterConfig, RegistrationError, register
     from tracker.masks import MaskError
@@ -78,8 +81,11 @@ def run(args) -> int:
         frame = load_frame(args.anchor)
         mask = resolve_mask(args, frame)
         ref = _refiner(args)
+        cfg = RegisterConfig(use_refiner=ref is not None)
+        if args.min_confidence is not None:
+            cfg = replace(cfg, min_confidence=args.min_confidence)
         reg = register(frame.rgb, frame.depth, frame.intrinsics.K, mask, parse_shape(args.shape, args.units), ref,
-                       RegisterConfig(use_refiner=ref is not None), name=args.name, stamp_ns=frame.stamp_ns)
+                       cfg, name=args.name, stamp_ns=frame.stamp_ns)
     except (RegistrationError, MaskError, SourceError, ValueError) as e:
         print(f"any6d register: {type(e).__name__}: {e} (no model written)", file=sys.stderr)
         return 2

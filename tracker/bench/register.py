@@ -40,6 +40,8 @@ def damage(mesh: trimesh.Trimesh, rng: np.random.Generator):
     R = random_rotation(rng)
     stretch = rng.uniform(0.9, 1.1, 3)
     m = mesh.copy()
+    # STL meshes load as triangle soups: merge first, or the vertex noise shatters them into loose triangles
+    m.merge_vertices(merge_tex=True, merge_norm=True)
     m.vertices = (np.asarray(m.vertices) @ R.T) * stretch
     try:
         trimesh.smoothing.filter_laplacian(m, iterations=2)
@@ -54,10 +56,11 @@ def damage(mesh: trimesh.Trimesh, rng: np.random.Generator):
 def _register(*a, **kw):
     """register(), but a refusal below the confidence floor still yields its pose for the figures:
     (registration, refused)."""
-    from tracker.anchor import LowConfidenceError, register
+    from tracker import anchor
+    refusal = getattr(anchor, "LowConfidenceError", None) or ()  # older code had no floor
     try:
-        return register(*a, **kw), False
-    except LowConfidenceError as e:
+        return anchor.register(*a, **kw), False
+    except refusal as e:
         return e.registration, True
 
 

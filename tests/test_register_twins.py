@@ -160,3 +160,15 @@ def test_tracker_switches_to_the_textured_twin(box_scene, renderer, caplog):
     assert getattr(tr, "twin_switches", 0) >= 1
     assert rotation_error_deg(est.T_cam_obj[:3, :3], sc.T_gt[:3, :3]) < 10
     assert any("symmetric twin" in r.message for r in caplog.records)
+
+
+def test_run_stops_on_a_cad_mesh_in_the_wrong_unit(short_sequence, tmp_path, capsys):
+    cm = trimesh.load(str(short_sequence / "object.glb"), force="mesh")
+    cm.apply_scale(100.0)
+    cm.export(str(tmp_path / "cm.glb"))
+    rc = main(["run", "--source", f"replay:{short_sequence}", "--shape", f"cad:{tmp_path / 'cm.glb'}",
+               "--mask", "recording", "--no-zenoh", "--no-video", "--no-progress", "--max-frames", "3",
+               "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "any6d run: UnitError" in err and "@cm" in err
+    assert not (tmp_path / "out" / "model").exists()

@@ -84,6 +84,7 @@ class ObjectModel:
     symmetry: str = "none"  # "none" | "axial" | "discrete" | "sphere"
     provenance: dict[str, Any] = field(default_factory=dict)
     T_anchor: np.ndarray | None = None  # T_cam_obj of the anchor frame, when registered
+    version: int = 0  # bumped each time online fusion replaces the mesh (tracker/fusion.py)
 
     @cached_property
     def extents(self) -> np.ndarray:
@@ -129,6 +130,7 @@ class ObjectModel:
         self.mesh.export(str(d / "mesh.glb"))
         info = {"schema": "any6d.model/1", "name": self.name, "symmetry": self.symmetry,
                 "extents_m": self.extents.tolist(), "diameter_m": self.diameter, "provenance": self.provenance,
+                "version": self.version,
                 "T_cam_obj_anchor": None if self.T_anchor is None else np.asarray(self.T_anchor).tolist()}
         tmp = d / "model.json.tmp"
         tmp.write_text(json.dumps(info, indent=2))
@@ -147,7 +149,8 @@ class ObjectModel:
         mesh = load_mesh(d / "mesh.glb", units="m")
         T = info.get("T_cam_obj_anchor")
         return cls(name=info.get("name", d.name), mesh=mesh, symmetry=info.get("symmetry", "none"),
-                   provenance=info.get("provenance", {}), T_anchor=None if T is None else np.asarray(T, float))
+                   provenance=info.get("provenance", {}), T_anchor=None if T is None else np.asarray(T, float),
+                   version=int(info.get("version", 0)))
 
 
 def _hull_points(mesh: trimesh.Trimesh) -> np.ndarray:

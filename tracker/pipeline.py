@@ -23,6 +23,7 @@ import yaml
 
 from devices import SourceError
 from tracker.anchor import RegisterConfig, RegistrationError, register
+from tracker.fusion import FusionConfig, ModelFusion
 from tracker.object_model import ObjectModel
 from tracker.track import Tracker, TrackerConfig
 from tracker.types import PoseEstimate, TrackState
@@ -66,6 +67,7 @@ class PipelineConfig:
     progress: bool = True
     tracker: TrackerConfig = TrackerConfig()
     register: RegisterConfig = RegisterConfig()
+    fusion: FusionConfig = FusionConfig()   # grows model-free (depth, mesh:) models while tracking
     sinks: SinkConfig = SinkConfig()
 
 
@@ -89,9 +91,10 @@ def load_config(path: str | Path | None, overrides: dict[str, Any] | None = None
             raw[k] = v
     tracker = _dc(TrackerConfig, raw.pop("tracker", None), "tracker")
     reg = _dc(RegisterConfig, raw.pop("register", None), "register")
+    fusion = _dc(FusionConfig, raw.pop("fusion", None), "fusion")
     sinks = _dc(SinkConfig, raw.pop("sinks", None), "sinks")
     cfg = _dc(PipelineConfig, raw, "config")
-    return replace(cfg, tracker=tracker, register=reg, sinks=sinks)
+    return replace(cfg, tracker=tracker, register=reg, fusion=fusion, sinks=sinks)
 
 
 @dataclass
@@ -218,9 +221,30 @@ class Pipeline:
                  reg.timings_s.get("total", 0), reg.confidence, np.round(reg.model.extents * 1000, 1).tolist())
         if cfg.save_model:
             reg.model.save(cfg.save_model)
-        self.tracker = Tracker(self.model, self._refiner_or_none(), cfg.tracker)
+        self.tracker = self._make_tracker()
         self.tracker.init(reg.T_cam_obj, frame.stamp_ns)
         return True
+
+    def _make_tracker(self) -> Tracker:
+        """A tracker for self.model; model-free shapes (depth, mesh:) also get online fusion."""
+        refiner = self._refiner_or_none()
+        fusion = None
+        if self.cfg.fusion.enabled and self.model.provenance.get("shape_source") in ("depth", "mesh"):
+            fusion = ModelFusion(self.model, self.cfg.fusion)
+        return Tracker(self.model, refiner, self.cfg.tracker, fusion=fusion)
+
+    def _finish_fusion(self) -> None:
+        """Fold in what is queued, save the grown model, and stop the fusion thread."""
+        fusion = self.tracker.fusion if self.tracker is not None else None
+        if fusion is None:
+            return
+        try:
+            model = fusion.flush()
+            if self.cfg.save_model and model.version > 0:
+                model.save(self.cfg.save_model)
+                log.info("saved the fused model v%d (%s)", model.version, fusion.stats)
+        finally:
+            fusion.close()
 
     def run(self) -> RunStats:
         cfg = self.cfg
@@ -259,7 +283,7 @@ class Pipeline:
                 intr = frame.intrinsics
                 if self.tracker is None:
                     if self.model is not None:
-                        self.tracker = Tracker(self.model, self._refiner_or_none(), cfg.tracker)
+                        self.tracker = self._make_tracker()
                         if self.model.T_anchor is None:
                             raise RegistrationError("the model has no anchor pose to start from")
                         self.tracker.init(self.model.T_anchor, frame.stamp_ns)
@@ -301,6 +325,7 @@ class Pipeline:
         finally:
             if cfg.progress:
                 sys.stderr.write("\n")
+            self._finish_fusion()
             for s in sinks or []:
                 try:
                     s.update_status(self.status(final=True))

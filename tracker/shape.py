@@ -91,6 +91,9 @@ class DepthShape:
 
     step: int = 2
     name: str = "object"
+    min_thickness: float = 0.4   # the mirrored depth is at least this x the silhouette's narrow width...
+    max_thickness: float = 1.2   # ...and at most this x its wide width
+    support_tol_m: float = 0.015  # the object's lowest points within this of a plane: it stands on it
 
     def build(self, rgb, depth, K, mask) -> Shape:
         h, w = depth.shape
@@ -119,16 +122,12 @@ class DepthShape:
         tris = np.concatenate([np.stack([a[full], c[full], b[full]], 1), np.stack([b[full], c[full], d[full]], 1)])
         if len(tris) < 10:
             raise MeshError("depth shape: the masked depth is too sparse to triangulate")
-        # mirror plane: perpendicular to the view ray, at the depth of the silhouette rim
-        centre = front.mean(axis=0)
-        v = centre / np.linalg.norm(centre)
-        along = front @ v
         surf = trimesh.Trimesh(front, tris, process=False)
         be = surf.edges[trimesh.grouping.group_rows(surf.edges_sorted, require_count=1)]
-        rim_vid = np.unique(be.ravel())
-        plane = float(np.median(along[rim_vid])) if len(rim_vid) else float(np.percentile(along, 90))
-        plane = max(plane, float(np.percentile(along, 60)))
-        back = front + (2 * np.maximum(plane - along, 0.0) + 1e-3)[:, None] * v
+        back = _support_back(front, depth, K, mask, self.support_tol_m)
+        if back is None:
+            back = _mirror_back(front, be, _silhouette_widths(mask, front, K), self.min_thickness,
+                                self.max_thickness)
         n = len(front)
         verts = np.concatenate([front, back])
         faces = [tris, tris[:, ::-1] + n]
@@ -143,6 +142,61 @@ class DepthShape:
         check_mesh(mesh, "depth shape")
         T = np.linalg.inv(to_origin)
         return Shape(self.name, mesh, True, "depth", T)
+
+
+def _silhouette_widths(mask: np.ndarray, front: np.ndarray, K: np.ndarray) -> tuple[float, float]:
+    """(narrow, wide) metric widths of the mask's minimum-area rectangle at the object's median depth."""
+    ys, xs = np.nonzero(mask)
+    (_, _), (w, h), _ = cv2.minAreaRect(np.stack([xs, ys], 1).astype(np.float32))
+    z = float(np.median(front[:, 2]))
+    return min(w, h) * z / K[0, 0], max(w, h) * z / K[0, 0]
+
+
+def _mirror_back(front: np.ndarray, boundary_edges: np.ndarray, widths: tuple[float, float],
+                 min_thickness: float, max_thickness: float) -> np.ndarray:
+    """The hidden side mirrored through a plane perpendicular to the view ray at the silhouette rim's
+    depth, with a thickness bounded by the silhouette: a flat face seen head-on is not made paper-thin."""
+    centre = front.mean(axis=0)
+    v = centre / np.linalg.norm(centre)
+    along = front @ v
+    rim = np.unique(boundary_edges.ravel())
+    plane = float(np.median(along[rim])) if len(rim) else float(np.percentile(along, 90))
+    plane = max(plane, float(np.percentile(along, 60)))
+    mirrored = 2 * np.maximum(plane - along, 0.0)
+    deepest = float(mirrored.max())
+    lo, hi = min_thickness * widths[0], max_thickness * widths[1]
+    if deepest > hi:
+        mirrored *= hi / deepest
+    extra = max(lo - deepest, 0.0)   # a uniform extrusion where the mirror is thinner than the silhouette allows
+    return front + (mirrored + extra + 1e-3)[:, None] * v
+
+
+def _support_back(front: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.ndarray, tol: float):
+    """The hidden side closed down to the support plane the object stands on (front points dropped onto
+    it along its normal), or None when no plane touches the object's lowest points."""
+    from tracker.masks import fit_plane
+    ring = cv2.dilate(mask.astype(np.uint8), np.ones((41, 41), np.uint8)) > 0
+    ring &= ~(cv2.dilate(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0)
+    ring &= (depth > 0) & np.isfinite(depth)
+    pts = backproject(np.nan_to_num(depth), K)[ring].astype(np.float64)
+    if len(pts) < 200:
+        return None
+    rng = np.random.default_rng(0)
+    if len(pts) > 5000:
+        pts = pts[rng.choice(len(pts), 5000, replace=False)]
+    plane = fit_plane(pts, rng, tol=0.006)
+    if plane is None:
+        return None
+    n, d = plane
+    if n @ front.mean(axis=0) + d < 0:   # the normal points from the plane to the object
+        n, d = -n, -d
+    dist = front @ n + d
+    view = front.mean(axis=0) / np.linalg.norm(front.mean(axis=0))
+    # a plane the object stands on: its lowest points touch it, all of it is above it, and it is not a
+    # wall behind the object (a plane seen face-on)
+    if np.percentile(dist, 2) > tol or np.percentile(dist, 5) < -tol or abs(float(n @ view)) > 0.9:
+        return None
+    return front - np.maximum(dist, 0.0)[:, None] * n + 1e-3 * n
 
 
 def parse_shape(spec: str) -> ShapeSource:

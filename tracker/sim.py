@@ -31,7 +31,7 @@ from tracker.render import Renderer
 log = logging.getLogger(__name__)
 
 SIM_VERSION = 3
-PROFILES = ("smooth", "fast", "exit", "occlusion", "mixed", "static")
+PROFILES = ("smooth", "fast", "exit", "occlusion", "mixed", "static", "turn")
 
 
 @dataclass(frozen=True)
@@ -119,9 +119,9 @@ def trajectory(spec: SimSpec, rng: np.random.Generator, diameter: float) -> np.n
             prof[s] = name
     else:
         prof = np.full(n, spec.profile, dtype=object)
-    lin_speed = {"static": 0.0, "smooth": 0.12, "fast": 0.5, "exit": 0.2, "occlusion": 0.12}
+    lin_speed = {"static": 0.0, "smooth": 0.12, "fast": 0.5, "exit": 0.2, "occlusion": 0.12, "turn": 0.08}
     ang_speed = {"static": 0.0, "smooth": np.radians(40), "fast": np.radians(180), "exit": np.radians(45),
-                 "occlusion": np.radians(40)}
+                 "occlusion": np.radians(40), "turn": np.radians(45)}
     pos = np.zeros((n, 3))
     p = np.array([0.0, 0.0, z0])
     R = rotvec_to_mat(rng.normal(size=3) * 2.0)
@@ -152,6 +152,8 @@ def trajectory(spec: SimSpec, rng: np.random.Generator, diameter: float) -> np.n
         p[2] = np.clip(p[2], z0 - 0.15, z0 + 0.2)
         w_dir = np.array([np.sum(np.sin(2 * np.pi * wfreq[k] * t[i] + wphase[k])) for k in range(3)])
         w_dir /= max(np.linalg.norm(w_dir), 1e-6)
+        if name == "turn":  # a turntable: about the image's vertical axis, with a little wobble
+            w_dir = np.array([0.0, -1.0, 0.0]) + 0.15 * w_dir
         R = rotvec_to_mat(w_dir * ang_speed[name] * dt) @ R
         pos[i], Rs[i] = p, R
     return np.stack([make_T(Rs[i], pos[i]) for i in range(n)])

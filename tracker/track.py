@@ -65,6 +65,7 @@ class TrackerStats:
     recoveries: int = 0
     global_searches: int = 0
     refiner_retries: int = 0
+    model_updates: int = 0
     state_changes: list = field(default_factory=list)
 
 
@@ -72,8 +73,9 @@ class Tracker:
     """Tracks one registered object through a stream of Frames."""
 
     def __init__(self, model: ObjectModel, refiner: Refiner | None, cfg: TrackerConfig = TrackerConfig(),
-                 renderer: Renderer | None = None):
+                 renderer: Renderer | None = None, fusion=None):
         self.model = model
+        self.fusion = fusion   # a tracker.fusion.ModelFusion that grows the model, or None
         self.refiner = refiner if cfg.use_refiner else None
         self.renderer = renderer or (refiner.renderer if refiner is not None else default_renderer())
         self.cfg = cfg
@@ -110,6 +112,7 @@ class Tracker:
             self.stats.bad_frames += 1
         if self.T is None:
             return self._estimate(frame, None, 0.0, t0, stages)
+        self._take_fused_model()
         if empty:
             log.debug("frame %d: no valid depth", frame.index)
             self._low_confidence(frame, "frame without valid depth")
@@ -117,6 +120,8 @@ class Tracker:
         K = frame.intrinsics.K
         if self.state == TrackState.TRACKING:
             T, conf = self._track(frame.rgb, depth, K, frame, stages)
+            if self.fusion is not None and self.state == TrackState.TRACKING:
+                self.fusion.offer(frame.rgb, depth, K, T, conf)
         else:
             T, conf = self._recover(frame.rgb, depth, K, frame, stages, hint_mask)
         return self._estimate(frame, T, conf, t0, stages)
@@ -305,6 +310,13 @@ class Tracker:
         z = np.median(depth[m])
         c = (np.linalg.inv(K) @ np.array([xs.mean(), ys.mean(), 1.0])) * (z + self.model.radius * 0.5)
         return [make_T(R, c) for R in viewpoint_rotations(12, 2)] + [make_T(self.T[:3, :3], c)]
+
+    def _take_fused_model(self) -> None:
+        """Swap in a grown model between frames; the pose is in the same object frame."""
+        m = self.fusion.poll() if self.fusion is not None else None
+        if m is not None:
+            self.model = m
+            self.stats.model_updates += 1
 
     # ---------------------------------------------------------------- bookkeeping
     def _set_state(self, state: TrackState, why: str) -> None:

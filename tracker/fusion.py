@@ -44,6 +44,7 @@ class FusionConfig:
     silhouette_grow: float = 0.12  # surface writes allowed this fraction of the projected diameter outside the render
     occluder_frac: float = 0.04    # observed depth this fraction of the diameter in front of the model: an occluder
     max_faces: int = 40_000
+    wait: bool = False             # offline evaluation only: offer() waits for the worker, so results repeat
 
 
 def _camera_dir(T_cam_obj: np.ndarray) -> np.ndarray:
@@ -264,6 +265,8 @@ class ModelFusion:
         d = _camera_dir(T_cam_obj)
         if self._dirs and max(float(d @ p) for p in self._dirs) > np.cos(np.radians(self.cfg.novelty_deg)):
             return False
+        if self.cfg.wait:
+            self._queue.join()
         try:
             self._queue.put_nowait(("frame", (rgb, depth, np.asarray(K, float).copy(),
                                               np.asarray(T_cam_obj, float).copy())))

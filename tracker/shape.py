@@ -91,7 +91,7 @@ class DepthShape:
 
     step: int = 2
     name: str = "object"
-    min_thickness: float = 0.4   # the mirrored depth is at least this x the silhouette's narrow width...
+    min_thickness: float = 0.5   # the mirrored depth is at least this x the silhouette's narrow width...
     max_thickness: float = 1.2   # ...and at most this x its wide width
     support_tol_m: float = 0.015  # the object's lowest points within this of a plane: it stands on it
 
@@ -124,19 +124,20 @@ class DepthShape:
             raise MeshError("depth shape: the masked depth is too sparse to triangulate")
         surf = trimesh.Trimesh(front, tris, process=False)
         be = surf.edges[trimesh.grouping.group_rows(surf.edges_sorted, require_count=1)]
-        back = _support_back(front, depth, K, mask, self.support_tol_m)
-        if back is None:
-            back = _mirror_back(front, be, _silhouette_widths(mask, front, K), self.min_thickness,
-                                self.max_thickness)
-        n = len(front)
-        verts = np.concatenate([front, back])
-        faces = [tris, tris[:, ::-1] + n]
-        faces.append(np.stack([be[:, 0], be[:, 1], be[:, 1] + n], 1))
-        faces.append(np.stack([be[:, 0], be[:, 1] + n, be[:, 0] + n], 1))
-        colors = np.concatenate([col, col])
-        mesh = trimesh.Trimesh(verts, np.concatenate(faces), process=False,
-                               vertex_colors=np.c_[colors, np.full(len(colors), 255)].astype(np.uint8))
-        trimesh.repair.fix_normals(mesh)
+        back = _mirror_back(front, be, _silhouette_widths(mask, front, K), self.min_thickness, self.max_thickness)
+        plane = _support_plane(front, depth, K, mask, self.support_tol_m)
+        if plane is not None:
+            mesh = _stand_on(front, back, col, plane)
+        else:
+            n = len(front)
+            verts = np.concatenate([front, back])
+            faces = [tris, tris[:, ::-1] + n]
+            faces.append(np.stack([be[:, 0], be[:, 1], be[:, 1] + n], 1))
+            faces.append(np.stack([be[:, 0], be[:, 1] + n, be[:, 0] + n], 1))
+            colors = np.concatenate([col, col])
+            mesh = trimesh.Trimesh(verts, np.concatenate(faces), process=False,
+                                   vertex_colors=np.c_[colors, np.full(len(colors), 255)].astype(np.uint8))
+            trimesh.repair.fix_normals(mesh)
         to_origin, _ = trimesh.bounds.oriented_bounds(mesh)
         mesh.apply_transform(to_origin)
         check_mesh(mesh, "depth shape")
@@ -171,9 +172,9 @@ def _mirror_back(front: np.ndarray, boundary_edges: np.ndarray, widths: tuple[fl
     return front + (mirrored + extra + 1e-3)[:, None] * v
 
 
-def _support_back(front: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.ndarray, tol: float):
-    """The hidden side closed down to the support plane the object stands on (front points dropped onto
-    it along its normal), or None when no plane touches the object's lowest points."""
+def _support_plane(front: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.ndarray, tol: float):
+    """(n, d) of the plane the object stands on (n points to the object), or None when no plane around
+    the mask touches the object's lowest points."""
     from tracker.masks import fit_plane
     ring = cv2.dilate(mask.astype(np.uint8), np.ones((41, 41), np.uint8)) > 0
     ring &= ~(cv2.dilate(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0)
@@ -188,15 +189,28 @@ def _support_back(front: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.
     if plane is None:
         return None
     n, d = plane
-    if n @ front.mean(axis=0) + d < 0:   # the normal points from the plane to the object
+    if n @ front.mean(axis=0) + d < 0:
         n, d = -n, -d
     dist = front @ n + d
     view = front.mean(axis=0) / np.linalg.norm(front.mean(axis=0))
-    # a plane the object stands on: its lowest points touch it, all of it is above it, and it is not a
-    # wall behind the object (a plane seen face-on)
+    # the lowest points touch it, nothing is below it, and it is not a wall seen face-on behind the object
     if np.percentile(dist, 2) > tol or np.percentile(dist, 5) < -tol or abs(float(n @ view)) > 0.9:
         return None
-    return front - np.maximum(dist, 0.0)[:, None] * n + 1e-3 * n
+    return n, d
+
+
+def _stand_on(front: np.ndarray, back: np.ndarray, col: np.ndarray, plane) -> trimesh.Trimesh:
+    """A closed prior for an object standing on a plane: the hull of its front, its mirrored back clipped
+    to the plane, and both dropped onto the plane (the hidden part reaches down to the table)."""
+    n, d = plane
+    pts = np.concatenate([front, back])
+    dist = pts @ n + d
+    pts = pts - np.minimum(dist, 0.0)[:, None] * n              # nothing below the table
+    foot = pts - (pts @ n + d)[:, None] * n
+    hull = trimesh.convex.convex_hull(np.concatenate([pts, foot]))
+    _, i = cKDTree(front).query(hull.vertices, k=1)
+    hull.visual = trimesh.visual.ColorVisuals(hull, vertex_colors=np.c_[col[i], np.full(len(i), 255)].astype(np.uint8))
+    return hull
 
 
 def parse_shape(spec: str) -> ShapeSource:

@@ -63,7 +63,8 @@ def run(recs: list[Path], refiner, tcfg, min_visible_px: int = 200) -> dict:
     from tracker.eval.metrics import auc_vocap
     from tracker.fusion import FusionConfig
     from tracker.shape import CadShape, DepthShape
-    cases = {"model_free": (lambda rec: DepthShape(), FusionConfig()),
+    # the fusion worker is waited for, as a camera's pace would allow it to keep up: repeatable figures
+    cases = {"model_free": (lambda rec: DepthShape(), FusionConfig(wait=True)),
              "model_free_no_fusion": (lambda rec: DepthShape(), None),
              "model_based_cad": (lambda rec: CadShape(str(rec / "object.glb")), None)}
     out: dict = {}

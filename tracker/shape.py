@@ -110,6 +110,9 @@ class DepthShape:
 
     step: int = 2
     name: str = "object"
+    min_thickness: float = 0.5   # the mirrored depth is at least this x the silhouette's narrow width...
+    max_thickness: float = 1.2   # ...and at most this x its wide width
+    support_tol_m: float = 0.015  # the object's lowest points within this of a plane: it stands on it
 
     def build(self, rgb, depth, K, mask) -> Shape:
         h, w = depth.shape
@@ -138,30 +141,95 @@ class DepthShape:
         tris = np.concatenate([np.stack([a[full], c[full], b[full]], 1), np.stack([b[full], c[full], d[full]], 1)])
         if len(tris) < 10:
             raise MeshError("depth shape: the masked depth is too sparse to triangulate")
-        # mirror plane: perpendicular to the view ray, at the depth of the silhouette rim
-        centre = front.mean(axis=0)
-        v = centre / np.linalg.norm(centre)
-        along = front @ v
         surf = trimesh.Trimesh(front, tris, process=False)
         be = surf.edges[trimesh.grouping.group_rows(surf.edges_sorted, require_count=1)]
-        rim_vid = np.unique(be.ravel())
-        plane = float(np.median(along[rim_vid])) if len(rim_vid) else float(np.percentile(along, 90))
-        plane = max(plane, float(np.percentile(along, 60)))
-        back = front + (2 * np.maximum(plane - along, 0.0) + 1e-3)[:, None] * v
-        n = len(front)
-        verts = np.concatenate([front, back])
-        faces = [tris, tris[:, ::-1] + n]
-        faces.append(np.stack([be[:, 0], be[:, 1], be[:, 1] + n], 1))
-        faces.append(np.stack([be[:, 0], be[:, 1] + n, be[:, 0] + n], 1))
-        colors = np.concatenate([col, col])
-        mesh = trimesh.Trimesh(verts, np.concatenate(faces), process=False,
-                               vertex_colors=np.c_[colors, np.full(len(colors), 255)].astype(np.uint8))
-        trimesh.repair.fix_normals(mesh)
+        back = _mirror_back(front, be, _silhouette_widths(mask, front, K), self.min_thickness, self.max_thickness)
+        plane = _support_plane(front, depth, K, mask, self.support_tol_m)
+        if plane is not None:
+            mesh = _stand_on(front, back, col, plane)
+        else:
+            n = len(front)
+            verts = np.concatenate([front, back])
+            faces = [tris, tris[:, ::-1] + n]
+            faces.append(np.stack([be[:, 0], be[:, 1], be[:, 1] + n], 1))
+            faces.append(np.stack([be[:, 0], be[:, 1] + n, be[:, 0] + n], 1))
+            colors = np.concatenate([col, col])
+            mesh = trimesh.Trimesh(verts, np.concatenate(faces), process=False,
+                                   vertex_colors=np.c_[colors, np.full(len(colors), 255)].astype(np.uint8))
+            trimesh.repair.fix_normals(mesh)
         to_origin, _ = trimesh.bounds.oriented_bounds(mesh)
         mesh.apply_transform(to_origin)
         check_mesh(mesh, "depth shape")
         T = np.linalg.inv(to_origin)
         return Shape(self.name, mesh, True, "depth", T)
+
+
+def _silhouette_widths(mask: np.ndarray, front: np.ndarray, K: np.ndarray) -> tuple[float, float]:
+    """(narrow, wide) metric widths of the mask's minimum-area rectangle at the object's median depth."""
+    ys, xs = np.nonzero(mask)
+    (_, _), (w, h), _ = cv2.minAreaRect(np.stack([xs, ys], 1).astype(np.float32))
+    z = float(np.median(front[:, 2]))
+    return min(w, h) * z / K[0, 0], max(w, h) * z / K[0, 0]
+
+
+def _mirror_back(front: np.ndarray, boundary_edges: np.ndarray, widths: tuple[float, float],
+                 min_thickness: float, max_thickness: float) -> np.ndarray:
+    """The hidden side mirrored through a plane perpendicular to the view ray at the silhouette rim's
+    depth, with a thickness bounded by the silhouette: a flat face seen head-on is not made paper-thin."""
+    centre = front.mean(axis=0)
+    v = centre / np.linalg.norm(centre)
+    along = front @ v
+    rim = np.unique(boundary_edges.ravel())
+    plane = float(np.median(along[rim])) if len(rim) else float(np.percentile(along, 90))
+    plane = max(plane, float(np.percentile(along, 60)))
+    mirrored = 2 * np.maximum(plane - along, 0.0)
+    deepest = float(mirrored.max())
+    lo, hi = min_thickness * widths[0], max_thickness * widths[1]
+    if deepest > hi:
+        mirrored *= hi / deepest
+    extra = max(lo - deepest, 0.0)   # a uniform extrusion where the mirror is thinner than the silhouette allows
+    return front + (mirrored + extra + 1e-3)[:, None] * v
+
+
+def _support_plane(front: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.ndarray, tol: float):
+    """(n, d) of the plane the object stands on (n points to the object), or None when no plane around
+    the mask touches the object's lowest points."""
+    from tracker.masks import fit_plane
+    ring = cv2.dilate(mask.astype(np.uint8), np.ones((41, 41), np.uint8)) > 0
+    ring &= ~(cv2.dilate(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0)
+    ring &= (depth > 0) & np.isfinite(depth)
+    pts = backproject(np.nan_to_num(depth), K)[ring].astype(np.float64)
+    if len(pts) < 200:
+        return None
+    rng = np.random.default_rng(0)
+    if len(pts) > 5000:
+        pts = pts[rng.choice(len(pts), 5000, replace=False)]
+    plane = fit_plane(pts, rng, tol=0.006)
+    if plane is None:
+        return None
+    n, d = plane
+    if n @ front.mean(axis=0) + d < 0:
+        n, d = -n, -d
+    dist = front @ n + d
+    view = front.mean(axis=0) / np.linalg.norm(front.mean(axis=0))
+    # the lowest points touch it, nothing is below it, and it is not a wall seen face-on behind the object
+    if np.percentile(dist, 2) > tol or np.percentile(dist, 5) < -tol or abs(float(n @ view)) > 0.9:
+        return None
+    return n, d
+
+
+def _stand_on(front: np.ndarray, back: np.ndarray, col: np.ndarray, plane) -> trimesh.Trimesh:
+    """A closed prior for an object standing on a plane: the hull of its front, its mirrored back clipped
+    to the plane, and both dropped onto the plane (the hidden part reaches down to the table)."""
+    n, d = plane
+    pts = np.concatenate([front, back])
+    dist = pts @ n + d
+    pts = pts - np.minimum(dist, 0.0)[:, None] * n              # nothing below the table
+    foot = pts - (pts @ n + d)[:, None] * n
+    hull = trimesh.convex.convex_hull(np.concatenate([pts, foot]))
+    _, i = cKDTree(front).query(hull.vertices, k=1)
+    hull.visual = trimesh.visual.ColorVisuals(hull, vertex_colors=np.c_[col[i], np.full(len(i), 255)].astype(np.uint8))
+    return hull
 
 
 def parse_shape(spec: str, units: str | None = None) -> ShapeSource:

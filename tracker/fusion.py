@@ -241,10 +241,12 @@ class ModelFusion:
         self.cfg = cfg
         self._base = model
         self._renderer = renderer or Renderer(threads=1)
-        self._prepare = prepare            # called on each new model in the worker (e.g. warm a render cache)
+        # prepare(model, renderer) -> anything the tracker needs per mesh (its view sphere), made here in
+        # the worker rather than on the frame loop; poll() hands it over with the model
+        self._prepare = prepare
         self._dirs: list[np.ndarray] = []
         self._queue: queue.Queue = queue.Queue(maxsize=2)
-        self._ready: ObjectModel | None = None
+        self._ready: tuple[ObjectModel, object] | None = None
         self._lock = threading.Lock()
         self._map: TsdfMap | None = None
         self._offered = self._keyframes = self._dropped = self._remeshes = 0
@@ -277,13 +279,13 @@ class ModelFusion:
         self._keyframes += 1
         return True
 
-    def poll(self) -> ObjectModel | None:
-        """The newest fused model if one was published since the last call, else None."""
+    def poll(self) -> tuple[ObjectModel, object] | None:
+        """(newest fused model, what prepare made for it) if one was published since the last call."""
         with self._lock:
-            m, self._ready = self._ready, None
-        if m is not None:
-            self._current = m
-        return m
+            ready, self._ready = self._ready, None
+        if ready is not None:
+            self._current = ready[0]
+        return ready
 
     @property
     def stats(self) -> FusionStats:
@@ -357,13 +359,12 @@ class ModelFusion:
         prov = dict(model.provenance, fused_keyframes=self._map.observed)
         new = replace(model, mesh=mesh, version=model.version + 1, provenance=prov)
         _ = new.diameter, new.extents      # computed here, not on the frame loop
-        if self._prepare is not None:
-            self._prepare(new)
+        extra = self._prepare(new, self._renderer) if self._prepare is not None else None
         self._last_remesh_ms = (time.perf_counter() - t) * 1e3
         self._remeshes += 1
         self._version = new.version
         with self._lock:
-            self._ready = new
+            self._ready = (new, extra)
         log.debug("%s: model v%d from %d keyframes (%d faces, %.0f ms)", model.name, new.version,
                  self._map.observed, len(mesh.faces), self._last_remesh_ms)
         return new

@@ -313,9 +313,9 @@ class Tracker:
 
     def _take_fused_model(self) -> None:
         """Swap in a grown model between frames; the pose is in the same object frame."""
-        m = self.fusion.poll() if self.fusion is not None else None
-        if m is not None:
-            self.model = m
+        ready = self.fusion.poll() if self.fusion is not None else None
+        if ready is not None:
+            self.model = ready[0]
             self.stats.model_updates += 1
 
     # ---------------------------------------------------------------- bookkeeping

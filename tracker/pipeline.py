@@ -244,7 +244,7 @@ class Pipeline:
         refiner = self._refiner_or_none()
         fusion = None
         if self.cfg.fusion.enabled and self.model.provenance.get("shape_source") in ("depth", "mesh"):
-            fusion = ModelFusion(self.model, self.cfg.fusion)
+            fusion = ModelFusion(self.model, self.cfg.fusion, prepare=Tracker.prepare_model)
         return Tracker(self.model, refiner, self.cfg.tracker, fusion=fusion)
 
     def _finish_fusion(self) -> None:

@@ -518,11 +518,24 @@ class Tracker:
         return [make_T(R, c) for R in viewpoint_rotations(12, 2)] + [make_T(self.T[:3, :3], c)]
 
     def _take_fused_model(self) -> None:
-        """Swap in a grown model between frames; the pose is in the same object frame."""
-        ready = self.fusion.poll() if self.fusion is not None else None
-        if ready is not None:
-            self.model = ready[0]
-            self.stats.model_updates += 1
+        """Swap in a grown model between frames, while TRACKING (a recovery search reads the model);
+        the pose stays valid: the object frame does not change."""
+        if self.fusion is None or self.state != TrackState.TRACKING:
+            return
+        ready = self.fusion.poll()
+        if ready is None:
+            return
+        model, views = ready
+        self.model = model
+        self.views = views if views is not None else view_sphere(model, self._sparse_cfg, self.renderer)
+        self._appearance = Appearance.from_rgb(self.views.rgb)
+        self._twin_turns = None
+        self.stats.model_updates += 1
+
+    @staticmethod
+    def prepare_model(model: ObjectModel, renderer: Renderer):
+        """What a tracker builds per mesh (the sparse view sphere), for the fusion worker to make ahead."""
+        return view_sphere(model, SparseConfig(), renderer)
 
     # ---------------------------------------------------------------- bookkeeping
     def _set_state(self, state: TrackState, why: str) -> None:

@@ -34,7 +34,7 @@ def _anchor_relative_run(rec: Path, shape_source, refiner, tcfg, fusion_cfg, min
                 reg = register(f.rgb, f.depth, f.intrinsics.K, f.mask, shape_source, refiner, name=name)
                 t_reg = time.perf_counter() - t
                 M = np.linalg.inv(reg.T_cam_obj) @ gt          # GT object frame -> model frame
-                fusion = ModelFusion(reg.model, fusion_cfg) if fusion_cfg is not None else None
+                fusion = ModelFusion(reg.model, fusion_cfg, prepare=Tracker.prepare_model) if fusion_cfg else None
                 tracker = Tracker(reg.model, refiner, tcfg, fusion=fusion)
                 tracker.init(reg.T_cam_obj, f.stamp_ns)
                 model0 = reg.model

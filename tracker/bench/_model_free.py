@@ -62,7 +62,9 @@ def run(recs: list[Path], refiner, tcfg, min_visible_px: int = 200) -> dict:
     """results.model_free, .model_free_no_fusion and .model_based_cad, on the same recordings."""
     from tracker.eval.metrics import auc_vocap
     from tracker.fusion import FusionConfig
+    from dataclasses import replace
     from tracker.shape import CadShape, DepthShape
+    tcfg = replace(tcfg, recovery="wait")   # offline evaluation: each LOST frame waits for its search, as fusion waits
     # the fusion worker is waited for, as a camera's pace would allow it to keep up: repeatable figures
     cases = {"model_free": (lambda rec: DepthShape(), FusionConfig(wait=True)),
              "model_free_no_fusion": (lambda rec: DepthShape(), None),

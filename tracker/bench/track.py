@@ -12,6 +12,7 @@ import numpy as np
 
 from tracker.bench.common import emit, latency
 
+MODEL_FREE_OBJECTS = ("003_cracker_box", "004_sugar_box", "006_mustard_bottle")
 OBJECTS = ("003_cracker_box", "004_sugar_box", "005_tomato_soup_can", "006_mustard_bottle", "010_potted_meat_can")
 
 
@@ -26,6 +27,8 @@ def add_arguments(p) -> None:
     p.add_argument("--no-pace", action="store_true", help="feed frames as fast as the tracker takes them instead "
                    "of at the recording's camera rate (the recovery worker then sees fewer frames)")
     p.add_argument("--no-gt-init", action="store_true", help="skip the GT-initialised case")
+    p.add_argument("--model-free", type=int, default=3, metavar="N",
+                   help="model-free (depth + fusion) against cad: on N turntable sequences (0: skip)")
 
 
 def spec_for(name: str, frames: int, seed: int, extra: str = "") -> str:
@@ -278,6 +281,13 @@ def run(args) -> int:
     p, _, speed_p = _case(recs, IcpTracker, None, "gt", False)
     p["speed"] = {"latency_ms": speed_p["latency_ms"], "cpu_ms_per_frame": speed_p["cpu_ms_per_frame"]}
     results["peer_icp"] = p
+    if args.model_free:
+        # turns of 360 deg and more about the vertical axis, where the anchor's hidden side comes into view
+        from tracker.bench._model_free import run as model_free
+        mf_recs = [resolve(f"object=ycb:{name},frames={args.frames},profile=turn,occluders=1,seed={100 + i},"
+                           f"distance=0.6" + (f",{args.sim.strip(',')}" if args.sim.strip(",") else ""))
+                   for i, name in enumerate(MODEL_FREE_OBJECTS[: args.model_free])]
+        results.update(model_free(mf_recs, refiner, tcfg))
     # the whole pipeline (frame arrival to pose out, sinks included) on the first sequence, in real time
     out = Path(os.environ.get("ANY6D_BENCH_OUT", "out/bench"))
     cfg = PipelineConfig(source=f"replay:{recs[0]}", realtime=True, model=None, shape=f"cad:{recs[0] / 'object.glb'}",

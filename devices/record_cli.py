@@ -14,7 +14,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from devices.base import SourceError, open_source
+from devices.base import SourceError
+from devices.sources import open_source
 from devices.recorder import Recorder
 
 log = logging.getLogger(__name__)

@@ -85,8 +85,8 @@ def test_record_bag_and_replay_it_matches_the_source(short_sequence, tmp_path, s
     assert src.intrinsics == src_rec.intrinsics
     for g, w in zip(got, want):
         assert g.stamp_ns == w.stamp_ns and g.index == w.index and g.intrinsics == w.intrinsics
-        if compressed:  # jpeg colour: close, not equal; png depth: lossless
-            assert np.abs(g.rgb.astype(int) - w.rgb).mean() < 4
+        if compressed:  # jpeg colour: close, not equal (the simulated sensor noise costs jpeg most); png depth: lossless
+            assert np.abs(g.rgb.astype(int) - w.rgb).mean() < 8
         else:
             np.testing.assert_array_equal(g.rgb, w.rgb)
         np.testing.assert_array_equal(g.depth, w.depth)

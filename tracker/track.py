@@ -203,7 +203,9 @@ class Tracker:
             return T, conf
         self._twin_last = n
         if getattr(self, "_twin_turns", None) is None:
-            self._twin_turns = twin_transforms(self.model.mesh)
+            turns, exact = twin_transforms(self.model.mesh)
+            k = max(1, -(-len(turns) // 16))   # a body of revolution has ~47: every k-th keeps a frame cheap
+            self._twin_turns = (turns[::k], exact[::k])
         turns, exact = self._twin_turns
         if not turns:
             return T, conf

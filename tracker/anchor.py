@@ -69,7 +69,7 @@ class RegisterConfig:
     viewpoint_inplane: int = 4
     triage: int = 16
     size_samples: int = 12         # unused since the coordinate search (kept so old configs load)
-    size_steps: tuple[float, ...] = (0.12, 0.05, 0.02)   # log-size steps of the coordinate search
+    size_steps: tuple[float, ...] = (0.1, 0.03)   # log-size steps of the coordinate search
     size_axes: str = "mesh"        # stretch along the mesh's own axes ("mesh", measured better) or its principal ones
     size_range: tuple[float, float] = (0.6, 1.4)
     size_rounds: int = 2
@@ -224,7 +224,8 @@ class Aligner:
             sc = sc * mask_iou(model, T, mask, K, self.renderer)
         return sc
 
-    def best(self, model, rgb, depth, K, T: np.ndarray, iters: int, top: int, mask=None, triage: int = 16):
+    def best(self, model, rgb, depth, K, T: np.ndarray, iters: int, top: int, mask=None, triage: int = 16,
+             search_steps_deg=(20.0, 8.0, 3.0)):
         """Triage by score, refine and polish the survivors, return (best pose, its score, their scores)."""
         if len(T) > triage:
             # a quick ICP first: raw hypotheses a few degrees off all score alike
@@ -241,7 +242,7 @@ class Aligner:
         Tp = self.polish(model, depth, K, Tp, mask)
         sp = self.score(model, rgb, depth, K, Tp, mask)
         k = int(np.argmax(sp))
-        T_best, s_best = self.local_search(model, rgb, depth, K, Tp[k], float(sp[k]), mask)
+        T_best, s_best = self.local_search(model, rgb, depth, K, Tp[k], float(sp[k]), mask, search_steps_deg)
         return T_best, s_best, sp
 
     def local_search(self, model, rgb, depth, K, T: np.ndarray, s: float, mask=None,
@@ -455,8 +456,9 @@ def register(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.ndarray
         t_c = cands[0][2]
         hyps += [make_T(R, t_c) for R in viewpoint_rotations(cfg.viewpoints, cfg.viewpoint_inplane)]
     t0 = time.perf_counter()
+    # with the twin stage on, its appearance search does the fine steps
     T, conf, _ = aligner.best(model, rgb, depth, K, np.stack(hyps), cfg.refine_iters, cfg.top_polish, mask,
-                              cfg.triage)
+                              cfg.triage, (20.0, 8.0) if cfg.use_twins else (20.0, 8.0, 3.0))
     times["fine"] = time.perf_counter() - t0
     scale = np.full(3, s0)
     if not shape.metric and cfg.use_size_refinement:

@@ -505,8 +505,11 @@ def run(args) -> int:
         raise SystemExit("any6d run: give --model DIR, or --shape (with --mask/--bbox/--click) to register")
     try:
         st = Pipeline(cfg).run()
-    except (SourceError, UnitError) as e:  # the source cannot be opened: a missing or unreadable recording, no camera
+    except SourceError as e:  # the source cannot be opened: a missing or unreadable recording, no camera
         print(f"any6d run: {e}", file=sys.stderr)
+        return 2
+    except UnitError as e:
+        print(f"any6d run: UnitError: {e}", file=sys.stderr)
         return 2
     print(json.dumps(summary(st), indent=2))
     if st.ended_early:

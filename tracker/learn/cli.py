@@ -94,7 +94,8 @@ def run(args) -> int:
 
     def describe(curve, minutes, steps):
         return {"net": asdict(net_cfg), "synth": asdict(synth), "train": asdict(tcfg), "samples": len(data),
-                "init": str(init) if init else None,
+                "init": str(init) if init else None, "config": args.config,
+                "time_bound": args.minutes is not None,
                 "synth_minutes": synth_min, "train_minutes": minutes, "steps": steps, "curve": curve,
                 "gmac": macs(net) / 1e9, "params": int(sum(p.numel() for p in net.parameters())),
                 "machine": {"cpus": os.cpu_count(), "arch": platform.machine(), "torch": torch.__version__,

@@ -53,16 +53,16 @@ _ENC_LUT = np.clip(np.round(255 * np.where(_x <= 0.0031308, 12.92 * _x, 1.055 * 
                    0, 255).astype(np.uint8)
 
 
-def to_working(rgb_u8: np.ndarray, fx: SensorEffects) -> np.ndarray:
+def to_working(rgb_u8: np.ndarray, eff: SensorEffects) -> np.ndarray:
     """Albedo (uint8 sRGB texture values) in the working space: linear [0, 1] with srgb on, else value/255."""
-    if fx.srgb:
+    if eff.srgb:
         return _LIN_LUT[rgb_u8]
     return rgb_u8.astype(np.float32) / 255.0
 
 
-def encode(img: np.ndarray, fx: SensorEffects) -> np.ndarray:
+def encode(img: np.ndarray, eff: SensorEffects) -> np.ndarray:
     """Working-space image in [0, 1] -> uint8 (sRGB-encoded with srgb on)."""
-    if fx.srgb:
+    if eff.srgb:
         idx = np.clip(img * _ENC_N + 0.5, 0, _ENC_N).astype(np.int32)
         return _ENC_LUT[idx]
     return np.clip(img * 255 + 0.5, 0, 255).astype(np.uint8)
@@ -87,24 +87,24 @@ def vignetting(w: int, h: int, strength: float, cx: float | None = None, cy: flo
     return _VIG[key]
 
 
-def camera_colour(img: np.ndarray, fx: SensorEffects, rng: np.random.Generator, gain: np.ndarray,
+def camera_colour(img: np.ndarray, eff: SensorEffects, rng: np.random.Generator, gain: np.ndarray,
                   scale: float = 1.0, vignette_map: np.ndarray | None = None) -> np.ndarray:
     """Working-space image (H, W, 3 float) -> uint8: gain (exposure x white balance), vignetting, blur,
     Poisson-Gaussian noise, encoding. scale = image pixels per sensor pixel (crops)."""
     out = img * np.asarray(gain, np.float32)[None, None, :]
-    if fx.vignette and vignette_map is not None:
+    if eff.vignette and vignette_map is not None:
         out = out * vignette_map[..., None]
-    sigma = fx.blur * scale
+    sigma = eff.blur * scale
     if sigma > 0.05:
         out = cv2.GaussianBlur(out, (0, 0), sigma)
-    if fx.photons > 0:
+    if eff.photons > 0:
         sig = np.clip(out, 0, None)
         # Gaussian approximation of the Poisson shot noise (exact in mean and variance), plus read noise
-        std = np.sqrt(sig / fx.photons + (fx.read / fx.photons) ** 2)
+        std = np.sqrt(sig / eff.photons + (eff.read / eff.photons) ** 2)
         # a resampled crop averages neighbouring sensor pixels: less noise per crop pixel when scale < 1
         std *= np.float32(min(1.0, scale))
         out = out + rng.standard_normal(out.shape, dtype=np.float32) * std
-    return encode(out, fx)
+    return encode(out, eff)
 
 
 def drift(n: int, rng: np.random.Generator, fps: float, amplitude: float, channels: int = 1,
@@ -170,32 +170,32 @@ def jitter_depth(depth: np.ndarray, rng: np.random.Generator, std_px: float) -> 
 
 
 def sensor_depth_real(depth: np.ndarray, normals: np.ndarray, rays: np.ndarray, fx_img: float,
-                      fx: SensorEffects, rng: np.random.Generator, sensor_fx: float | None = None) -> np.ndarray:
+                      eff: SensorEffects, rng: np.random.Generator, sensor_fx: float | None = None) -> np.ndarray:
     """Clean depth (0 = no surface) -> sensor depth (float32 m, 0 = invalid). fx_img: the image's focal
     length; sensor_fx: the camera's (differs for a resampled crop)."""
     sensor_fx = sensor_fx or fx_img
     scale = fx_img / sensor_fx
     z = depth.astype(np.float32)
-    if fx.jitter > 0:
-        z = jitter_depth(z, rng, fx.jitter * scale)
+    if eff.jitter > 0:
+        z = jitter_depth(z, rng, eff.jitter * scale)
     valid = z > 0
-    if fx.shadow:
-        valid &= ~stereo_shadow(z, fx_img, fx.shadow)
+    if eff.shadow:
+        valid &= ~stereo_shadow(z, fx_img, eff.shadow)
     out = np.where(valid, z, 0).astype(np.float32)
-    if fx.axial > 0:
-        n = rng.standard_normal(z.shape, dtype=np.float32) * np.float32(np.sqrt(1 - fx.smooth))
-        if fx.smooth > 0:
-            n += smooth_field(z.shape, rng, 24.0 * scale) * np.float32(np.sqrt(fx.smooth))
-        out = np.where(valid, out + n * np.float32(fx.axial) * out * out, 0).astype(np.float32)
-    if fx.quant > 0:
+    if eff.axial > 0:
+        n = rng.standard_normal(z.shape, dtype=np.float32) * np.float32(np.sqrt(1 - eff.smooth))
+        if eff.smooth > 0:
+            n += smooth_field(z.shape, rng, 24.0 * scale) * np.float32(np.sqrt(eff.smooth))
+        out = np.where(valid, out + n * np.float32(eff.axial) * out * out, 0).astype(np.float32)
+    if eff.quant > 0:
         b = 0.075
         disp = np.where(valid, sensor_fx * b / np.maximum(out, 1e-6), 0)
-        disp = np.round(disp / fx.quant) * fx.quant
+        disp = np.round(disp / eff.quant) * eff.quant
         out = np.where(disp > 0, sensor_fx * b / np.maximum(disp, 1e-6), 0).astype(np.float32)
-    if fx.holes > 0:
+    if eff.holes > 0:
         cosang = np.abs(np.einsum("hwc,hwc->hw", normals, rays))
         grazing = valid & (cosang < 0.2) & (rng.random(z.shape, dtype=np.float32) < 0.8)
-        speckle = rng.random(z.shape, dtype=np.float32) < fx.holes
+        speckle = rng.random(z.shape, dtype=np.float32) < eff.holes
         out[grazing | speckle] = 0
     return out
 
@@ -208,7 +208,7 @@ def unit_rays(K: np.ndarray, w: int, h: int) -> np.ndarray:
     return ray / np.linalg.norm(ray, axis=2, keepdims=True)
 
 
-def observe(depth: np.ndarray, rgb: np.ndarray, normals: np.ndarray, K: np.ndarray, fx: SensorEffects,
+def observe(depth: np.ndarray, rgb: np.ndarray, normals: np.ndarray, K: np.ndarray, eff: SensorEffects,
             rng: np.random.Generator, gain, sensor_K: np.ndarray | None = None,
             sensor_size: tuple[int, int] = (640, 480)) -> tuple[np.ndarray, np.ndarray]:
     """A clean composite (depth, working-space colour, normals) as the sensor delivers it: (depth, uint8 RGB).
@@ -218,12 +218,12 @@ def observe(depth: np.ndarray, rgb: np.ndarray, normals: np.ndarray, K: np.ndarr
     h, w = depth.shape
     sensor_K = K if sensor_K is None else sensor_K
     scale = float(K[0, 0] / sensor_K[0, 0])
-    d = sensor_depth_real(depth, normals, unit_rays(K, w, h), float(K[0, 0]), fx, rng, float(sensor_K[0, 0]))
+    d = sensor_depth_real(depth, normals, unit_rays(K, w, h), float(K[0, 0]), eff, rng, float(sensor_K[0, 0]))
     vig = None
-    if fx.vignette:
+    if eff.vignette:
         half = float(np.hypot(sensor_size[0] / 2, sensor_size[1] / 2)) * scale
-        vig = vignetting(w, h, fx.vignette, float(K[0, 2]), float(K[1, 2]), half)
-    return d, camera_colour(rgb, fx, rng, gain, scale, vig)
+        vig = vignetting(w, h, eff.vignette, float(K[0, 2]), float(K[1, 2]), half)
+    return d, camera_colour(rgb, eff, rng, gain, scale, vig)
 
 
 def random_effects(rng: np.random.Generator) -> SensorEffects:
@@ -234,7 +234,7 @@ def random_effects(rng: np.random.Generator) -> SensorEffects:
                          blur=float(rng.uniform(0.4, 1.2)), photons=float(rng.uniform(300, 1500)))
 
 
-def random_gain(rng: np.random.Generator, fx: SensorEffects, base: float = 0.75) -> np.ndarray:
+def random_gain(rng: np.random.Generator, eff: SensorEffects, base: float = 0.75) -> np.ndarray:
     """One frame's exposure x white balance, anywhere in the drift ranges of a sequence."""
-    return (base if fx.srgb else 1.0) * rng.uniform(1 - fx.exposure, 1 + fx.exposure) * \
-        rng.uniform(1 - fx.wb, 1 + fx.wb, 3)
+    return (base if eff.srgb else 1.0) * rng.uniform(1 - eff.exposure, 1 + eff.exposure) * \
+        rng.uniform(1 - eff.wb, 1 + eff.wb, 3)

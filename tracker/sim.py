@@ -451,7 +451,7 @@ class _Backdrop:
 
 
 def _backdrop(spec: SimSpec, rng: np.random.Generator, renderer: Renderer, poses: np.ndarray, radius: float,
-              fx) -> _Backdrop:
+              eff) -> _Backdrop:
     """Table under the object's path, textured clutter on it and a back wall with boxes: static, rendered once."""
     from tracker.meshes import procedural_shape, SHAPES
     from tracker.sensor import to_working
@@ -490,7 +490,7 @@ def _backdrop(spec: SimSpec, rng: np.random.Generator, renderer: Renderer, poses
         o = renderer.render(m, T, intr, shade=False)
         layers.append(Layer(o.depth[0], o.rgb[0], o.normals[0], o.mask[0]))
     depth, rgb, nrm, who = composite(layers)
-    layer = Layer(depth, to_working(rgb.astype(np.uint8), fx), nrm, who >= 0)
+    layer = Layer(depth, to_working(rgb.astype(np.uint8), eff), nrm, who >= 0)
     return _Backdrop(layer, up, level, {"table_pitch_deg": float(np.degrees(pitch)), "wall_m": wall_d,
                                         "clutter": placed, "background_boxes": len(items) - 2 - placed})
 
@@ -601,7 +601,7 @@ def _generate_real(spec: SimSpec, out_dir: str | Path, renderer: Renderer | None
     renderer = renderer or Renderer()
     intr = spec.intrinsics
     eff = spec.effects()
-    fx = spec.sensor()
+    sens = spec.sensor()
     name, mesh = object_mesh(spec.object)
     diameter = float(np.linalg.norm(mesh.extents))
     radius = diameter / 2
@@ -609,12 +609,12 @@ def _generate_real(spec: SimSpec, out_dir: str | Path, renderer: Renderer | None
     n = spec.frames
     srng = np.random.default_rng([spec.seed, 1])  # scene pieces draw from their own stream
     if eff["scene"]:
-        back = _backdrop(spec, srng, renderer, poses, radius, fx)
+        back = _backdrop(spec, srng, renderer, poses, radius, sens)
     else:  # the easy simulator's tilted table behind the object
         table = table_mesh(srng)
         T_table = make_T(rotvec_to_mat([np.radians(srng.uniform(-25, -10)), 0, 0]), [0, 0.05, spec.distance + 0.25])
         o = renderer.render(table, T_table, intr, shade=False)
-        back = _Backdrop(Layer(o.depth[0], to_working(o.rgb[0], fx), o.normals[0], o.mask[0]), np.zeros(3), 0.0,
+        back = _Backdrop(Layer(o.depth[0], to_working(o.rgb[0], sens), o.normals[0], o.mask[0]), np.zeros(3), 0.0,
                          {"table_pitch_deg": None})
     occ_events = _occluder_events(spec, srng, n) if not eff["hand"] else \
         _occluder_events(SimSpec(**{**asdict(spec), "full_occlusion": 0}), srng, n)
@@ -629,9 +629,9 @@ def _generate_real(spec: SimSpec, out_dir: str | Path, renderer: Renderer | None
     light0[2] = abs(light0[2]) + 1.0
     expo = drift(n, srng, spec.fps, eff["exposure"])[:, 0]
     wb = drift(n, srng, spec.fps, eff["wb"], 3)
-    vig = vignetting(intr.width, intr.height, fx.vignette, intr.cx, intr.cy) if fx.vignette else None
+    vig = vignetting(intr.width, intr.height, sens.vignette, intr.cx, intr.cy) if sens.vignette else None
     rays = _unit_rays(intr)
-    base_gain = 0.75 if fx.srgb else 1.0  # auto-exposure targets mid-grey in linear light
+    base_gain = 0.75 if sens.srgb else 1.0  # auto-exposure targets mid-grey in linear light
     tmp = Path(str(out_dir) + ".part")
     if tmp.exists():
         import shutil
@@ -648,21 +648,21 @@ def _generate_real(spec: SimSpec, out_dir: str | Path, renderer: Renderer | None
                 ldir, inten = light0, 0.8
             ldir = -ldir / np.linalg.norm(ldir)
             light = np.append(ldir, inten)
-            layers = [_working_layer(renderer, mesh, poses[i], intr, fx), back.layer]
+            layers = [_working_layer(renderer, mesh, poses[i], intr, sens), back.layer]
             for occ in occ_events:
                 T_occ = occ.pose(i, poses[i], diameter)
                 if T_occ is not None:
-                    layers.append(_working_layer(renderer, occ.mesh, T_occ, intr, fx))
+                    layers.append(_working_layer(renderer, occ.mesh, T_occ, intr, sens))
             extra = [(cover, cover.pose(i, poses[i], radius))] if cover else []
             extra += [(sw, sw.pose(i, poses[i])) for sw in sweeps]
             for ev, T_occ in extra:
                 if T_occ is not None:
-                    layers.append(_working_layer(renderer, ev.mesh, T_occ, intr, fx))
+                    layers.append(_working_layer(renderer, ev.mesh, T_occ, intr, sens))
             depth, rgb, nrm, who = composite([relight(L, light) for L in layers])
             visible = who == 0
-            depth = sensor_depth_real(depth, nrm, rays, intr.fx, fx, rng)
+            depth = sensor_depth_real(depth, nrm, rays, intr.fx, sens, rng)
             gain = base_gain * expo[i] * wb[i]
-            img = camera_colour(rgb, fx, rng, gain, 1.0, vig)
+            img = camera_colour(rgb, sens, rng, gain, 1.0, vig)
             rec.write(Frame(rgb=img, depth=depth, intrinsics=intr, stamp_ns=int(round(i * 1e9 / spec.fps)), index=i,
                             mask=visible, gt={name: poses[i]}))
     meta = json.loads((tmp / "meta.json").read_text())
@@ -672,17 +672,17 @@ def _generate_real(spec: SimSpec, out_dir: str | Path, renderer: Renderer | None
     meta["difficulty"] = "real"
     meta["effects"] = {**eff, "hand": cover.hold if cover else 0, "clutter": back.info.get("clutter", 0),
                        "gripper": len(sweeps)}
-    meta["sensor"] = asdict(fx)
+    meta["sensor"] = asdict(sens)
     meta["scene"] = {**back.info, "hand_window": list(cover.window) if cover else None,
                      "gripper_windows": [[s.start, s.stop] for s in sweeps],
                      "distance_m": [float(poses[:, 2, 3].min()), float(poses[:, 2, 3].max())]}
     return _finish(tmp, meta, mesh, out_dir)
 
 
-def _working_layer(renderer: Renderer, mesh, T: np.ndarray, intr: Intrinsics, fx) -> Layer:
+def _working_layer(renderer: Renderer, mesh, T: np.ndarray, intr: Intrinsics, eff) -> Layer:
     from tracker.sensor import to_working
     o = renderer.render(mesh, T, intr, shade=False)
-    return Layer(o.depth[0], to_working(o.rgb[0], fx), o.normals[0], o.mask[0])
+    return Layer(o.depth[0], to_working(o.rgb[0], eff), o.normals[0], o.mask[0])
 
 
 @dataclass(frozen=True)

@@ -121,10 +121,10 @@ def make_pair(rng: np.random.Generator, mesh, others, renderer: Renderer, cfg: S
         depth = sensor_depth(depth, nrm, intr_w, rng, sigma_k=rng.uniform(0.001, 0.004), sensor_fx=K[0, 0])
         obs_rgb = camera_rgb(rgb, rng.uniform(0.8, 1.2, 3), rng)
     else:
-        fx = random_effects(rng)
-        lit = [relight(Layer(L.depth, to_working(L.rgb, fx), L.normals, L.mask), light) for L in layers]
+        eff = random_effects(rng)
+        lit = [relight(Layer(L.depth, to_working(L.rgb, eff), L.normals, L.mask), light) for L in layers]
         depth, rgb, nrm, who = composite(lit)
-        depth, obs_rgb = observe(depth, rgb, nrm, Kw, fx, rng, random_gain(rng, fx), sensor_K=K)
+        depth, obs_rgb = observe(depth, rgb, nrm, Kw, eff, rng, random_gain(rng, eff), sensor_K=K)
     from tracker.crop import depth_to_xyz
     obs_xyz = depth_to_xyz(depth[None], Kw[None])[0]
     ren = renderer.render(mesh, T_hyp, Kw, image_size=(S, S))

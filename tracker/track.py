@@ -118,6 +118,7 @@ class Tracker:
         self.views = view_sphere(model, self._sparse_cfg, self.renderer)   # built once per mesh (~1 s)
         self._appearance = Appearance.from_rgb(self.views.rgb)
         self._worker: RecoveryWorker | None = None
+        self._closed = False
         self._search_views = None
         if self.refiner is not None:
             self.refiner.warm_up()   # the first inference allocates: keep it off the first retry frame
@@ -135,6 +136,7 @@ class Tracker:
     def close(self) -> None:
         """Stop the recovery worker (idempotent); the tracker can still step, recovering inline."""
         self._generation += 1
+        self._closed = True
         if self._worker is not None:
             self._worker.close()
             self._worker = None
@@ -305,7 +307,7 @@ class Tracker:
     def _recover(self, rgb, depth, K, frame, stages, hint_mask):
         self._lost_for += 1
         cfg = self.cfg
-        if hint_mask is not None or cfg.recovery == "inline":
+        if hint_mask is not None or cfg.recovery == "inline" or self._closed:
             t = time.perf_counter()
             res = self._search(self._job(rgb, depth, K, frame), None, hint_mask=hint_mask)
             stages["search"] = (time.perf_counter() - t) * 1e3

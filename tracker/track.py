@@ -339,7 +339,7 @@ class Tracker:
         if conf < cfg.reacquire_conf:
             self.stats.rejected_recoveries += 1
             log.info("frame %d: recovery pose from frame %d rejected on re-verification (%.2f)", frame.index,
-                      res.index, conf)
+                     res.index, conf)
             if self._worker is not None:
                 self._worker.submit(self._job(rgb, depth, K, frame))
             return self.T, conf

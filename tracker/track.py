@@ -68,7 +68,7 @@ class TrackerConfig:
     # "worker": search off the frame loop, which never waits; "wait": the same worker, but each LOST frame
     # waits for its search (offline evaluation of recordings); "inline": search on the loop's thread
     recovery: str = "worker"
-    recovery_hypotheses: int = 48  # polished and scored per search, before the refiner sees the best few
+    recovery_hypotheses: int = 64  # polished and scored per search, before the refiner sees the best few
     recovery_refine_top: int = 3
 
 
@@ -383,9 +383,12 @@ class Tracker:
                 dT = make_T(random_rotation(rng, np.radians(cfg.local_rot_deg)),
                             rng.normal(size=3) * cfg.local_trans_frac * d / 4)
                 hyps.append(make_T(dT[:3, :3] @ R, c + dT[:3, 3]))
-        for views in ([], self._search_views if wide else []):   # turns at every centre first, then views
-            for c in centres:
-                hyps += rotations_at(c, R, views, turns=4 if not views else 0)
+        for c in centres:                       # turns of the last rotation at every centre first...
+            hyps += rotations_at(c, R, [], turns=4)
+        if wide:                                # ...then viewpoints, found centres (colour, depth) before
+            n_pred = 1 + (job.velocity is not None)   # the last position and its velocity extrapolation
+            for c in centres[n_pred:] + centres[:n_pred]:
+                hyps += rotations_at(c, R, self._search_views, turns=0)
         hyps = hyps[:cfg.recovery_hypotheses]
         if stop is not None and stop.is_set():
             return None

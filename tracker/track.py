@@ -71,7 +71,7 @@ class TrackerConfig:
     # "worker": search off the frame loop, which never waits; "wait": the same worker, but each LOST frame
     # waits for its search (offline evaluation of recordings); "inline": search on the loop's thread
     recovery: str = "worker"
-    recovery_hypotheses: int = 48  # polished and scored per search, before the refiner sees the best few
+    recovery_hypotheses: int = 64  # polished and scored per search, before the refiner sees the best few
     recovery_refine_top: int = 3
 
 
@@ -123,6 +123,7 @@ class Tracker:
         self.views = view_sphere(model, self._sparse_cfg, self.renderer)   # built once per mesh (~1 s)
         self._appearance = Appearance.from_rgb(self.views.rgb)
         self._worker: RecoveryWorker | None = None
+        self._closed = False
         self._search_views = None
         if self.refiner is not None:
             self.refiner.warm_up()   # the first inference allocates: keep it off the first retry frame
@@ -140,6 +141,7 @@ class Tracker:
     def close(self) -> None:
         """Stop the recovery worker (idempotent); the tracker can still step, recovering inline."""
         self._generation += 1
+        self._closed = True
         if self._worker is not None:
             self._worker.close()
             self._worker = None
@@ -352,7 +354,7 @@ class Tracker:
     def _recover(self, rgb, depth, K, frame, stages, hint_mask):
         self._lost_for += 1
         cfg = self.cfg
-        if hint_mask is not None or cfg.recovery == "inline":
+        if hint_mask is not None or cfg.recovery == "inline" or self._closed:
             t = time.perf_counter()
             res = self._search(self._job(rgb, depth, K, frame), None, hint_mask=hint_mask)
             stages["search"] = (time.perf_counter() - t) * 1e3
@@ -384,7 +386,7 @@ class Tracker:
         if conf < cfg.reacquire_conf:
             self.stats.rejected_recoveries += 1
             log.info("frame %d: recovery pose from frame %d rejected on re-verification (%.2f)", frame.index,
-                      res.index, conf)
+                     res.index, conf)
             if self._worker is not None:
                 self._worker.submit(self._job(rgb, depth, K, frame))
             return self.T, conf
@@ -428,9 +430,12 @@ class Tracker:
                 dT = make_T(random_rotation(rng, np.radians(cfg.local_rot_deg)),
                             rng.normal(size=3) * cfg.local_trans_frac * d / 4)
                 hyps.append(make_T(dT[:3, :3] @ R, c + dT[:3, 3]))
-        for views in ([], self._search_views if wide else []):   # turns at every centre first, then views
-            for c in centres:
-                hyps += rotations_at(c, R, views, turns=4 if not views else 0)
+        for c in centres:                       # turns of the last rotation at every centre first...
+            hyps += rotations_at(c, R, [], turns=4)
+        if wide:                                # ...then viewpoints, found centres (colour, depth) before
+            n_pred = 1 + (job.velocity is not None)   # the last position and its velocity extrapolation
+            for c in centres[n_pred:] + centres[:n_pred]:
+                hyps += rotations_at(c, R, self._search_views, turns=0)
         hyps = hyps[:cfg.recovery_hypotheses]
         if stop is not None and stop.is_set():
             return None

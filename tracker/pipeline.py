@@ -245,7 +245,16 @@ class Pipeline:
         fusion = None
         if self.cfg.fusion.enabled and self.model.provenance.get("shape_source") in ("depth", "mesh"):
             fusion = ModelFusion(self.model, self.cfg.fusion, prepare=Tracker.prepare_model)
-        return Tracker(self.model, refiner, self.cfg.tracker, fusion=fusion)
+        tcfg = self.cfg.tracker
+        if tcfg.recovery == "worker" and not self._paced():
+            # an unpaced replay hands over the next frame as soon as the last is done: a search on the worker
+            # would see a 45-frame occlusion pass in 20 ms, so each LOST frame waits for its search instead
+            tcfg = replace(tcfg, recovery="wait")
+        return Tracker(self.model, refiner, tcfg, fusion=fusion)
+
+    def _paced(self) -> bool:
+        """Frames arrive on a clock (a live camera, or a replay with --realtime)."""
+        return self.cfg.realtime or self.cfg.source.split(":", 1)[0] == "oak" or self._source is not None
 
     def _finish_fusion(self) -> None:
         """Fold in what is queued, save the grown model, and stop the fusion thread."""

@@ -290,16 +290,18 @@ class Tracker:
         self._twin_last = n
         if getattr(self, "_twin_turns", None) is None:
             turns, exact = twin_transforms(self.model.mesh)
-            k = max(1, -(-len(turns) // 16))   # a body of revolution has ~47: every k-th keeps a frame cheap
+            k = max(1, -(-len(turns) // 8))    # a body of revolution has ~47: every k-th keeps a frame cheap
             self._twin_turns = (turns[::k], exact[::k])
         turns, exact = self._twin_turns
         if not turns:
             return T, conf
         t = time.perf_counter()
         P = twins_of(T, turns)
+        # on the frame loop: the sparse polish and score (nothing rendered), not the dense ones
         for i in np.nonzero(~exact)[0] + 1:
-            P[i] = icp(self.model, depth, K, P[i], self._quick_icp, self.renderer).T
-        sc = self._score(rgb, depth, K, P, stages)
+            P[i] = sparse_polish(self.model, depth, K, P[i], self._sparse_cfg, vs=self.views, iterations=3).T
+        sc = np.array([sparse_score(self.model, rgb, depth, K, p, self._sparse_cfg, self.views).confidence
+                       for p in P])
         app = np.array([a.score for a in appearance(self.model, rgb, K, P, self.renderer)])
         self.twin_checks = getattr(self, "twin_checks", 0) + 1
         b = int(np.argmax(sc + tw.appearance_weight * np.clip(app, 0, 1)))

@@ -61,7 +61,7 @@ class TrackerConfig:
     global_every: int = 2          # every this many recovery searches, one is wide (the others stay local)
     global_viewpoints: int = 8
     velocity_damping: float = 0.9
-    twin_every: int = 15           # frames between checks of the pose's symmetric twins (0: never)
+    twin_every: int = 30           # frames between checks of the pose's symmetric twins (0: never)
     twin_drop: float = 0.85        # ...and a check when the confidence falls below this x its running level
     twin_min_gap: int = 5          # frames between two checks at least
     seed: int = 0
@@ -88,6 +88,15 @@ class TrackerStats:
     stale_results: int = 0
     model_updates: int = 0
     state_changes: list = field(default_factory=list)
+
+
+def twin_candidates(model: ObjectModel) -> tuple[list, np.ndarray]:
+    """The shape's symmetric twins the tracker checks: at most 8 (a body of revolution has ~47; every
+    k-th keeps the check cheap), with whether each symmetry is exact."""
+    from tracker.twins import twin_transforms
+    turns, exact = twin_transforms(model.mesh)
+    k = max(1, -(-len(turns) // 8))
+    return turns[::k], exact[::k]
 
 
 class Tracker:
@@ -121,6 +130,7 @@ class Tracker:
         self._quick_icp = IcpConfig(iterations=5, max_points=300, S=48)
         self._sparse_cfg = SparseConfig()
         self.views = view_sphere(model, self._sparse_cfg, self.renderer)   # built once per mesh (~1 s)
+        self._twin_turns = twin_candidates(model) if cfg.twin_every else None   # ~0.1 s, not on the loop
         self._appearance = Appearance.from_rgb(self.views.rgb)
         self._worker: RecoveryWorker | None = None
         self._closed = False
@@ -279,8 +289,9 @@ class Tracker:
         """Every twin_every frames, or when the confidence drops below twin_drop x its running level,
         score the pose's symmetric twins with the appearance term registration uses (tracker/twins.py)
         and switch to one that is clearly better in both score and appearance; log the switch."""
-        from tracker.twins import TwinConfig, appearance, twin_transforms, twins_of
-        cfg, tw = self.cfg, TwinConfig()
+        from tracker.twins import TwinConfig, appearance, twins_of
+        # half the registration's crop resolution: the check runs on the frame loop (8 twins: ~10 ms, not ~45)
+        cfg, tw = self.cfg, TwinConfig(S=48, local_sigma=2.0, blur_sigma=1.0)
         ref = getattr(self, "_twin_ref", conf)
         self._twin_ref = 0.9 * ref + 0.1 * conf
         last = getattr(self, "_twin_last", -cfg.twin_min_gap)
@@ -288,10 +299,8 @@ class Tracker:
         if n - last < cfg.twin_min_gap or not (n % cfg.twin_every == 0 or conf < cfg.twin_drop * ref):
             return T, conf
         self._twin_last = n
-        if getattr(self, "_twin_turns", None) is None:
-            turns, exact = twin_transforms(self.model.mesh)
-            k = max(1, -(-len(turns) // 8))    # a body of revolution has ~47: every k-th keeps a frame cheap
-            self._twin_turns = (turns[::k], exact[::k])
+        if self._twin_turns is None:
+            self._twin_turns = twin_candidates(self.model)
         turns, exact = self._twin_turns
         if not turns:
             return T, conf
@@ -302,7 +311,7 @@ class Tracker:
             P[i] = sparse_polish(self.model, depth, K, P[i], self._sparse_cfg, vs=self.views, iterations=3).T
         sc = np.array([sparse_score(self.model, rgb, depth, K, p, self._sparse_cfg, self.views).confidence
                        for p in P])
-        app = np.array([a.score for a in appearance(self.model, rgb, K, P, self.renderer)])
+        app = np.array([a.score for a in appearance(self.model, rgb, K, P, self.renderer, cfg=tw)])
         self.twin_checks = getattr(self, "twin_checks", 0) + 1
         b = int(np.argmax(sc + tw.appearance_weight * np.clip(app, 0, 1)))
         if b != 0 and sc[b] >= sc[0] + 0.05 and app[b] >= app[0] + tw.decide_margin:
@@ -534,17 +543,18 @@ class Tracker:
         ready = self.fusion.poll()
         if ready is None:
             return
-        model, views = ready
+        model, (views, twins) = ready
         self.model = model
-        self.views = views if views is not None else view_sphere(model, self._sparse_cfg, self.renderer)
+        self.views = views
         self._appearance = Appearance.from_rgb(self.views.rgb)
-        self._twin_turns = None
+        self._twin_turns = twins
         self.stats.model_updates += 1
 
     @staticmethod
     def prepare_model(model: ObjectModel, renderer: Renderer):
-        """What a tracker builds per mesh (the sparse view sphere), for the fusion worker to make ahead."""
-        return view_sphere(model, SparseConfig(), renderer)
+        """What a tracker builds per mesh (the sparse view sphere, the twins), for the fusion worker to make
+        ahead: (views, twins)."""
+        return view_sphere(model, SparseConfig(), renderer), twin_candidates(model)
 
     # ---------------------------------------------------------------- bookkeeping
     def _set_state(self, state: TrackState, why: str) -> None:

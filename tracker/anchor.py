@@ -215,7 +215,8 @@ class Aligner:
     def polish(self, model, depth, K, T: np.ndarray, mask=None, quick: bool = False, rgb=None) -> np.ndarray:
         if not self.use_icp:
             return T
-        cfg = IcpConfig(iterations=5, max_points=300, S=48) if quick else IcpConfig()
+        # point-to-point terms at the edges hold a face that a noisy depth would let slide along itself
+        cfg = IcpConfig(iterations=5, max_points=300, S=48, point_weight=0.1) if quick else IcpConfig(point_weight=0.1)
         return np.stack([icp(model, depth, K, t, cfg, self.renderer, obs_mask=mask, rgb=rgb).T for t in T])
 
     def score(self, model, rgb, depth, K, T: np.ndarray, mask=None) -> np.ndarray:
@@ -225,21 +226,23 @@ class Aligner:
         return sc
 
     def best(self, model, rgb, depth, K, T: np.ndarray, iters: int, top: int, mask=None, triage: int = 16,
-             search_steps_deg=(20.0, 8.0, 3.0)):
-        """Triage by score, refine and polish the survivors, return (best pose, its score, their scores)."""
+             search_steps_deg=(20.0, 8.0, 3.0), photometric: bool = False):
+        """Triage by score, refine and polish the survivors, return (best pose, its score, their scores).
+        photometric: the polishes see the texture too (a noisy sensor's depth alone lets a box face slide)."""
+        prgb = rgb if photometric else None
         if len(T) > triage:
             # a quick ICP first: raw hypotheses a few degrees off all score alike
             T = self.polish(model, depth, K, T, mask, quick=True)
             sc = self.score(model, rgb, depth, K, T, mask)
             T = T[np.argsort(-sc)[:triage]]
         T = self.refine(model, rgb, depth, K, T, iters, mask)
-        T = self.polish(model, depth, K, T, mask)
+        T = self.polish(model, depth, K, T, mask, rgb=prgb)
         sc = self.score(model, rgb, depth, K, T, mask)
         order = np.argsort(-sc)[:top]
         Tp = T[order]
         if self.refiner is not None:
             Tp = self.refine(model, rgb, depth, K, Tp, 1, mask)
-        Tp = self.polish(model, depth, K, Tp, mask)
+        Tp = self.polish(model, depth, K, Tp, mask, rgb=prgb)
         sp = self.score(model, rgb, depth, K, Tp, mask)
         k = int(np.argmax(sp))
         T_best, s_best = self.local_search(model, rgb, depth, K, Tp[k], float(sp[k]), mask, search_steps_deg)
@@ -372,9 +375,9 @@ def resolve_twins(aligner: "Aligner", model: ObjectModel, rgb, depth, K, T: np.n
     """Score the pose and its symmetric twins by the full score, decide by appearance: (poses, scores,
     verdict), poses[0] = T. Twins under an inexact symmetry are polished first; exact ones fit as T does."""
     P = twins_of(T, turns)
-    inexact = np.nonzero(~np.asarray(exact, bool))[0] + 1
-    if len(inexact):
-        P[inexact] = aligner.polish(model, depth, K, P[inexact], mask)
+    # every twin is polished with the texture: an exact twin fits the depth as T does, but T's slip along a
+    # face (which a noisy depth allows) is the twin's too, and only the right texture pins it
+    P[1:] = aligner.polish(model, depth, K, P[1:], mask, rgb=rgb)
     sc = aligner.score(model, rgb, depth, K, P, mask)
     app = appearance(model, rgb, K, P, aligner.renderer, mask, tw_cfg)
     return P, sc, choose(sc, app, P, tw_cfg)
@@ -403,7 +406,7 @@ def appearance_search(aligner: "Aligner", model, rgb, depth, K, T, mask, tw_cfg:
             p = T[:3, :3] @ c + T[:3, 3]           # turn about the box centre, which stays put
             Rn = R @ T[:3, :3]
             H.append(make_T(Rn, p - Rn @ c))
-        H = aligner.polish(model, depth, K, np.stack(H), mask, quick=True)
+        H = aligner.polish(model, depth, K, np.stack(H), mask, quick=True, rgb=rgb)
         sc, ob = objective(H)
         k = int(np.argmax(ob))
         if ob[k] > o:
@@ -458,7 +461,7 @@ def register(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.ndarray
     t0 = time.perf_counter()
     # with the twin stage on, its appearance search does the fine steps
     T, conf, _ = aligner.best(model, rgb, depth, K, np.stack(hyps), cfg.refine_iters, cfg.top_polish, mask,
-                              cfg.triage, (20.0, 8.0) if cfg.use_twins else (20.0, 8.0, 3.0))
+                              cfg.triage, (20.0, 8.0) if cfg.use_twins else (20.0, 8.0, 3.0), photometric=True)
     times["fine"] = time.perf_counter() - t0
     scale = np.full(3, s0)
     if not shape.metric and cfg.use_size_refinement:
@@ -470,7 +473,7 @@ def register(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.ndarray
         prov["scale_axes"] = np.round(R_size, 6).tolist()
         times["size"] = time.perf_counter() - t0
     T = aligner.refine(model, rgb, depth, K, T[None], 2)
-    T = aligner.polish(model, depth, K, T, mask)[0]
+    T = aligner.polish(model, depth, K, T, mask, rgb=rgb)[0]
     conf = float(aligner.score(model, rgb, depth, K, T[None], mask)[0])
     ambiguous, twin_poses, twin_scores = False, None, None
     if cfg.use_twins:

@@ -41,6 +41,7 @@ class IcpConfig:
     max_points: int = 1200
     colour_weight: float = 0.3   # share of the colour (texture-flow) terms against the depth terms
     photo_scale_m: float = 2e-4  # metres of depth residual worth one grey level of texture residual
+    point_weight: float = 0.0    # share of point-to-point terms: they hold a face from sliding along itself
 
 
 def point_to_plane_step(src: np.ndarray, dst: np.ndarray, normals: np.ndarray, w: np.ndarray,
@@ -151,6 +152,21 @@ def photo_rows(term: PhotoTerm, R: np.ndarray, t: np.ndarray, scale: float, hube
     return J * scale, r * scale, wgt
 
 
+def point_rows(src: np.ndarray, dst: np.ndarray, w: np.ndarray):
+    """Point-to-point rows (J 3N x 6, r 3N, w 3N), linearised about identity: on a plane the nearest
+    neighbour lies below the point, so only pairs at an edge pull, against a slide along the face."""
+    E = np.eye(3)
+    J = np.concatenate([np.concatenate([np.cross(src, E[k]), np.tile(E[k], (len(src), 1))], 1) for k in range(3)])
+    r = np.concatenate([(dst - src)[:, k] for k in range(3)])
+    return J, r, np.tile(w, 3)
+
+
+def _stack_rows(a, b):
+    if a is None:
+        return b
+    return tuple(np.concatenate([x, y]) for x, y in zip(a, b))
+
+
 def icp(model, depth: np.ndarray, K: np.ndarray, T_init: np.ndarray, cfg: IcpConfig = IcpConfig(),
         renderer: Renderer | None = None, obs_mask: np.ndarray | None = None,
         rgb: np.ndarray | None = None) -> IcpResult:
@@ -207,6 +223,8 @@ def icp(model, depth: np.ndarray, K: np.ndarray, T_init: np.ndarray, cfg: IcpCon
             rows = photo_rows(photo, R, t, cfg.photo_scale_m)
             if rows is not None:  # balance: the photometric terms carry colour_weight of the total
                 rows = (rows[0], rows[1], rows[2] * cfg.colour_weight * w.sum() / max(rows[2].sum(), 1e-9))
+        if cfg.point_weight > 0:
+            rows = _stack_rows(rows, point_rows(s, q, w * cfg.point_weight))
         xi = point_to_plane_step(s, q, nn, w, rows=rows)
         dR = rotvec_to_mat(xi[:3])
         T_new = np.eye(4)

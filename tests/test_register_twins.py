@@ -172,3 +172,15 @@ def test_run_stops_on_a_cad_mesh_in_the_wrong_unit(short_sequence, tmp_path, cap
     err = capsys.readouterr().err
     assert rc == 2 and "any6d run: UnitError" in err and "@cm" in err
     assert not (tmp_path / "out" / "model").exists()
+
+
+def test_polish_holds_a_face_on_the_noisy_sensor(box_scene, renderer):
+    # low-frequency depth noise let plain point-to-plane ICP slide the box 13 mm along its face from GT
+    mesh, sc = box_scene
+    model = ObjectModel("box", mesh)
+    depth = np.where(np.isfinite(sc.depth), sc.depth, 0).astype(np.float32)
+    al = Aligner(None, renderer)
+    for kw in ({}, {"quick": True}, {"rgb": sc.rgb}):
+        T = al.polish(model, depth, sc.K, sc.T_gt[None], sc.visible, **kw)[0]
+        assert np.linalg.norm(T[:3, 3] - sc.T_gt[:3, 3]) < 0.004, kw
+        assert rotation_error_deg(T[:3, :3], sc.T_gt[:3, :3]) < 3, kw

@@ -74,7 +74,7 @@ def test_registration_picks_the_textured_twin(box_scene, renderer, tmp_path):
     al = Aligner(None, renderer)
     for S in box_turns(mesh):
         P, scores, v = resolve_twins(al, model, sc.rgb, sc.depth, sc.K, sc.T_gt @ S, sc.visible,
-                                     [np.linalg.inv(S)], np.array([True]))
+                                     [np.linalg.inv(S)])
         assert v.best == 1 and scores[1] > scores[0] + 0.05 and v.margin > 0.15
 
 
@@ -157,7 +157,7 @@ def test_tracker_switches_to_the_textured_twin(box_scene, renderer, caplog):
     caplog.set_level("INFO", logger="tracker.track")
     for i in range(2):
         est = tr.step(replace(frame, index=i, stamp_ns=i * 33_000_000))
-    assert getattr(tr, "twin_switches", 0) >= 1
+    assert tr.stats.twin_switches >= 1
     assert rotation_error_deg(est.T_cam_obj[:3, :3], sc.T_gt[:3, :3]) < 10
     assert any("symmetric twin" in r.message for r in caplog.records)
 

@@ -370,10 +370,10 @@ def size_search(aligner: "Aligner", base: ObjectModel, s0: float, T: np.ndarray,
     return f, T
 
 
-def resolve_twins(aligner: "Aligner", model: ObjectModel, rgb, depth, K, T: np.ndarray, mask, turns, exact,
+def resolve_twins(aligner: "Aligner", model: ObjectModel, rgb, depth, K, T: np.ndarray, mask, turns,
                   tw_cfg: TwinConfig = TwinConfig()):
     """Score the pose and its symmetric twins by the full score, decide by appearance: (poses, scores,
-    verdict), poses[0] = T. Twins under an inexact symmetry are polished first; exact ones fit as T does."""
+    verdict), poses[0] = T."""
     P = twins_of(T, turns)
     # every twin is polished with the texture: an exact twin fits the depth as T does, but T's slip along a
     # face (which a noisy depth allows) is the twin's too, and only the right texture pins it
@@ -479,8 +479,8 @@ def register(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.ndarray
     if cfg.use_twins:
         t0 = time.perf_counter()
         tw_cfg = TwinConfig()
-        turns, exact = twin_transforms(model.mesh, tw_cfg)
-        P, sc, verdict = resolve_twins(aligner, model, rgb, depth, K, T, mask, turns, exact, tw_cfg)
+        turns, _ = twin_transforms(model.mesh, tw_cfg)
+        P, sc, verdict = resolve_twins(aligner, model, rgb, depth, K, T, mask, turns, tw_cfg)
         if verdict.best != 0:
             log.info("registration: twin %d scores %.3f against %.3f (appearance %.2f vs %.2f): turned to it",
                      verdict.best, sc[verdict.best], sc[0], verdict.appearance[verdict.best], verdict.appearance[0])

@@ -87,6 +87,8 @@ class TrackerStats:
     rejected_recoveries: int = 0
     stale_results: int = 0
     model_updates: int = 0
+    twin_checks: int = 0
+    twin_switches: int = 0
     state_changes: list = field(default_factory=list)
 
 
@@ -131,6 +133,8 @@ class Tracker:
         self._sparse_cfg = SparseConfig()
         self.views = view_sphere(model, self._sparse_cfg, self.renderer)   # built once per mesh (~1 s)
         self._twin_turns = twin_candidates(model) if cfg.twin_every else None   # ~0.1 s, not on the loop
+        self._twin_ref: float | None = None     # running level of the confidence, for the twin check
+        self._twin_last = -cfg.twin_min_gap     # frame of the last twin check
         self._appearance = Appearance.from_rgb(self.views.rgb)
         self._worker: RecoveryWorker | None = None
         self._closed = False
@@ -292,11 +296,10 @@ class Tracker:
         from tracker.twins import TwinConfig, appearance, twins_of
         # half the registration's crop resolution: the check runs on the frame loop (8 twins: ~10 ms, not ~45)
         cfg, tw = self.cfg, TwinConfig(S=48, local_sigma=2.0, blur_sigma=1.0)
-        ref = getattr(self, "_twin_ref", conf)
+        ref = conf if self._twin_ref is None else self._twin_ref
         self._twin_ref = 0.9 * ref + 0.1 * conf
-        last = getattr(self, "_twin_last", -cfg.twin_min_gap)
         n = self.stats.frames
-        if n - last < cfg.twin_min_gap or not (n % cfg.twin_every == 0 or conf < cfg.twin_drop * ref):
+        if n - self._twin_last < cfg.twin_min_gap or not (n % cfg.twin_every == 0 or conf < cfg.twin_drop * ref):
             return T, conf
         self._twin_last = n
         if self._twin_turns is None:
@@ -312,10 +315,10 @@ class Tracker:
         sc = np.array([sparse_score(self.model, rgb, depth, K, p, self._sparse_cfg, self.views).confidence
                        for p in P])
         app = np.array([a.score for a in appearance(self.model, rgb, K, P, self.renderer, cfg=tw)])
-        self.twin_checks = getattr(self, "twin_checks", 0) + 1
+        self.stats.twin_checks += 1
         b = int(np.argmax(sc + tw.appearance_weight * np.clip(app, 0, 1)))
         if b != 0 and sc[b] >= sc[0] + 0.05 and app[b] >= app[0] + tw.decide_margin:
-            self.twin_switches = getattr(self, "twin_switches", 0) + 1
+            self.stats.twin_switches += 1
             log.info("frame %d: switched to a symmetric twin of the pose (score %.2f -> %.2f, appearance "
                      "%.2f -> %.2f)", frame.index, sc[0], sc[b], app[0], app[b])
             self.T = self.T @ turns[b - 1]   # keep the velocity: the previous pose turns with it

@@ -444,6 +444,11 @@ class Tracker:
                 dT = make_T(random_rotation(rng, np.radians(cfg.local_rot_deg)),
                             rng.normal(size=3) * cfg.local_trans_frac * d / 4)
                 hyps.append(make_T(dT[:3, :3] @ R, c + dT[:3, 3]))
+        if job.velocity is not None and job.lost_s > 0:
+            # the object kept turning while hidden: its last spin carried on for half and all of the time lost
+            for k in (0.5, 1.0):
+                Rk = rotvec_to_mat(job.velocity[:3] * job.lost_s * k) @ R
+                hyps += [make_T(Rk, c) for c in centres[:2]]
         for c in centres:                       # turns of the last rotation at every centre first...
             hyps += rotations_at(c, R, [], turns=4)
         if wide:                                # ...then viewpoints, found centres (colour, depth) before

@@ -22,7 +22,7 @@ import numpy as np
 
 from devices.base import SourceError
 from devices.frame import Frame, Intrinsics
-from devices.recorder import depth_to_mm
+from devices.recorder import check_next_frame, depth_to_mm
 
 NS = "/camera"
 RGB_TOPIC = f"{NS}/color/image_raw"
@@ -133,15 +133,8 @@ class BagRecorder:
         self._closed = False
 
     def write(self, frame: Frame) -> None:
-        if self._closed:
-            raise SourceError(f"{self.root}: recorder is closed")
-        if frame.intrinsics != self.intrinsics:
-            raise SourceError(f"{self.root}: frame {frame.index} has intrinsics {frame.intrinsics} that differ "
-                              f"from the recording's {self.intrinsics}")
+        check_next_frame(self.root, frame, self.intrinsics, self._last_stamp, self._closed)
         s = int(frame.stamp_ns)
-        if self._last_stamp is not None and s <= self._last_stamp:
-            raise SourceError(f"{self.root}: frame {frame.index} stamp {s} is not after the previous "
-                              f"{self._last_stamp}")
         m = self.msgs
         if self.compressed:
             rgb, depth = m.jpeg(frame.rgb, s), m.compressed_depth(frame.depth, s)

@@ -40,6 +40,17 @@ def _write_png(path: Path, img: np.ndarray) -> None:
     os.replace(tmp, path)
 
 
+def check_next_frame(root, frame: Frame, intrinsics, last_stamp: int | None, closed: bool) -> None:
+    """What every recorder refuses: writing after close, changed intrinsics, a stamp that does not advance."""
+    if closed:
+        raise SourceError(f"{root}: recorder is closed")
+    if frame.intrinsics != intrinsics:
+        raise SourceError(f"{root}: frame {frame.index} has intrinsics {frame.intrinsics} that differ "
+                          f"from the recording's {intrinsics}")
+    if last_stamp is not None and int(frame.stamp_ns) <= last_stamp:
+        raise SourceError(f"{root}: frame {frame.index} stamp {frame.stamp_ns} is not after the previous {last_stamp}")
+
+
 class Recorder:
     """Context manager that appends Frames to a native recording directory."""
 
@@ -72,14 +83,7 @@ class Recorder:
         os.replace(tmp, self.root / "meta.json")
 
     def write(self, frame: Frame) -> None:
-        if self._closed:
-            raise SourceError(f"{self.root}: recorder is closed")
-        if frame.intrinsics != self.intrinsics:
-            raise SourceError(f"{self.root}: frame {frame.index} has intrinsics {frame.intrinsics} that differ "
-                              f"from the recording's {self.intrinsics}")
-        if self._last_stamp is not None and frame.stamp_ns <= self._last_stamp:
-            raise SourceError(f"{self.root}: frame {frame.index} stamp {frame.stamp_ns} is not after "
-                              f"the previous {self._last_stamp}")
+        check_next_frame(self.root, frame, self.intrinsics, self._last_stamp, self._closed)
         i = self.frames_written
         name = f"{i:06d}.png"
         _write_png(self.root / "rgb" / name, cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))

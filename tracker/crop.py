@@ -65,3 +65,14 @@ def make_input(rgb: np.ndarray, xyz: np.ndarray, valid: np.ndarray, t_hyp: np.nd
     d = np.where(ok[..., None], d, 0.0)
     out = np.concatenate([rgb.astype(np.float32) * np.float32(1 / 255.0), d.astype(np.float32)], axis=-1)
     return np.ascontiguousarray(out.transpose(0, 3, 1, 2))
+
+
+def render_crops(renderer, model, rgb: np.ndarray, K: np.ndarray, T: np.ndarray, S: int, scale: float):
+    """(poses N x 4 x 4, windows, unshaded S x S renders) for one pose or a batch, in the frame of rgb."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.ndim == 2:
+        T = T[None]
+    win = crop_windows(T, K, model.diameter, scale)
+    ren = renderer.render(model.mesh, T, K, window=win, size=(S, S), image_size=(rgb.shape[1], rgb.shape[0]),
+                          shade=False)
+    return T, win, ren

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from tracker.crop import crop_observed, crop_windows
+from tracker.crop import crop_observed, render_crops
 from tracker.render import Renderer, default_renderer
 from tracker.twins import TwinConfig, appearance_crop
 
@@ -52,13 +52,8 @@ def score_poses(model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np.
                 cfg: ScoreConfig = ScoreConfig(), renderer: Renderer | None = None) -> list[Score]:
     """Scores for poses N x 4 x 4 (or one 4 x 4) against one frame."""
     renderer = renderer or default_renderer()
-    T = np.asarray(T, dtype=np.float64)
-    if T.ndim == 2:
-        T = T[None]
     S = cfg.S
-    win = crop_windows(T, K, model.diameter, cfg.crop_scale)
-    ren = renderer.render(model.mesh, T, K, window=win, size=(S, S), image_size=(rgb.shape[1], rgb.shape[0]),
-                          shade=False)
+    T, win, ren = render_crops(renderer, model, rgb, K, T, S, cfg.crop_scale)
     o_rgb, o_xyz, o_valid, Ks = crop_observed(rgb, depth, K, win, S)
     tau = max(cfg.tau_frac * model.diameter, cfg.tau_min_m)
     out = []

@@ -176,6 +176,17 @@ def _project(p: np.ndarray, K: np.ndarray):
     return K[0, 0] * p[:, 0] / z + K[0, 2], K[1, 1] * p[:, 1] / z + K[1, 2], z
 
 
+def _contour_image(vs, view: int, R: np.ndarray, t: np.ndarray, K: np.ndarray, diam: float):
+    """A view's contour points in the camera (cp), projected (cu, cv, cz), and their outward image normals."""
+    cp = vs.c_pts[view] @ R.T + t
+    cd = vs.c_dir[view] @ R.T
+    cu, cv_, cz = _project(cp, K)
+    eu, ev, _ = _project(cp + cd * (0.01 * diam), K)
+    n2 = np.stack([eu - cu, ev - cv_], 1)
+    n2 /= np.maximum(np.linalg.norm(n2, axis=1, keepdims=True), 1e-9)
+    return cp, cu, cv_, cz, n2
+
+
 def _lookup(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Nearest-pixel values (0 outside) and the inside mask."""
     h, w = img.shape[:2]
@@ -344,12 +355,7 @@ def sparse_polish(model, depth: np.ndarray, K: np.ndarray, T_init: np.ndarray, c
         g = Jw.T @ r
         # contour rows: pixel residual along the projected outward normal
         if cfg.contour_weight > 0 and points is None:
-            cp = vs.c_pts[view] @ R.T + t
-            cd = vs.c_dir[view] @ R.T
-            cu, cv_, cz = _project(cp, K)
-            eu, ev, _ = _project(cp + cd * (0.01 * diam), K)
-            n2 = np.stack([eu - cu, ev - cv_], 1)
-            n2 /= np.maximum(np.linalg.norm(n2, axis=1, keepdims=True), 1e-9)
+            cp, cu, cv_, cz, n2 = _contour_image(vs, view, R, t, K, diam)
             e = _contour_edges(depth, cu, cv_, n2[:, 0], n2[:, 1], cz, cfg.contour_px, max(0.15 * diam, 0.02))
             good = np.isfinite(e)
             if good.sum() >= 8:
@@ -457,12 +463,7 @@ def sparse_score(model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np
     colour = float(np.clip((a * b).sum() / den, 0.0, 1.0)) if den > 1e-6 else 0.5
     texture = float(np.clip((b.std() - 4.0) / 16.0, 0.0, 1.0))
     # separation: just outside the contour the observed surface must not continue at the contour's depth
-    cp = vs.c_pts[view] @ R.T + t
-    cd = vs.c_dir[view] @ R.T
-    cu, cv_, cz = _project(cp, K)
-    eu, ev, _ = _project(cp + cd * (0.01 * diam), K)
-    n2 = np.stack([eu - cu, ev - cv_], 1)
-    n2 /= np.maximum(np.linalg.norm(n2, axis=1, keepdims=True), 1e-9)
+    cp, cu, cv_, cz, n2 = _contour_image(vs, view, R, t, K, diam)
     seps = []
     for k in (1.0, 2.0):
         dring, okr = _lookup(depth, cu + n2[:, 0] * k * pitch, cv_ + n2[:, 1] * k * pitch)

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 import trimesh
 
-from tracker.crop import crop_image, crop_windows
+from tracker.crop import crop_image, render_crops
 from tracker.geometry import make_T, rotvec_to_mat
 
 
@@ -192,13 +192,8 @@ def appearance(model, rgb: np.ndarray, K: np.ndarray, T: np.ndarray, renderer, o
                cfg: TwinConfig = TwinConfig()) -> list[Appearance]:
     """Appearance agreement of the model rendered at each pose (N x 4 x 4) with the frame's image.
     obs_mask (H x W bool, optional): the object's mask in the frame; pixels outside it are not compared."""
-    T = np.asarray(T, float)
-    if T.ndim == 2:
-        T = T[None]
     S = cfg.S
-    win = crop_windows(T, K, model.diameter, cfg.crop_scale)
-    ren = renderer.render(model.mesh, T, K, window=win, size=(S, S), image_size=(rgb.shape[1], rgb.shape[0]),
-                          shade=False)
+    T, win, ren = render_crops(renderer, model, rgb, K, T, S, cfg.crop_scale)
     out = []
     m8 = None if obs_mask is None else obs_mask.astype(np.uint8)
     for i in range(len(T)):

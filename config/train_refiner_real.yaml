@@ -1,5 +1,5 @@
 # any6d train refiner --config config/train_refiner_real.yaml [--resume]
-# The refiner on the realistic simulator (tracker/sensor.py; strengths drawn per pair): fine-tunes the
+# The refiner on the realistic simulator (tracker/sim/sensor.py; strengths drawn per pair): fine-tunes the
 # shipped model on 240,000 distinct pairs, streamed 40 shards at a time so that each epoch sees new pairs
 # (24 epochs = each pair 4 times, against 12 times 80,000 before), bounded by epochs so that a CPU run
 # reproduces. Batch norm stays as folded into the shipped model (freeze_bn). Writes to out/ so that the

@@ -24,7 +24,7 @@ def sim_cache(tmp_path_factory):
 @pytest.fixture(scope="session")
 def short_sequence(tmp_path_factory):
     """A 24-frame synthetic recording (320x240) of a textured procedural blob with an occluder."""
-    from tracker.sim import SimSpec, generate
+    from tracker.sim.synthetic import SimSpec, generate
     spec = SimSpec(object="shape:blob:3", frames=24, width=320, height=240, fx=300.0, profile="smooth",
                    occluders=1, seed=1)
     return generate(spec, tmp_path_factory.mktemp("seq") / "rec")

@@ -188,7 +188,7 @@ def test_realtime_replay_drops_stale_frames(tmp_path, intr):
 
 
 def test_unreadable_mesh(tmp_path):
-    from tracker.object_model import MeshError, load_mesh
+    from tracker.model.object_model import MeshError, load_mesh
     bad = tmp_path / "bad.obj"
     bad.write_text("this is not a mesh\n")
     with pytest.raises(MeshError, match="bad.obj"):
@@ -204,7 +204,7 @@ def test_unreadable_mesh(tmp_path):
 
 def test_mesh_units_detected(tmp_path):
     import trimesh
-    from tracker.object_model import load_mesh
+    from tracker.model.object_model import load_mesh
     trimesh.creation.box(extents=(100, 50, 30)).export(tmp_path / "mm.ply")
     assert np.allclose(load_mesh(tmp_path / "mm.ply").extents, [0.1, 0.05, 0.03])
     assert np.allclose(load_mesh(tmp_path / "mm.ply", units="cm").extents, [1.0, 0.5, 0.3])

@@ -7,11 +7,11 @@ import pytest
 import trimesh
 
 from devices.frame import Intrinsics
-from tracker.fusion import FusionConfig, ModelFusion, TsdfMap, surface_pixels
+from tracker.model.fusion import FusionConfig, ModelFusion, TsdfMap, surface_pixels
 from tracker.geometry import make_T, rotvec_to_mat
-from tracker.object_model import ObjectModel
-from tracker.render import Renderer
-from tracker.shape import DepthShape
+from tracker.model.object_model import ObjectModel
+from tracker.stage.render import Renderer
+from tracker.model.shape import DepthShape
 
 INTR = Intrinsics(300.0, 300.0, 159.5, 119.5, 320, 240)
 

@@ -14,7 +14,7 @@ import pytest
 
 from tracker.pipeline import Pipeline, PipelineConfig, SinkConfig, load_config, summary
 from tracker.sinks.posefile import read_pose_log, read_tum
-from tracker.track import TrackerConfig
+from tracker.track.tracker import TrackerConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -121,8 +121,8 @@ def test_default_config_loads():
 
 def test_poses_reach_a_zenoh_subscriber(short_sequence, tmp_path):
     import socket
-    from tracker.client import PoseClient
-    from tracker.zenoh_config import ZenohSettings
+    from tracker.wire.client import PoseClient
+    from tracker.wire.zenoh_config import ZenohSettings
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -139,7 +139,7 @@ def test_poses_reach_a_zenoh_subscriber(short_sequence, tmp_path):
 
 @pytest.fixture(scope="module")
 def occluded_sequence(tmp_path_factory):
-    from tracker.sim import SimSpec, generate
+    from tracker.sim.synthetic import SimSpec, generate
     spec = SimSpec(object="shape:box:5", frames=45, width=320, height=240, fx=300.0, profile="smooth",
                    occluders=0, full_occlusion=15, seed=4)
     return generate(spec, tmp_path_factory.mktemp("occp") / "rec")

@@ -5,15 +5,15 @@ import shutil
 import numpy as np
 import pytest
 
-from tracker.refiner import DEFAULT_MODEL, Refiner, RefinerError
+from tracker.stage.refiner import DEFAULT_MODEL, Refiner, RefinerError
 
 
 def test_shipped_model_reduces_error():
     from tracker.bench._scenes import make_scene, perturb
     from tracker.geometry import rotation_error_deg
-    from tracker.meshes import HELDOUT_SEED0, textured_shape
-    from tracker.object_model import ObjectModel
-    from tracker.render import Renderer
+    from tracker.model.meshes import HELDOUT_SEED0, textured_shape
+    from tracker.model.object_model import ObjectModel
+    from tracker.stage.render import Renderer
     rng = np.random.default_rng(5)
     renderer = Renderer()
     ref = Refiner(renderer=renderer)
@@ -53,7 +53,7 @@ def test_contract_mismatch_is_clear(tmp_path):
 def test_training_runs_and_export_agrees_with_torch(tmp_path):
     torch = pytest.importorskip("torch")
     import onnxruntime as ort
-    from tracker.learn.synth import SynthConfig, build_shards
+    from tracker.learn.pairs import SynthConfig, build_shards
     from tracker.learn.train import NetConfig, RefinerNet, ShardData, TrainConfig, export_onnx, train
     cfg = SynthConfig(pool_size=4)
     paths = build_shards(tmp_path / "shards", 48, 24, seed=3, cfg=cfg, workers=1)
@@ -73,7 +73,7 @@ def test_training_runs_and_export_agrees_with_torch(tmp_path):
 
 def test_training_resumes_from_its_checkpoint_exactly(tmp_path):
     torch = pytest.importorskip("torch")
-    from tracker.learn.synth import SynthConfig, build_shards
+    from tracker.learn.pairs import SynthConfig, build_shards
     from tracker.learn.train import NetConfig, RefinerNet, ShardData, TrainConfig, train
     paths = build_shards(tmp_path / "shards", 40, 20, seed=5, cfg=SynthConfig(pool_size=3), workers=1)
     data = ShardData(paths)
@@ -132,7 +132,7 @@ def test_onnx_weights_load_back_into_the_net(tmp_path):
 
 def test_shard_stream_trains_on_new_pairs_each_epoch_and_resumes(tmp_path):
     torch = pytest.importorskip("torch")
-    from tracker.learn.synth import SynthConfig, build_shards
+    from tracker.learn.pairs import SynthConfig, build_shards
     from tracker.learn.train import NetConfig, RefinerNet, ShardStream, TrainConfig, train
     paths = build_shards(tmp_path / "shards", 50, 10, seed=6, cfg=SynthConfig(pool_size=3), workers=1)
     stream = ShardStream(paths, resident=2)

@@ -6,10 +6,10 @@ import pytest
 import trimesh
 
 from devices import open_source
-from tracker.anchor import RegistrationError, proper_rotations, register
+from tracker.register.anchor import RegistrationError, proper_rotations, register
 from tracker.geometry import relative_pose
-from tracker.masks import MaskError, mask_from_bbox, mask_from_click
-from tracker.shape import CadShape, DepthShape, MeshShape
+from tracker.register.masks import MaskError, mask_from_bbox, mask_from_click
+from tracker.model.shape import CadShape, DepthShape, MeshShape
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +48,7 @@ def test_mesh_registration_recovers_scale(anchor, tmp_path):
     diam_gt = np.linalg.norm(gt.extents)
     assert abs(np.linalg.norm(reg.model.extents) / diam_gt - 1) < 0.15
     saved = reg.model.save(tmp_path / "model")
-    from tracker.object_model import ObjectModel
+    from tracker.model.object_model import ObjectModel
     back = ObjectModel.load(saved)
     assert np.allclose(back.T_anchor, reg.T_cam_obj) and np.allclose(back.extents, reg.model.extents, atol=1e-6)
     # relative pose convention: T_A->Q = T_Q @ inv(T_A) maps the anchor pose onto the query pose

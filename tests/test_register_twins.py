@@ -7,16 +7,16 @@ import pytest
 import trimesh
 
 from devices.frame import Frame
-from tracker.anchor import (Aligner, LowConfidenceError, RegisterConfig, UnitError, register, resolve_twins)
+from tracker.register.anchor import (Aligner, LowConfidenceError, RegisterConfig, UnitError, register, resolve_twins)
 from tracker.bench._scenes import INTR, make_scene
 from tracker.cli import main
 from tracker.geometry import make_T, rotation_error_deg
-from tracker.meshes import apply_texture, procedural_shape, random_texture
-from tracker.object_model import ObjectModel
-from tracker.render import Renderer
-from tracker.shape import CadShape, parse_shape
-from tracker.track import Tracker, TrackerConfig
-from tracker.twins import appearance_crop, box_turns, twin_transforms, twins_of
+from tracker.model.meshes import apply_texture, procedural_shape, random_texture
+from tracker.model.object_model import ObjectModel
+from tracker.stage.render import Renderer
+from tracker.model.shape import CadShape, parse_shape
+from tracker.track.tracker import Tracker, TrackerConfig
+from tracker.stage.twins import appearance_crop, box_turns, twin_transforms, twins_of
 
 
 def _textured_box(seed: int, extents=(0.11, 0.08, 0.05)) -> trimesh.Trimesh:
@@ -154,7 +154,7 @@ def test_tracker_switches_to_the_textured_twin(box_scene, renderer, caplog):
     S = box_turns(mesh)[0]
     tr = Tracker(model, None, TrackerConfig(twin_every=1, twin_min_gap=1), renderer)
     tr.init(sc.T_gt @ S)                        # started on the wrong twin
-    caplog.set_level("INFO", logger="tracker.track")
+    caplog.set_level("INFO", logger="tracker.track.tracker")
     for i in range(2):
         est = tr.step(replace(frame, index=i, stamp_ns=i * 33_000_000))
     assert tr.stats.twin_switches >= 1

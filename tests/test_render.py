@@ -3,8 +3,8 @@ import pytest
 import trimesh
 
 from tracker.geometry import make_T, rotvec_to_mat
-from tracker.meshes import textured_shape
-from tracker.render import HAVE_EMBREE, Renderer
+from tracker.model.meshes import textured_shape
+from tracker.stage.render import HAVE_EMBREE, Renderer
 
 
 BACKENDS = ["raster"] + (["embree"] if HAVE_EMBREE else [])

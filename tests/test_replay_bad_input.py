@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def seq30(tmp_path_factory):
-    from tracker.sim import SimSpec, generate
+    from tracker.sim.synthetic import SimSpec, generate
     spec = SimSpec(object="shape:blob:3", frames=30, width=320, height=240, fx=300.0, profile="smooth", occluders=0,
                    seed=2)
     return generate(spec, tmp_path_factory.mktemp("seq30") / "rec")
@@ -97,7 +97,7 @@ def test_a_missing_recording_is_one_line_and_exit_2(tmp_path):
 
 def test_the_status_reports_bad_frames_with_their_paths(seq30, tmp_path):
     from tracker.pipeline import Pipeline, PipelineConfig, SinkConfig
-    from tracker.track import TrackerConfig
+    from tracker.track.tracker import TrackerConfig
     y = _ycbineoat(seq30, tmp_path / "ycb")
     _cut(y / "rgb" / "0003.png")
     cfg = PipelineConfig(source=f"replay:{y}", shape=f"cad:{seq30 / 'object.glb'}", mask="recording", save_model=None,

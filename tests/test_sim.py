@@ -4,9 +4,9 @@ import json
 import numpy as np
 
 from devices import open_source
-from tracker.object_model import ObjectModel, load_mesh
-from tracker.render import Renderer
-from tracker.sim import SimSpec, resolve
+from tracker.model.object_model import ObjectModel, load_mesh
+from tracker.stage.render import Renderer
+from tracker.sim.synthetic import SimSpec, resolve
 
 
 def test_replayed_sequence_gt_matches_depth(short_sequence):
@@ -46,7 +46,7 @@ def test_spec_parsing_and_cache(tmp_path):
 
 
 def test_trajectory_profiles_move_as_specified():
-    from tracker.sim import trajectory
+    from tracker.sim.synthetic import trajectory
     rng = np.random.default_rng(0)
     fast = trajectory(SimSpec(profile="fast", frames=90), rng, 0.15)
     smooth = trajectory(SimSpec(profile="smooth", frames=90), np.random.default_rng(0), 0.15)
@@ -65,7 +65,7 @@ def test_trajectory_profiles_move_as_specified():
 
 def test_easy_reproduces_the_previous_simulator(tmp_path):
     """difficulty=easy is SIM_VERSION 3: figures measured on that code for the conftest spec."""
-    from tracker.sim import generate
+    from tracker.sim.synthetic import generate
     spec = SimSpec(object="shape:blob:3", frames=24, width=320, height=240, fx=300.0, profile="smooth",
                    occluders=1, seed=1, difficulty="easy")
     rec = generate(spec, tmp_path / "easy")
@@ -99,7 +99,7 @@ def test_spec_effects_default_on_and_switch_off():
 
 
 def test_stereo_shadow_is_the_band_the_second_view_cannot_see():
-    from tracker.sensor import stereo_shadow
+    from tracker.sim.sensor import stereo_shadow
     depth = np.full((40, 200), 1.0, np.float32)
     depth[10:30, 100:140] = 0.5  # a foreground block
     sh = stereo_shadow(depth, fx=600.0, baseline=0.06)
@@ -120,7 +120,7 @@ def _flat(z, shape=(120, 160)):
 
 
 def test_axial_noise_grows_with_z_squared_and_is_partly_smooth():
-    from tracker.sensor import NONE, SensorEffects, sensor_depth_real, unit_rays
+    from tracker.sim.sensor import NONE, SensorEffects, sensor_depth_real, unit_rays
     from dataclasses import replace
     K = np.array([[150.0, 0, 79.5], [0, 150.0, 59.5], [0, 0, 1]])
     rays = unit_rays(K, 160, 120)
@@ -141,7 +141,7 @@ def test_axial_noise_grows_with_z_squared_and_is_partly_smooth():
 
 
 def test_depth_edges_are_jittered_by_about_half_a_pixel():
-    from tracker.sensor import jitter_depth
+    from tracker.sim.sensor import jitter_depth
     depth = np.full((400, 100), 1.0, np.float32)
     depth[:, 50:] = 0.5
     out = jitter_depth(depth, np.random.default_rng(0), 0.5)
@@ -151,7 +151,7 @@ def test_depth_edges_are_jittered_by_about_half_a_pixel():
 
 
 def test_colour_model_linear_pipeline():
-    from tracker.sensor import SensorEffects, camera_colour, drift, encode, to_working
+    from tracker.sim.sensor import SensorEffects, camera_colour, drift, encode, to_working
     fx = SensorEffects()
     v = np.arange(256, dtype=np.uint8)
     assert (encode(to_working(v, fx), fx) == v).all()  # sRGB decode / encode round-trips every value
@@ -167,13 +167,13 @@ def test_colour_model_linear_pipeline():
     assert lin[:, 45:].std() > 2 * lin[:, :35].std()
     vig = camera_colour(np.full((60, 80, 3), 0.5, np.float32), SensorEffects(photons=0, blur=0),
                         np.random.default_rng(0), np.ones(3), vignette_map=None)
-    from tracker.sensor import vignetting
+    from tracker.sim.sensor import vignetting
     vm = vignetting(80, 60, 0.3)
     assert abs(vm[30, 40] - 1) < 0.01 and abs(vm[0, 0] - 0.7) < 0.02 and vig.std() == 0
 
 
 def test_realistic_recording_has_every_effect_and_a_full_hand_cover(tmp_path):
-    from tracker.sim import generate
+    from tracker.sim.synthetic import generate
     spec = SimSpec.parse("object=sym:carton:3,frames=90,width=160,height=120,fx=150,profile=smooth,seed=5")
     rec = generate(spec, tmp_path / "real")
     meta = json.loads((rec / "meta.json").read_text())
@@ -199,7 +199,7 @@ def test_realistic_recording_has_every_effect_and_a_full_hand_cover(tmp_path):
 
 
 def test_switching_an_effect_off_changes_only_that_effect(tmp_path):
-    from tracker.sim import generate
+    from tracker.sim.synthetic import generate
     base = "object=shape:box:2,frames=4,width=160,height=120,fx=150,seed=3"
     on = generate(SimSpec.parse(base), tmp_path / "on")
     off = generate(SimSpec.parse(base + ",shadow=0"), tmp_path / "off")
@@ -212,7 +212,7 @@ def test_switching_an_effect_off_changes_only_that_effect(tmp_path):
 
 def test_symmetric_objects_differ_only_by_texture():
     from tracker.geometry import make_T, rotvec_to_mat
-    from tracker.sim import object_mesh
+    from tracker.sim.synthetic import object_mesh
     r = Renderer(threads=1)
     K = np.array([[300.0, 0, 79.5], [0, 300.0, 59.5], [0, 0, 1]])
     for kind, axis in (("can", [0, 0, 1]), ("box", [0, 0, 1]), ("carton", [0, 0, 1])):
@@ -231,7 +231,7 @@ def test_symmetric_objects_differ_only_by_texture():
 
 
 def test_a_clip_too_short_for_the_hand_keeps_its_full_occlusion(tmp_path):
-    from tracker.sim import generate
+    from tracker.sim.synthetic import generate
     rec = generate(SimSpec.parse("object=shape:box:2,frames=30,width=160,height=120,fx=150,full_occlusion=8,seed=1"),
                    tmp_path / "short")
     meta = json.loads((rec / "meta.json").read_text())

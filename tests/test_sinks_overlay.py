@@ -8,8 +8,8 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from devices.frame import Frame, Intrinsics
-from tracker.object_model import ObjectModel
-from tracker.render import Renderer
+from tracker.model.object_model import ObjectModel
+from tracker.stage.render import Renderer
 from tracker.sinks import Sink
 from tracker.sinks.overlay import (CONTOUR_COLOR, OverlayVideoSink, draw_overlay, object_window,
                                    write_overlay_png)

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from devices import Frame, open_source
-from tracker.object_model import ObjectModel, load_mesh
-from tracker.sim import SimSpec, generate
-from tracker.track import Tracker, TrackerConfig
+from tracker.model.object_model import ObjectModel, load_mesh
+from tracker.sim.synthetic import SimSpec, generate
+from tracker.track.tracker import Tracker, TrackerConfig
 from tracker.types import TrackState
 
 
@@ -23,7 +23,7 @@ USE_REFINER = TrackerConfig().use_refiner  # follow the shipped default
 
 
 def _refiner():
-    from tracker.refiner import Refiner
+    from tracker.stage.refiner import Refiner
     return Refiner()
 
 
@@ -69,7 +69,8 @@ def test_loss_is_detected_and_recovered(occlusion_sequence, caplog):
     occ_start, occ_stop = meta["full_occlusion"][0]
     tr = Tracker(model, _refiner(), TrackerConfig(use_refiner=USE_REFINER))
     states = {}
-    with caplog.at_level(logging.INFO, logger="tracker.track"), open_source(f"replay:{occlusion_sequence}") as src:
+    with (caplog.at_level(logging.INFO, logger="tracker.track.tracker"),
+          open_source(f"replay:{occlusion_sequence}") as src):
         for f in src:
             if tr.T is None:
                 tr.init(f.gt[name], f.stamp_ns)
@@ -111,7 +112,7 @@ def test_bad_frames_are_counted_not_fatal(short_sequence):
 
 def test_point_to_plane_with_extra_rows_recovers_a_known_twist():
     from tracker.geometry import rotvec_to_mat
-    from tracker.icp import point_to_plane_step
+    from tracker.stage.icp import point_to_plane_step
     rng = np.random.default_rng(0)
     p = rng.normal(size=(200, 3))
     n = rng.normal(size=(200, 3))
@@ -169,7 +170,7 @@ def test_lost_frames_never_wait_for_the_recovery_search(occlusion_sequence):
 
 def test_worker_results_never_land_on_another_loss():
     import threading
-    from tracker.recovery import Job, RecoveryWorker, Result
+    from tracker.track.recovery import Job, RecoveryWorker, Result
     seen = []
 
     def search(job, stop, newer=None):
@@ -215,8 +216,8 @@ def test_prediction_uses_the_stamps_so_a_dropped_frame_keeps_the_motion(box_sequ
 def test_sparse_polish_and_score_on_a_frame(box_sequence):
     from tracker.bench._scenes import perturb
     from tracker.eval.metrics import add
-    from tracker.score import score_poses
-    from tracker.sparse import sparse_polish, sparse_score, view_sphere
+    from tracker.stage.score import score_poses
+    from tracker.stage.sparse import sparse_polish, sparse_score, view_sphere
     name, model = _model(box_sequence)
     vs = view_sphere(model)
     assert vs.pts.shape[1] >= 100 and len(vs.dirs) >= 100

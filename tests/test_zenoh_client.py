@@ -4,8 +4,8 @@ import time
 import pytest
 
 from tracker.bench.zenoh import free_port, start_child, stop_child
-from tracker.client import PoseClient, PoseMessage
-from tracker.zenoh_config import ZenohSettings
+from tracker.wire.client import PoseClient, PoseMessage
+from tracker.wire.zenoh_config import ZenohSettings
 
 
 @pytest.fixture

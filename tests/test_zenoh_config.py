@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from tracker.bench.zenoh import free_port
-from tracker.zenoh_config import (ROUTER_YAML, ZenohConfigError, ZenohSessionError, ZenohSettings,
+from tracker.wire.zenoh_config import (ROUTER_YAML, ZenohConfigError, ZenohSessionError, ZenohSettings,
                                   add_zenoh_arguments, build_config, close_session, open_session,
                                   settings_from_args)
 

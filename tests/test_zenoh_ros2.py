@@ -8,9 +8,9 @@ import pytest
 import zenoh
 import zenoh.ext
 
-from tracker import ros2_cdr
+from tracker.wire import ros2_cdr
 from tracker.bench.zenoh import free_port, start_child, stop_child, synthetic_estimate
-from tracker.zenoh_config import ZenohSettings, close_session, open_session
+from tracker.wire.zenoh_config import ZenohSettings, close_session, open_session
 
 rosbags = pytest.importorskip("rosbags.typesys")
 TYPESTORE = rosbags.get_typestore(rosbags.Stores.ROS2_JAZZY)

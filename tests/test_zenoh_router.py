@@ -3,8 +3,8 @@
 import time
 
 from tracker.bench.zenoh import free_port, start_child, stop_child
-from tracker.client import PoseClient
-from tracker.zenoh_config import ROUTER_YAML, ZenohSettings
+from tracker.wire.client import PoseClient
+from tracker.wire.zenoh_config import ROUTER_YAML, ZenohSettings
 
 
 def test_router_restart_tracker_reconnects():

@@ -14,7 +14,7 @@ from tracker.sinks import Sink
 from tracker.sinks.zenoh import (POSE_SCHEMA, SchemaError, ZenohSink, ZenohSinkConfig, _quat_xyzw, decode_pose,
                                  encode_pose)
 from tracker.types import PoseEstimate, TrackState
-from tracker.zenoh_config import ZenohSettings, close_session, open_session
+from tracker.wire.zenoh_config import ZenohSettings, close_session, open_session
 
 
 def _wait(pred, timeout=10.0):

@@ -12,15 +12,15 @@ os.environ.setdefault("DEPTHAI_TELEMETRY", "0")
 # name -> (module exposing add_arguments(parser) and run(args) -> int, one-line help)
 COMMANDS = {
     "run": ("tracker.pipeline", "track an object from a source and publish its poses"),
-    "register": ("tracker.anchor_cli", "register an object from one anchor frame and a mask"),
-    "estimate": ("tracker.anchor_cli_estimate", "estimate a registered object's pose in one query frame"),
+    "register": ("tracker.register.cli", "register an object from one anchor frame and a mask"),
+    "estimate": ("tracker.register.estimate_cli", "estimate a registered object's pose in one query frame"),
     "record": ("devices.record_cli", "record any source to the native recording format"),
-    "subscribe": ("tracker.sinks.subscribe", "print live poses, status and liveliness from Zenoh"),
+    "subscribe": ("tracker.wire.subscribe", "print live poses, status and liveliness from Zenoh"),
     "bench": ("tracker.bench", "run a benchmark and write JSON"),
     "eval": ("tracker.eval.cli", "score a pose log against ground truth"),
     "train": ("tracker.learn.cli", "train and export the ONNX refiner"),
     "demo": ("tracker.demo", "run the embedded default demo end to end"),
-    "synth": ("tracker.sim", "generate a synthetic recording"),
+    "synth": ("tracker.sim.synthetic", "generate a synthetic recording"),
 }
 
 

@@ -42,7 +42,7 @@ def damaged_shape(mesh_path: Path, out: Path, seed: int = 0) -> Path:
 
 def run(args) -> int:
     from tracker.pipeline import Pipeline, load_config, summary
-    from tracker.sim import resolve
+    from tracker.sim.synthetic import resolve
     out = Path(args.out)
     rec = resolve(args.spec)
     meta = json.loads((rec / "meta.json").read_text())

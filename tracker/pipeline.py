@@ -22,10 +22,10 @@ import numpy as np
 import yaml
 
 from devices import SourceError
-from tracker.anchor import RegisterConfig, RegistrationError, UnitError, register
-from tracker.fusion import FusionConfig, ModelFusion
-from tracker.object_model import ObjectModel
-from tracker.track import Tracker, TrackerConfig
+from tracker.register.anchor import RegisterConfig, RegistrationError, UnitError, register
+from tracker.model.fusion import FusionConfig, ModelFusion
+from tracker.model.object_model import ObjectModel
+from tracker.track.tracker import Tracker, TrackerConfig
 from tracker.types import PoseEstimate, TrackState
 
 log = logging.getLogger(__name__)
@@ -162,7 +162,7 @@ def make_sinks(cfg: SinkConfig, out_objects: list[str]):
         sinks.append(OverlayVideoSink(cfg.video, every=cfg.video_every))
     if cfg.zenoh:
         from tracker.sinks.zenoh import Ros2Config, ZenohSink, ZenohSinkConfig
-        from tracker.zenoh_config import ZenohSettings
+        from tracker.wire.zenoh_config import ZenohSettings
         settings = ZenohSettings(mode=cfg.zenoh_mode, connect=tuple(cfg.zenoh_connect), listen=tuple(cfg.zenoh_listen),
                                  config_file=cfg.zenoh_config, port=cfg.zenoh_port)
         zc = ZenohSinkConfig(objects=tuple(out_objects), ros2=Ros2Config() if cfg.ros2 else None,
@@ -172,7 +172,7 @@ def make_sinks(cfg: SinkConfig, out_objects: list[str]):
 
 
 def anchor_mask(cfg: PipelineConfig, frame) -> np.ndarray | None:
-    from tracker.masks import load_mask, mask_from_bbox, mask_from_click
+    from tracker.register.masks import load_mask, mask_from_bbox, mask_from_click
     K = frame.intrinsics.K
     if cfg.mask == "recording":
         return frame.mask
@@ -200,7 +200,7 @@ class Pipeline:
         self._model_in_gt = np.eye(4)
 
     def _open(self):
-        from tracker.sim import open_source
+        from tracker.sim.synthetic import open_source
         if self._source is not None:
             return self._source
         opts = {"loop": True} if self.cfg.loop else {}
@@ -210,12 +210,12 @@ class Pipeline:
         if not self.cfg.tracker.use_refiner:
             return None
         if self._refiner is None:
-            from tracker.refiner import Refiner
+            from tracker.stage.refiner import Refiner
             self._refiner = Refiner(self.cfg.refiner_model, threads=self.cfg.threads or None)
         return self._refiner
 
     def _register(self, frame) -> bool:
-        from tracker.shape import parse_shape
+        from tracker.model.shape import parse_shape
         cfg = self.cfg
         try:
             mask = anchor_mask(cfg, frame)
@@ -472,7 +472,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bop-csv", help="also write BOP results CSV here")
     p.add_argument("--tum", help="also write a TUM trajectory here")
     p.add_argument("--no-progress", action="store_true")
-    from tracker.zenoh_config import add_zenoh_arguments
+    from tracker.wire.zenoh_config import add_zenoh_arguments
     add_zenoh_arguments(p, short="mel")  # -c is not taken: --config is the pipeline's YAML
 
 

@@ -26,11 +26,11 @@ def cores() -> int:
 
 def pin_threads(opencv: int | None = None, render: int | None = None) -> dict:
     """Apply the process-wide settings (OpenCV, the default renderer's pool); return what is in force.
-    onnxruntime's are per session: tracker/refiner.py reads ORT_THREADS and ORT_SPINNING."""
+    onnxruntime's are per session: tracker/stage/refiner.py reads ORT_THREADS and ORT_SPINNING."""
     import sys
 
     import cv2
-    from tracker import render as _render
+    from tracker.stage import render as _render
     cv2.setNumThreads(OPENCV_THREADS if opencv is None else opencv)
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     _render.set_default_threads(min(RENDER_THREADS if render is None else render, cores()))

@@ -15,11 +15,11 @@ import trimesh
 def _anchor_relative_run(rec: Path, shape_source, refiner, tcfg, fusion_cfg, min_visible_px: int):
     """Register on frame 0, track the rest; per-frame anchor-relative ADD/ADD-S (m) and the final model."""
     from devices import open_source
-    from tracker.anchor import register
+    from tracker.register.anchor import register
     from tracker.eval.metrics import add, adds
-    from tracker.fusion import ModelFusion
-    from tracker.object_model import load_mesh
-    from tracker.track import Tracker
+    from tracker.model.fusion import ModelFusion
+    from tracker.model.object_model import load_mesh
+    from tracker.track.tracker import Tracker
     meta = json.loads((rec / "meta.json").read_text())
     name = next(iter(meta["objects"]))
     true = load_mesh(rec / "object.glb", units="m")
@@ -61,9 +61,9 @@ def size_error(mesh, M: np.ndarray, true_extents: np.ndarray) -> np.ndarray:
 def run(recs: list[Path], refiner, tcfg, min_visible_px: int = 200) -> dict:
     """results.model_free, .model_free_no_fusion and .model_based_cad, on the same recordings."""
     from tracker.eval.metrics import auc_vocap
-    from tracker.fusion import FusionConfig
+    from tracker.model.fusion import FusionConfig
     from dataclasses import replace
-    from tracker.shape import CadShape, DepthShape
+    from tracker.model.shape import CadShape, DepthShape
     tcfg = replace(tcfg, recovery="wait")   # offline evaluation: each LOST frame waits for its search, as fusion waits
     # the fusion worker is waited for, as a camera's pace would allow it to keep up: repeatable figures
     cases = {"model_free": (lambda rec: DepthShape(), FusionConfig(wait=True)),

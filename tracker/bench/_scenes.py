@@ -1,6 +1,6 @@
 """Single synthetic RGB-D frames for benchmarks: an object on a table with a controlled occlusion.
 
-Frames are rendered with the same sensor model as the synthetic sequences (tracker/sensor.py, the
+Frames are rendered with the same sensor model as the synthetic sequences (tracker/sim/sensor.py, the
 realistic one by default; effects=None gives the easy simulator's), at full camera resolution, so the
 runtime crops them exactly as it crops a camera frame.
 """
@@ -12,9 +12,9 @@ import numpy as np
 
 from devices.frame import Intrinsics
 from tracker.geometry import make_T, random_rotation, rotvec_to_mat
-from tracker.render import Renderer
-from tracker.sensor import SensorEffects, observe, random_gain, to_working
-from tracker.sim import Layer, camera_rgb, composite, hand_mesh, relight, sensor_depth, table_mesh
+from tracker.stage.render import Renderer
+from tracker.sim.sensor import SensorEffects, observe, random_gain, to_working
+from tracker.sim.synthetic import Layer, camera_rgb, composite, hand_mesh, relight, sensor_depth, table_mesh
 
 REAL = SensorEffects()
 

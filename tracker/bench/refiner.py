@@ -1,6 +1,6 @@
 """Refiner accuracy and latency on held-out meshes: the stage (refiner then ICP), each part alone, wide inits, real LM-O.
 
-Scenes use the realistic sensor model (tracker/sensor.py) by default; `--sensor easy` renders them with the
+Scenes use the realistic sensor model (tracker/sim/sensor.py) by default; `--sensor easy` renders them with the
 easy simulator's sensor, as the figures before SIM_VERSION 4 were."""
 from __future__ import annotations
 
@@ -40,13 +40,13 @@ def _summary(errs: list, per_obj: dict | None = None) -> dict:
 
 def run(args) -> int:
     from tracker.bench._scenes import make_scene, perturb
-    from tracker.icp import icp
-    from tracker.meshes import HELDOUT_SEED0, HELDOUT_YCB, textured_shape, textured_ycb
-    from tracker.object_model import ObjectModel
-    from tracker.refiner import Refiner
-    from tracker.render import Renderer
+    from tracker.stage.icp import icp
+    from tracker.model.meshes import HELDOUT_SEED0, HELDOUT_YCB, textured_shape, textured_ycb
+    from tracker.model.object_model import ObjectModel
+    from tracker.stage.refiner import Refiner
+    from tracker.stage.render import Renderer
 
-    from tracker.sensor import SensorEffects
+    from tracker.sim.sensor import SensorEffects
     effects = SensorEffects() if args.sensor == "real" else None
     rng = np.random.default_rng(args.seed)
     renderer = Renderer()
@@ -123,8 +123,8 @@ def lmo(path: str, refiner, renderer, iters: int, rng) -> dict:
     from devices import open_source
     from tracker.bench._scenes import perturb
     from tracker.eval.metrics import add
-    from tracker.icp import icp
-    from tracker.object_model import ObjectModel, load_mesh
+    from tracker.stage.icp import icp
+    from tracker.model.object_model import ObjectModel, load_mesh
     root = Path(path)
     with open_source(f"replay:{root}") as src:
         frame = next(iter(src))

@@ -36,7 +36,7 @@ def damage(mesh: trimesh.Trimesh, rng: np.random.Generator):
 
     Returns the damaged mesh and the per-axis factors that turn it back into the metric object."""
     from tracker.geometry import random_rotation
-    from tracker.shape import normalise
+    from tracker.model.shape import normalise
     R = random_rotation(rng)
     stretch = rng.uniform(0.9, 1.1, 3)
     m = mesh.copy()
@@ -56,7 +56,7 @@ def damage(mesh: trimesh.Trimesh, rng: np.random.Generator):
 def _register(*a, **kw):
     """register(), but a refusal below the confidence floor still yields its pose for the figures:
     (registration, refused)."""
-    from tracker import anchor
+    from tracker.register import anchor
     refusal = getattr(anchor, "LowConfidenceError", None) or ()  # older code had no floor
     try:
         return anchor.register(*a, **kw), False
@@ -77,8 +77,8 @@ def _chamfer(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def run(args) -> int:
-    from tracker.refiner import Refiner
-    from tracker.render import Renderer
+    from tracker.stage.refiner import Refiner
+    from tracker.stage.render import Renderer
 
     rng = np.random.default_rng(args.seed)
     renderer = Renderer()
@@ -106,7 +106,7 @@ def run(args) -> int:
 
 
 def _synthetic_objects(args):
-    from tracker.meshes import HELDOUT_SEED0, HELDOUT_YCB, textured_shape, textured_ycb
+    from tracker.model.meshes import HELDOUT_SEED0, HELDOUT_YCB, textured_shape, textured_ycb
     objs = [(n, textured_ycb(n, seed=11)) for n in HELDOUT_YCB[: args.objects]]
     objs += [(f"{k}_{HELDOUT_SEED0 + 20 + i}", textured_shape(k, HELDOUT_SEED0 + 20 + i))
              for i, k in enumerate(("box", "bottle"))]
@@ -114,11 +114,11 @@ def _synthetic_objects(args):
 
 
 def synthetic(args, rng, renderer, refiner) -> dict:
-    from tracker.anchor import RegisterConfig, estimate, register
+    from tracker.register.anchor import RegisterConfig, estimate, register
     from tracker.bench._scenes import make_scene
     from tracker.geometry import inv_T, make_T, rotvec_to_mat
-    from tracker.object_model import ObjectModel
-    from tracker.shape import MeshShape
+    from tracker.model.object_model import ObjectModel
+    from tracker.model.shape import MeshShape
     from tracker.eval.metrics import auc_vocap
     objs = _synthetic_objects(args)
     variants = {"full": RegisterConfig(use_refiner=refiner is not None), "coarse_only": RegisterConfig(coarse_keep=1, inplane_deg=(0.0,), viewpoints=0,
@@ -192,8 +192,8 @@ def dexycb(root: Path, refiner) -> dict:
     """The real DexYCB frame: size and chamfer against the GT points for mesh: and depth shapes."""
     import cv2
     from devices.formats import read_xyz
-    from tracker.anchor import register
-    from tracker.shape import DepthShape, MeshShape
+    from tracker.register.anchor import register
+    from tracker.model.shape import DepthShape, MeshShape
     rgb = cv2.cvtColor(cv2.imread(str(root / "color.png")), cv2.COLOR_BGR2RGB)
     depth = cv2.imread(str(root / "depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000.0
     lab = np.load(root / "labels.npz")
@@ -221,7 +221,7 @@ def dexycb(root: Path, refiner) -> dict:
 def twins_objects():
     """Shapes with symmetries (cans, boxes, cartons, procedural cylinders and boxes) under asymmetric
     procedural textures: only the texture tells a pose from its twins."""
-    from tracker.meshes import HELDOUT_SEED0, textured_shape, textured_ycb
+    from tracker.model.meshes import HELDOUT_SEED0, textured_shape, textured_ycb
     objs = [(n, textured_ycb(n, seed=31 + i)) for i, n in enumerate(
         ("002_master_chef_can", "005_tomato_soup_can", "007_tuna_fish_can", "010_potted_meat_can",
          "003_cracker_box", "004_sugar_box", "036_wood_block", "061_foam_brick"))]
@@ -250,8 +250,8 @@ def camera_look(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 def twin_gap(model, sc, renderer) -> float:
     """Registration confidence at the right pose minus the best of its 180 deg twins (each polished
     the way registration polishes): how well the confidence separates the right twin from the wrong."""
-    from tracker.anchor import Aligner
-    from tracker.twins import box_turns, twins_of
+    from tracker.register.anchor import Aligner
+    from tracker.stage.twins import box_turns, twins_of
     al = Aligner(None, renderer)
     P = al.polish(model, sc.depth, sc.K, twins_of(sc.T_gt, box_turns(model.mesh)), sc.visible)
     s = al.score(model, sc.rgb, sc.depth, sc.K, P, sc.visible)
@@ -259,11 +259,11 @@ def twin_gap(model, sc, renderer) -> float:
 
 
 def twins_case(n: int, rng: np.random.Generator, renderer) -> dict:
-    from tracker.anchor import register
+    from tracker.register.anchor import register
     from tracker.bench._scenes import make_scene
     from tracker.geometry import rotation_error_deg
-    from tracker.object_model import ObjectModel
-    from tracker.shape import CadShape
+    from tracker.model.object_model import ObjectModel
+    from tracker.model.shape import CadShape
     objs = twins_objects()
     tmp = Path("out/bench/register_twins")
     tmp.mkdir(parents=True, exist_ok=True)
@@ -324,7 +324,7 @@ def _register_real(rgb, depth, K, mask, shape):
 def ycbv_frame(root: Path, mesh_path: str | None, renderer) -> dict:
     """YCB-V frame 2, object 9 (potted meat can) with its textured cm mesh, as `cad:MESH@cm`."""
     from tracker.geometry import rotation_error_deg
-    from tracker.shape import CadShape
+    from tracker.model.shape import CadShape
     mesh_path = mesh_path or str(root.parent.parent / "meshes" / "ycb_textured" / "010_potted_meat_can" /
                                  "textured.obj")
     rgb, depth, K, gts = _bop_frame(root, "2")
@@ -341,8 +341,8 @@ def lmo_frame(root: Path, renderer) -> dict:
     for the symmetric 10 and 11) against 0.1 d, and the visible fraction of each."""
     from tracker.eval.metrics import add, adds
     from tracker.geometry import rotation_error_deg
-    from tracker.object_model import ObjectModel, load_mesh
-    from tracker.shape import CadShape
+    from tracker.model.object_model import ObjectModel, load_mesh
+    from tracker.model.shape import CadShape
     rgb, depth, K, gts = _bop_frame(root, "3")
     out = {}
     ok = []

@@ -17,8 +17,8 @@ def add_arguments(p) -> None:
 
 
 def _mesh(spec: str):
-    from tracker.meshes import apply_texture, random_texture, textured_ycb
-    from tracker.object_model import load_mesh
+    from tracker.model.meshes import apply_texture, random_texture, textured_ycb
+    from tracker.model.object_model import load_mesh
     if spec.startswith("ycb:"):
         m = textured_ycb(spec[4:], seed=0)
     else:
@@ -41,7 +41,7 @@ def _time(fn, repeats: int) -> list[float]:
 
 
 def run(args) -> int:
-    from tracker.render import Renderer
+    from tracker.stage.render import Renderer
     mesh = _mesh(args.mesh)
     K = Intrinsics(615.0, 615.0, 319.5, 239.5, 640, 480)
     rng = np.random.default_rng(0)

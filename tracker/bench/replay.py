@@ -124,7 +124,7 @@ def _memory(native: Path, tmp: Path, gb: float, storage: str) -> dict:
 def run(args) -> int:
     import logging
 
-    from tracker.sim import SimSpec, generate
+    from tracker.sim.synthetic import SimSpec, generate
     logging.getLogger("devices.rosbag").setLevel(logging.WARNING)  # one line per opened bag is noise here
     cpu = _one_core()
     results: dict = {}

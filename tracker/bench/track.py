@@ -69,11 +69,11 @@ def track_sequence(rec: Path, tracker_factory, init: str = "register", pace: boo
     the recording's camera rate (never dropped: a late frame goes in at once). Per-frame errors, states,
     latency; with check_scores (a TrackerConfig) the sparse and dense confidence of each tracked pose."""
     from devices import open_source
-    from tracker.anchor import register
+    from tracker.register.anchor import register
     from tracker.eval.metrics import add, adds
-    from tracker.object_model import ObjectModel, load_mesh
-    from tracker.render import default_renderer
-    from tracker.shape import parse_shape
+    from tracker.model.object_model import ObjectModel, load_mesh
+    from tracker.stage.render import default_renderer
+    from tracker.model.shape import parse_shape
     meta = json.loads((rec / "meta.json").read_text())
     name = next(iter(meta["objects"]))
     model = ObjectModel(name, load_mesh(rec / "object.glb", units="m"))
@@ -121,8 +121,8 @@ def track_sequence(rec: Path, tracker_factory, init: str = "register", pace: boo
                 row["full_px"] = _full_silhouette_px(model, gt, f.intrinsics, renderer)
             if check_scores is not None and was == "TRACKING":
                 c_chk = time.process_time()
-                from tracker.score import score_poses
-                from tracker.sparse import sparse_score
+                from tracker.stage.score import score_poses
+                from tracker.stage.sparse import sparse_score
                 K = f.intrinsics.K
                 depth = np.where(np.isfinite(f.depth), f.depth, 0).astype(np.float32)
                 row["conf_sparse"] = sparse_score(model, f.rgb, depth, K, est.T_cam_obj).confidence
@@ -182,14 +182,14 @@ class IcpTracker:
     """The classical peer: point-to-plane ICP from the previous pose, every frame, no colour, no loss logic."""
 
     def __init__(self, model):
-        from tracker.icp import IcpConfig
+        from tracker.stage.icp import IcpConfig
         self.model, self.T, self.cfg = model, None, IcpConfig(iterations=12)
 
     def init(self, T, stamp_ns=0):
         self.T = np.asarray(T, float).copy()
 
     def step(self, frame):
-        from tracker.icp import icp
+        from tracker.stage.icp import icp
         from tracker.types import PoseEstimate, TrackState
         t0 = time.perf_counter()
         depth = np.where(np.isfinite(frame.depth), frame.depth, 0).astype(np.float32)
@@ -252,10 +252,10 @@ def _speed(rows) -> dict:
 def run(args) -> int:
     from dataclasses import replace
     from tracker.pipeline import Pipeline, PipelineConfig, SinkConfig
-    from tracker.refiner import Refiner
-    from tracker.sim import resolve
+    from tracker.stage.refiner import Refiner
+    from tracker.sim.synthetic import resolve
     from tracker.threads import pin_threads
-    from tracker.track import Tracker, TrackerConfig
+    from tracker.track.tracker import Tracker, TrackerConfig
     pinned = pin_threads()
     load0 = os.getloadavg()[0]
     refiner = None if args.no_refiner else Refiner()

@@ -30,7 +30,7 @@ import numpy as np
 from tracker.bench import common
 from tracker.geometry import make_T, rotvec_to_mat
 from tracker.types import PoseEstimate, TrackState
-from tracker.zenoh_config import ZenohSettings
+from tracker.wire.zenoh_config import ZenohSettings
 
 OBJECTS = ("obj0", "obj1", "obj2", "obj3", "obj4")
 TRACKER_ID = "bench"
@@ -114,7 +114,7 @@ def subscriber_main(argv: list[str]) -> int:
     then print them as one JSON line. --slow-ms makes the callback sleep (a slow reader)."""
     import zenoh
 
-    from tracker.zenoh_config import open_session
+    from tracker.wire.zenoh_config import open_session
 
     p = argparse.ArgumentParser(prog="tracker.bench.zenoh sub")
     _add_session_flags(p)
@@ -151,7 +151,7 @@ def subscriber_main(argv: list[str]) -> int:
 
 def router_main(argv: list[str]) -> int:
     """A Zenoh router in Python (what CI uses instead of zenohd): loopback only, until SIGTERM."""
-    from tracker.zenoh_config import open_session
+    from tracker.wire.zenoh_config import open_session
 
     p = argparse.ArgumentParser(prog="tracker.bench.zenoh router")
     p.add_argument("--port", type=int, required=True)

@@ -3,7 +3,7 @@
 Writes report.md (a table per object and the mean: ADD-S, ADD, AR, MSSD, MSPD, VSD), per_instance.csv,
 summary.json and PNG plots (recall vs threshold; per-frame error over time for tracking runs) into --out.
 VSD needs depth renders: `evaluate` takes a `render_depth(model, T_cam_obj, K, width, height) -> HxW metres`
-callable; the CLI uses tracker.render when it is importable and otherwise skips VSD with a note.
+callable; the CLI uses tracker.stage.render when it is importable and otherwise skips VSD with a note.
 """
 from __future__ import annotations
 
@@ -40,7 +40,8 @@ def add_arguments(p) -> None:
     p.add_argument("--auc", choices=sorted(AUC_FUNCS), default="vocap",
                    help="AUC convention: YCB-Video toolbox VOCap (default) or FoundationPose 1 mm trapezoid")
     p.add_argument("--lost-as-missing", action="store_true", help="poses whose state is not TRACKING count as failures")
-    p.add_argument("--vsd", choices=("auto", "off"), default="auto", help="VSD with tracker.render (auto) or skip it")
+    p.add_argument("--vsd", choices=("auto", "off"), default="auto", 
+                   help="VSD with tracker.stage.render (auto) or skip it")
     p.add_argument("--vsd-stride", type=int, default=1, help="VSD on every Nth instance (rendering is the slow part)")
     p.add_argument("--min-visib", type=float, default=None,
                    help="skip instances less visible than this (default 0.1 for BOP ground truth, as BOP19)")
@@ -82,10 +83,10 @@ class EvalResult:
 def project_depth_renderer() -> tuple[RenderDepth | None, str]:
     """The project's renderer as a render_depth callable, or (None, why not)."""
     try:
-        from tracker import render as R
+        from tracker.stage import render as R
         r = R.default_renderer()
     except Exception as e:  # an unbuilt or broken renderer must not stop the evaluation
-        return None, f"tracker.render unavailable ({type(e).__name__}: {e})"
+        return None, f"tracker.stage.render unavailable ({type(e).__name__}: {e})"
 
     def render_depth(model, T, K, w, h):
         out = r.render(model, np.asarray(T, np.float64), np.asarray(K, np.float64), image_size=(int(w), int(h)),

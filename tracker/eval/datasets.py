@@ -79,7 +79,7 @@ class ObjectInfo:
         """An ObjectModel for renderers, or None without a mesh."""
         if self.mesh is None:
             return None
-        from tracker.object_model import ObjectModel
+        from tracker.model.object_model import ObjectModel
         return ObjectModel(name=self.name, mesh=self.mesh, symmetry="discrete" if self.symmetric else "none")
 
 
@@ -115,7 +115,7 @@ def load_objects(path: str | Path, names: Iterable[str] = ()) -> dict[str, Objec
     """Objects from --models: a mesh file (one object; named after `names` if exactly one), a registered
     ObjectModel directory (mesh.glb + model.json), or a directory of those / of meshes / of NAME/textured.obj.
     Meshes go through load_mesh's unit detection."""
-    from tracker.object_model import ObjectModel, load_mesh
+    from tracker.model.object_model import ObjectModel, load_mesh
     path = Path(path)
     names = list(names)
     if path.is_file():
@@ -157,7 +157,7 @@ def load_bop_objects(models_dir: str | Path, obj_ids: Iterable[int] | None = Non
 
     Without models_info.json the diameter comes from the mesh and no symmetry is assumed.
     """
-    from tracker.object_model import load_mesh
+    from tracker.model.object_model import load_mesh
     d = Path(models_dir)
     infos = F.read_bop_models_info(d / "models_info.json") if (d / "models_info.json").is_file() else {}
     if obj_ids is None:
@@ -276,9 +276,9 @@ def read_native_gt(root: str | Path) -> GroundTruth:
         for name, T in objs.items():
             inst.append(GtInstance((None, index), name, T, K, w, h, stamp, dp if dp.is_file() else None, scale))
     gt = GroundTruth("native", root, inst)
-    # tracker/sim.py recordings carry their object's mesh.
+    # tracker/sim/synthetic.py recordings carry their object's mesh.
     if (root / "object.glb").is_file() and len(gt.object_names) == 1:
-        from tracker.object_model import load_mesh
+        from tracker.model.object_model import load_mesh
         name = gt.object_names[0]
         gt.objects[name] = object_from_mesh(name, load_mesh(root / "object.glb", units="m"))
     return gt

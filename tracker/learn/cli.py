@@ -47,7 +47,7 @@ def run(args) -> int:
     except ImportError:
         raise SystemExit(_fail("training needs the train extra: pip install 'any6d[train]' (torch, onnx)"))
     from tracker.learn.card import write_card
-    from tracker.learn.synth import SynthConfig, build_shards
+    from tracker.learn.pairs import SynthConfig, build_shards
     from tracker.learn.train import (NetConfig, RefinerNet, ShardData, ShardStream, TrainConfig, export_onnx, macs,
                                      train)
 

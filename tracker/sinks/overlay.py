@@ -17,7 +17,7 @@ import trimesh
 
 from devices.frame import Intrinsics
 from tracker.geometry import project, transform_points
-from tracker.render import Renderer, default_renderer
+from tracker.stage.render import Renderer, default_renderer
 from tracker.types import PoseEstimate, TrackState
 
 log = logging.getLogger(__name__)

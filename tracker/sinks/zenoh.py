@@ -27,9 +27,9 @@ from typing import Any, Mapping
 
 import zenoh
 
-from tracker import ros2_cdr
+from tracker.wire import ros2_cdr
 from tracker.types import PoseEstimate
-from tracker.zenoh_config import ZenohSettings, close_session, open_session
+from tracker.wire.zenoh_config import ZenohSettings, close_session, open_session
 
 log = logging.getLogger(__name__)
 

@@ -5,7 +5,7 @@ Inside the crop the rendered object is compared with the observation pixel by pi
   contradicting when we see *behind* where the surface should be (the pose is wrong there);
 - visibility: enough consistent pixels, relative to the rendered silhouette;
 - normals: observed normals (from depth gradients) agree with rendered ones;
-- colour: `tracker.twins.appearance_crop` over consistent pixels: locally normalised cross-correlation
+- colour: `tracker.stage.twins.appearance_crop` over consistent pixels: locally normalised cross-correlation
   of the blurred colour channels (robust to exposure, white balance, shading and blur), the same term
   that decides between symmetric twins.
 - separation: just outside the silhouette, the observed surface does not continue at the same depth.
@@ -20,9 +20,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from tracker.crop import crop_observed, render_crops
-from tracker.render import Renderer, default_renderer
-from tracker.twins import TwinConfig, appearance_crop
+from tracker.stage.crop import crop_observed, render_crops
+from tracker.stage.render import Renderer, default_renderer
+from tracker.stage.twins import TwinConfig, appearance_crop
 
 _TWIN_CFG = TwinConfig()
 

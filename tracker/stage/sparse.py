@@ -10,7 +10,7 @@ closest to the predicted viewing direction and works on those points only:
 - photometric: the albedo on the model's main colour axis against the observed image on the same axis,
   with a per-frame gain and offset fitted on the points (lighting does not matter).
 A few Gauss-Newton iterations over all three. `sparse_score` builds the dense score's formula
-(tracker/score.py) from the same points, so one absolute number can still say "lost".
+(tracker/stage/score.py) from the same points, so one absolute number can still say "lost".
 """
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from tracker.render import Renderer, default_renderer
+from tracker.stage.render import Renderer, default_renderer
 
 _GREY = np.array([0.299, 0.587, 0.114])
 
@@ -43,7 +43,7 @@ class SparseConfig:
     colour_weight: float = 0.3
     photo_huber: float = 0.6       # in units of the observed texture's standard deviation
     photo_scale_m: float = 0.003   # metres of depth residual worth one standard deviation of texture
-    # score (mirrors tracker/score.py ScoreConfig)
+    # score (mirrors tracker/stage/score.py ScoreConfig)
     tau_frac: float = 0.03
     tau_min_m: float = 0.006
     full_visibility: float = 0.5
@@ -409,7 +409,7 @@ class SparseScore:
 
 def sparse_score(model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np.ndarray,
                  cfg: SparseConfig = SparseConfig(), vs: ViewSphere | None = None) -> SparseScore:
-    """The dense score's formula (tracker/score.py) on the closest view's points."""
+    """The dense score's formula (tracker/stage/score.py) on the closest view's points."""
     vs = vs or view_sphere(model, cfg)
     diam = model.diameter
     tau = max(cfg.tau_frac * diam, cfg.tau_min_m)

@@ -8,7 +8,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from tracker.render import window_K
+from tracker.stage.render import window_K
 
 CROP_SCALE = 1.4
 XYZ_CLIP = 2.0  # observed points farther than this many radii from the hypothesis centre are zeroed

@@ -4,7 +4,7 @@ from __future__ import annotations
 import json
 
 
-from tracker.anchor_cli import _refiner, add_mask_arguments, load_frame, pose_json, resolve_mask
+from tracker.register.cli import _refiner, add_mask_arguments, load_frame, pose_json, resolve_mask
 
 
 def add_arguments(p) -> None:
@@ -16,9 +16,9 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from tracker.anchor import RegistrationError, estimate, relative_anchor_to_query
-    from tracker.masks import MaskError
-    from tracker.object_model import MeshError, ObjectModel
+    from tracker.register.anchor import RegistrationError, estimate, relative_anchor_to_query
+    from tracker.register.masks import MaskError
+    from tracker.model.object_model import MeshError, ObjectModel
     try:
         model = ObjectModel.load(args.model)
         frame = load_frame(args.query)

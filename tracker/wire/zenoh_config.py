@@ -20,7 +20,7 @@ from typing import Any
 
 DEFAULT_PORT = 7447
 MODES = ("peer", "client", "router")
-ROUTER_YAML = Path(__file__).resolve().parent.parent / "config" / "router.yaml"
+ROUTER_YAML = Path(__file__).resolve().parents[2] / "config" / "router.yaml"
 
 # Ceiling on how long a DROP put may wait for room in a full transmit queue before dropping
 # (zenoh's default is 1000 us); the tracker's publish call must stay under 1 ms.

@@ -18,7 +18,7 @@ import queue
 import sys
 import time
 
-from tracker.zenoh_config import ZenohConfigError, ZenohSessionError, add_zenoh_arguments, close_session, \
+from tracker.wire.zenoh_config import ZenohConfigError, ZenohSessionError, add_zenoh_arguments, close_session, \
     open_session, settings_from_args
 
 _WINDOW_S = 2.0
@@ -101,7 +101,7 @@ def _table(stats: dict, alive: set, status: dict, events: collections.deque, now
 
 
 def run(args) -> int:
-    from tracker.client import PoseClient
+    from tracker.wire.client import PoseClient
     from tracker.sinks.zenoh import watch_key
 
     try:

@@ -11,7 +11,7 @@ from PIL import Image
 from trimesh.visual import TextureVisuals
 from trimesh.visual.material import SimpleMaterial
 
-from tracker.object_model import load_mesh, ycb_mesh_path
+from tracker.model.object_model import load_mesh, ycb_mesh_path
 
 SHAPES = ("box", "cylinder", "capsule", "superquadric", "blob", "bottle", "cone")
 
@@ -120,7 +120,7 @@ HELDOUT_SEED0 = 10_000
 
 
 def training_ycb() -> list[str]:
-    from tracker.object_model import ycb_names
+    from tracker.model.object_model import ycb_names
     return [n for n in ycb_names() if n not in HELDOUT_YCB]
 
 

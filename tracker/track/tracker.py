@@ -1,7 +1,7 @@
 """Frame-to-frame tracking with loss detection and recovery: INIT -> TRACKING <-> LOST.
 
 Each frame: predict with a constant SE(3) velocity per second of stamp time (a dropped frame does not
-shrink the motion), polish with the sparse polish (tracker/sparse.py: a few hundred view-sphere points,
+shrink the motion), polish with the sparse polish (tracker/stage/sparse.py: a few hundred view-sphere points,
 depth + contour + photometric Gauss-Newton; nothing rendered) and score with the sparse absolute
 confidence on the same points; only a sparse score near a decision threshold is re-checked with the
 dense render-and-compare score. A frame that scores low is rerun as the full stage (K ONNX refiner
@@ -9,7 +9,7 @@ iterations, then the polish) and keeps the better pose. A frame below the hard t
 below the soft one, or the object leaving the image, means LOST.
 
 A LOST tracker never searches on the frame loop: it hands the newest frame to a recovery worker thread
-(tracker/recovery.py) and publishes LOST with the last believed pose at the camera's rate. A pose the
+(tracker/track/recovery.py) and publishes LOST with the last believed pose at the camera's rate. A pose the
 worker finds is re-verified on the current frame (polish, dense score) and only then returns the state
 to TRACKING. `polish="dense"` / `score="dense"` / `recovery="inline"` keep the previous paths for
 ablation and offline use. A pose the tracker does not believe is never reported as TRACKING.
@@ -23,15 +23,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from devices.frame import Frame
-from tracker.crop import crop_windows
+from tracker.stage.crop import crop_windows
 from tracker.geometry import inv_T, make_T, random_rotation, rotvec_to_mat, mat_to_rotvec
-from tracker.icp import IcpConfig, icp
-from tracker.object_model import ObjectModel
-from tracker.recovery import Appearance, Job, RecoveryWorker, Result, hypothesis_centres, rotations_at
-from tracker.refiner import Refiner
-from tracker.render import Renderer, default_renderer
-from tracker.score import ScoreConfig, score_poses
-from tracker.sparse import SparseConfig, sparse_polish, sparse_score, view_sphere
+from tracker.stage.icp import IcpConfig, icp
+from tracker.model.object_model import ObjectModel
+from tracker.track.recovery import Appearance, Job, RecoveryWorker, Result, hypothesis_centres, rotations_at
+from tracker.stage.refiner import Refiner
+from tracker.stage.render import Renderer, default_renderer
+from tracker.stage.score import ScoreConfig, score_poses
+from tracker.stage.sparse import SparseConfig, sparse_polish, sparse_score, view_sphere
 from tracker.types import PoseEstimate, TrackState
 
 log = logging.getLogger(__name__)
@@ -95,7 +95,7 @@ class TrackerStats:
 def twin_candidates(model: ObjectModel) -> tuple[list, np.ndarray]:
     """The shape's symmetric twins the tracker checks: at most 8 (a body of revolution has ~47; every
     k-th keeps the check cheap), with whether each symmetry is exact."""
-    from tracker.twins import twin_transforms
+    from tracker.stage.twins import twin_transforms
     turns, exact = twin_transforms(model.mesh)
     k = max(1, -(-len(turns) // 8))
     return turns[::k], exact[::k]
@@ -107,7 +107,7 @@ class Tracker:
     def __init__(self, model: ObjectModel, refiner: Refiner | None, cfg: TrackerConfig = TrackerConfig(),
                  renderer: Renderer | None = None, fusion=None):
         self.model = model
-        self.fusion = fusion   # a tracker.fusion.ModelFusion that grows the model, or None
+        self.fusion = fusion   # a tracker.model.fusion.ModelFusion that grows the model, or None
         self.refiner = refiner if cfg.use_refiner else None
         self.renderer = renderer or (refiner.renderer if refiner is not None else default_renderer())
         self.cfg = cfg
@@ -291,9 +291,9 @@ class Tracker:
 
     def _check_twins(self, rgb, depth, K, frame, T: np.ndarray, conf: float, stages):
         """Every twin_every frames, or when the confidence drops below twin_drop x its running level,
-        score the pose's symmetric twins with the appearance term registration uses (tracker/twins.py)
+        score the pose's symmetric twins with the appearance term registration uses (tracker/stage/twins.py)
         and switch to one that is clearly better in both score and appearance; log the switch."""
-        from tracker.twins import TwinConfig, appearance, twins_of
+        from tracker.stage.twins import TwinConfig, appearance, twins_of
         # half the registration's crop resolution: the check runs on the frame loop (8 twins: ~10 ms, not ~45)
         cfg, tw = self.cfg, TwinConfig(S=48, local_sigma=2.0, blur_sigma=1.0)
         ref = conf if self._twin_ref is None else self._twin_ref
@@ -424,7 +424,7 @@ class Tracker:
         d = self.model.diameter
         st: dict[str, float] = {}
         if self._search_views is None:
-            from tracker.anchor import viewpoint_rotations
+            from tracker.register.anchor import viewpoint_rotations
             self._search_views = viewpoint_rotations(cfg.global_viewpoints, 2)
         R = job.T_last[:3, :3]
         hyps = []
@@ -534,7 +534,7 @@ class Tracker:
         return float(ix * iy / max(w * h, 1e-9)) if T[2, 3] > 0 else 0.0
 
     def _mask_hypotheses(self, depth, K, mask) -> list[np.ndarray]:
-        from tracker.anchor import viewpoint_rotations
+        from tracker.register.anchor import viewpoint_rotations
         m = mask & (depth > 0)
         if m.sum() < 20:
             return []

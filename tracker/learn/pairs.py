@@ -1,7 +1,7 @@
 """Training pairs for the refiner: rendered crop at a perturbed pose, observed crop at the true pose.
 
 Observed crops get what tracking and registration meet: background planes and distractors, occluders
-in front, light and colour changes, and the realistic sensor of tracker/sensor.py (sim: real, the
+in front, light and colour changes, and the realistic sensor of tracker/sim/sensor.py (sim: real, the
 default; its strengths drawn around the simulator's defaults per pair: stereo shadow, ragged edges,
 z^2 noise with a smooth part, exposure / white balance, vignetting, blur, Poisson-Gaussian noise, sRGB),
 or the easy simulator's sensor (sim: easy) that the first model was trained on. Perturbations mix small
@@ -19,13 +19,13 @@ from pathlib import Path
 import numpy as np
 
 from devices.frame import Intrinsics
-from tracker.crop import crop_windows, make_input
+from tracker.stage.crop import crop_windows, make_input
 from tracker.geometry import make_T, random_rotation
-from tracker.meshes import HELDOUT_SEED0, SHAPES, apply_texture, procedural_shape, random_texture, training_ycb
-from tracker.refiner import target_update
-from tracker.render import Renderer, window_K
-from tracker.sensor import observe, random_effects, random_gain, to_working
-from tracker.sim import SIM_VERSION, Layer, camera_rgb, composite, relight, sensor_depth
+from tracker.model.meshes import HELDOUT_SEED0, SHAPES, apply_texture, procedural_shape, random_texture, training_ycb
+from tracker.stage.refiner import target_update
+from tracker.stage.render import Renderer, window_K
+from tracker.sim.sensor import observe, random_effects, random_gain, to_working
+from tracker.sim.synthetic import SIM_VERSION, Layer, camera_rgb, composite, relight, sensor_depth
 
 log = logging.getLogger(__name__)
 
@@ -43,11 +43,11 @@ class SynthConfig:
     max_occlusion: float = 0.45
     ycb_fraction: float = 0.5
     pool_size: int = 60
-    sim: str = "real"        # real: tracker/sensor.py's sensor model; easy: the SIM_VERSION 3 sensor
+    sim: str = "real"        # real: tracker/sim/sensor.py's sensor model; easy: the SIM_VERSION 3 sensor
 
 
 def _mesh_pool(rng: np.random.Generator, cfg: SynthConfig):
-    from tracker.object_model import load_mesh, ycb_mesh_path
+    from tracker.model.object_model import load_mesh, ycb_mesh_path
     names = training_ycb()
     pool = []
     for k in range(cfg.pool_size):
@@ -125,7 +125,7 @@ def make_pair(rng: np.random.Generator, mesh, others, renderer: Renderer, cfg: S
         lit = [relight(Layer(L.depth, to_working(L.rgb, eff), L.normals, L.mask), light) for L in layers]
         depth, rgb, nrm, who = composite(lit)
         depth, obs_rgb = observe(depth, rgb, nrm, Kw, eff, rng, random_gain(rng, eff), sensor_K=K)
-    from tracker.crop import depth_to_xyz
+    from tracker.stage.crop import depth_to_xyz
     obs_xyz = depth_to_xyz(depth[None], Kw[None])[0]
     ren = renderer.render(mesh, T_hyp, Kw, image_size=(S, S))
     t_h = T_hyp[None, :3, 3]

@@ -34,7 +34,7 @@ def add_arguments(p) -> None:
 def load_frame(spec: str):
     """A frame from RECORDING[:index]."""
     from devices import SourceError
-    from tracker.sim import open_source
+    from tracker.sim.synthetic import open_source
     path, _, idx = spec.rpartition(":") if spec.rsplit(":", 1)[-1].isdigit() else (spec, "", "0")
     index = int(idx or 0)
     with open_source(f"replay:{path}:{index}:{index + 1}") as src:
@@ -44,7 +44,7 @@ def load_frame(spec: str):
 
 
 def resolve_mask(args, frame) -> np.ndarray:
-    from tracker.masks import MaskError, load_mask, mask_from_bbox, mask_from_click
+    from tracker.register.masks import MaskError, load_mask, mask_from_bbox, mask_from_click
     K = frame.intrinsics.K
     if args.bbox:
         return mask_from_bbox(frame.depth, K, tuple(int(v) for v in args.bbox.split(",")))
@@ -60,7 +60,7 @@ def resolve_mask(args, frame) -> np.ndarray:
 def _refiner(args):
     if not getattr(args, "refiner", None):
         return None
-    from tracker.refiner import Refiner
+    from tracker.stage.refiner import Refiner
     return Refiner(args.refiner)
 
 
@@ -74,9 +74,9 @@ def run(args) -> int:
     import sys
     from dataclasses import replace
     from devices import SourceError
-    from tracker.anchor import RegisterConfig, RegistrationError, register
-    from tracker.masks import MaskError
-    from tracker.shape import parse_shape
+    from tracker.register.anchor import RegisterConfig, RegistrationError, register
+    from tracker.register.masks import MaskError
+    from tracker.model.shape import parse_shape
     try:
         frame = load_frame(args.anchor)
         mask = resolve_mask(args, frame)

@@ -16,11 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from tracker.crop import crop_observed, crop_windows, make_input
+from tracker.stage.crop import crop_observed, crop_windows, make_input
 from tracker.geometry import rotvec_to_mat
-from tracker.render import Renderer, default_renderer
+from tracker.stage.render import Renderer, default_renderer
 
-MODELS_DIR = Path(os.environ.get("ANY6D_MODELS", Path(__file__).resolve().parent.parent / "models"))
+MODELS_DIR = Path(os.environ.get("ANY6D_MODELS", Path(__file__).resolve().parents[2] / "models"))
 DEFAULT_MODEL = MODELS_DIR / "refiner.onnx"
 
 

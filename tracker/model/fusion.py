@@ -23,8 +23,8 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from tracker.crop import crop_windows
-from tracker.object_model import ObjectModel
+from tracker.stage.crop import crop_windows
+from tracker.model.object_model import ObjectModel
 
 log = logging.getLogger(__name__)
 
@@ -237,7 +237,7 @@ class ModelFusion:
     """Grows one object's model on a background thread; `offer` and `poll` never block the frame loop."""
 
     def __init__(self, model: ObjectModel, cfg: FusionConfig = FusionConfig(), renderer=None, prepare=None):
-        from tracker.render import Renderer
+        from tracker.stage.render import Renderer
         self.cfg = cfg
         self._base = model
         self._renderer = renderer or Renderer(threads=1)

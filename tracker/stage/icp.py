@@ -15,9 +15,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from tracker.crop import crop_depth, crop_observed, crop_windows
+from tracker.stage.crop import crop_depth, crop_observed, crop_windows
 from tracker.geometry import rotvec_to_mat
-from tracker.render import Renderer, default_renderer
+from tracker.stage.render import Renderer, default_renderer
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,7 @@
 A static camera watches a textured object move along a trajectory over a textured table with clutter and a
 back wall, with hand or gripper occluders, a hand that covers the object completely for a while, a gripper
 sweeping across, partial exits from view, changing light, exposure and white balance, and the sensor model
-of tracker/sensor.py (stereo shadow, ragged edges, z^2 noise, blur, Poisson-Gaussian noise, sRGB). The
+of tracker/sim/sensor.py (stereo shadow, ragged edges, z^2 noise, blur, Poisson-Gaussian noise, sRGB). The
 demo, tests, benchmarks and training use it; `synthetic:SPEC` source specs resolve here into a cached
 recording that devices/replay.py reads.
 
@@ -13,7 +13,7 @@ object: ycb:NAME | shape:KIND[:SEED] | sym:can|box|carton[:SEED] (shapes symmetr
 asymmetric texture) | a mesh path.  profile: smooth | fast | exit | occlusion | mixed.
 
 difficulty: real (default) | easy. `easy` is the simulator of SIM_VERSION 3 and reproduces its recordings
-exactly. `real` adds a realistic sensor (tracker/sensor.py) and scene; each effect can be set or switched off
+exactly. `real` adds a realistic sensor (tracker/sim/sensor.py) and scene; each effect can be set or switched off
 from the spec (0 = off): shadow, jitter, axial, smooth, holes, exposure, wb, vignette, blur, photons, srgb
 (sensor), scene, clutter, hand, gripper (scene). Every strength is written into meta.json ("effects").
 """
@@ -33,7 +33,7 @@ import trimesh
 from devices.frame import Frame, Intrinsics
 from devices.recorder import Recorder
 from tracker.geometry import make_T, rotvec_to_mat
-from tracker.render import Renderer
+from tracker.stage.render import Renderer
 
 log = logging.getLogger(__name__)
 
@@ -43,7 +43,7 @@ DIFFICULTIES = ("real", "easy")
 SENSOR_KEYS = ("shadow", "jitter", "axial", "smooth", "holes", "exposure", "wb", "vignette", "blur", "photons", "srgb")
 SCENE_KEYS = ("scene", "clutter", "hand", "gripper")
 EFFECT_KEYS = SENSOR_KEYS + SCENE_KEYS
-# the realistic defaults (tracker/sensor.py says what each one does)
+# the realistic defaults (tracker/sim/sensor.py says what each one does)
 REAL_DEFAULTS = {"shadow": 0.06, "jitter": 0.5, "axial": 0.004, "smooth": 0.5, "holes": 0.01, "exposure": 0.2,
                  "wb": 0.05, "vignette": 0.3, "blur": 0.8, "photons": 600.0, "srgb": 1.0,
                  "scene": 1.0, "clutter": 3, "hand": 45, "gripper": 1}
@@ -134,7 +134,7 @@ class SimSpec:
         return out
 
     def sensor(self):
-        from tracker.sensor import SensorEffects
+        from tracker.sim.sensor import SensorEffects
         e = self.effects()
         # disparity quantisation belongs to the axial (stereo matching) noise
         return SensorEffects(quant=0.125 if e["axial"] else 0.0, **{k: float(e[k]) for k in SENSOR_KEYS})
@@ -146,8 +146,8 @@ class SimSpec:
 
 def object_mesh(spec: str) -> tuple[str, trimesh.Trimesh]:
     """(name, textured metric mesh centred at its box centre) for ycb:NAME, shape:KIND[:SEED] or a path."""
-    from tracker.meshes import apply_texture, random_texture, textured_shape, textured_ycb
-    from tracker.object_model import load_mesh
+    from tracker.model.meshes import apply_texture, random_texture, textured_shape, textured_ycb
+    from tracker.model.object_model import load_mesh
     if spec.startswith("ycb:"):
         name = spec[4:]
         return name, textured_ycb(name, seed=int(hashlib.sha1(name.encode()).hexdigest()[:6], 16))
@@ -156,7 +156,7 @@ def object_mesh(spec: str) -> tuple[str, trimesh.Trimesh]:
         kind, seed = parts[1], int(parts[2]) if len(parts) > 2 else 0
         return f"{kind}_{seed}", textured_shape(kind, seed)
     if spec.startswith("sym:"):  # 180-degree-symmetric shape, asymmetric texture: can | box | carton
-        from tracker.meshes import textured_symmetric
+        from tracker.model.meshes import textured_symmetric
         parts = spec.split(":")
         kind, seed = parts[1], int(parts[2]) if len(parts) > 2 else 0
         return f"sym_{kind}_{seed}", textured_symmetric(kind, seed)
@@ -257,13 +257,13 @@ def gripper_mesh(rng: np.random.Generator) -> trimesh.Trimesh:
 
 
 def board_mesh(rng: np.random.Generator, size: float) -> trimesh.Trimesh:
-    from tracker.meshes import apply_texture, random_texture
+    from tracker.model.meshes import apply_texture, random_texture
     m = trimesh.creation.box(extents=(size, size, 0.01))
     return apply_texture(m, random_texture(rng))
 
 
 def table_mesh(rng: np.random.Generator) -> trimesh.Trimesh:
-    from tracker.meshes import apply_texture, random_texture
+    from tracker.model.meshes import apply_texture, random_texture
     m = trimesh.creation.box(extents=(3.0, 3.0, 0.01))
     m = apply_texture(m, random_texture(rng, 512))
     return m
@@ -451,7 +451,7 @@ def _plane_R(up: np.ndarray) -> np.ndarray:
 
 
 def _textured(m: trimesh.Trimesh, rng: np.random.Generator, size: int = 256) -> trimesh.Trimesh:
-    from tracker.meshes import apply_texture, random_texture
+    from tracker.model.meshes import apply_texture, random_texture
     return apply_texture(m, random_texture(rng, size))
 
 
@@ -466,8 +466,8 @@ class _Backdrop:
 def _backdrop(spec: SimSpec, rng: np.random.Generator, renderer: Renderer, poses: np.ndarray, radius: float,
               eff) -> _Backdrop:
     """Table under the object's path, textured clutter on it and a back wall with boxes: static, rendered once."""
-    from tracker.meshes import procedural_shape, SHAPES
-    from tracker.sensor import to_working
+    from tracker.model.meshes import procedural_shape, SHAPES
+    from tracker.sim.sensor import to_working
     intr = spec.intrinsics
     pitch = np.radians(rng.uniform(25, 45))
     up = np.array([0.0, -np.cos(pitch), -np.sin(pitch)])
@@ -608,8 +608,8 @@ def _sweeps(rng, spec: SimSpec, n: int, busy: list[tuple[int, int]]) -> list[_Sw
 
 
 def _generate_real(spec: SimSpec, out_dir: str | Path, renderer: Renderer | None = None) -> Path:
-    """The realistic simulator: the scene of _backdrop, hand cover and gripper sweep, tracker/sensor.py's model."""
-    from tracker.sensor import camera_colour, drift, sensor_depth_real, to_working, vignetting
+    """The realistic simulator: the scene of _backdrop, hand cover and gripper sweep, tracker/sim/sensor.py's model."""
+    from tracker.sim.sensor import camera_colour, drift, sensor_depth_real, to_working, vignetting
     rng = np.random.default_rng(spec.seed)
     renderer = renderer or Renderer()
     intr = spec.intrinsics
@@ -685,7 +685,7 @@ def _generate_real(spec: SimSpec, out_dir: str | Path, renderer: Renderer | None
 
 
 def _working_layer(renderer: Renderer, mesh, T: np.ndarray, intr: Intrinsics, eff) -> Layer:
-    from tracker.sensor import to_working
+    from tracker.sim.sensor import to_working
     o = renderer.render(mesh, T, intr, shade=False)
     return Layer(o.depth[0], to_working(o.rgb[0], eff), o.normals[0], o.mask[0])
 

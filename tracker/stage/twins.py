@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 import trimesh
 
-from tracker.crop import crop_image, render_crops
+from tracker.stage.crop import crop_image, render_crops
 from tracker.geometry import make_T, rotvec_to_mat
 
 

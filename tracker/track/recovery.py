@@ -195,7 +195,7 @@ def colour_regions(rgb: np.ndarray, depth: np.ndarray, app: Appearance, obj_px: 
 
 def depth_segments(depth: np.ndarray, K: np.ndarray, diameter: float, seed: int, step: int = 2):
     """(u, v, z) of object-sized depth segments, on a subsampled image (support plane removed)."""
-    from tracker.masks import MaskError, _surface_without_plane
+    from tracker.register.masks import MaskError, _surface_without_plane
     d = np.ascontiguousarray(depth[::step, ::step])
     Ks = K.copy()
     Ks[:2] /= step

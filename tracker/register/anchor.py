@@ -11,7 +11,7 @@ register(): anchor RGB-D + mask + shape source -> metric ObjectModel and the anc
      candidate ICP-polished and judged by the soft silhouette IoU, the depth error and the texture
      agreement (anchor.size_fit), with a weak prior towards the mesh's own proportions;
   5. final refine (refiner + point-to-plane polish);
-  6. twins: the pose's symmetric twins (tracker/twins.py) are polished and scored; appearance decides,
+  6. twins: the pose's symmetric twins (tracker/stage/twins.py) are polished and scored; appearance decides,
      or the result says `ambiguous` and lists the twins;
   7. a `cad:` mesh is checked against the observed size (UnitError names the likely unit), its pose is
      given in the CAD file's frame, and a result below the confidence floor is refused.
@@ -29,15 +29,16 @@ import cv2
 import numpy as np
 import trimesh
 
-from tracker.crop import crop_image, crop_windows
+from tracker.stage.crop import crop_image, crop_windows
 from tracker.geometry import backproject, make_T, relative_pose, rotvec_to_mat
-from tracker.icp import IcpConfig, icp
-from tracker.object_model import MeshError, ObjectModel
-from tracker.refiner import Refiner
-from tracker.render import Renderer, default_renderer
-from tracker.score import ScoreConfig, score_poses
-from tracker.shape import Shape, ShapeSource, remove_outliers
-from tracker.twins import TwinConfig, principal_frame, appearance, appearance_crop, choose, twin_transforms, twins_of
+from tracker.stage.icp import IcpConfig, icp
+from tracker.model.object_model import MeshError, ObjectModel
+from tracker.stage.refiner import Refiner
+from tracker.stage.render import Renderer, default_renderer
+from tracker.stage.score import ScoreConfig, score_poses
+from tracker.model.shape import Shape, ShapeSource, remove_outliers
+from tracker.stage.twins import (TwinConfig, appearance, appearance_crop, choose, principal_frame, twin_transforms,
+                                 twins_of)
 
 log = logging.getLogger(__name__)
 

@@ -1,0 +1,1 @@
+"""Object models: the metric mesh and its texture, mesh I/O, shape sources, online fusion."""

@@ -1,0 +1,1 @@
+"""Registration: object alignment on the anchor frame, masks, one-frame estimates."""

@@ -1,0 +1,1 @@
+"""Tracking: the per-frame state machine and the recovery worker."""

@@ -122,3 +122,28 @@ def test_cli_reports_bad_input(tmp_path, capsys):
     args = p.parse_args(["--run", str(tmp_path / "none.jsonl"), "--gt", str(tmp_path)])
     assert cli.run(args) == 2
     assert "any6d eval:" in capsys.readouterr().out
+
+
+def test_multi_object_run_scored_per_object(tmp_path):
+    """A pose log of a two-object run (one line per object per frame) against a two-object recording."""
+    rec = tmp_path / "rec"
+    (rec / "objects").mkdir(parents=True)
+    trimesh.creation.box(extents=2 * HALF).export(str(rec / "objects" / "box.glb"))
+    trimesh.creation.box(extents=(0.05, 0.05, 0.05)).export(str(rec / "objects" / "cube.glb"))
+    log = tmp_path / "run.jsonl"
+    with (rec / "gt.jsonl").open("w") as g, log.open("w") as f:
+        for i, T in enumerate(_poses()):
+            U = T.copy()
+            U[0, 3] += 0.15
+            g.write(json.dumps({"index": i, "objects": {"box": T.tolist(), "cube": U.tolist()}}) + "\n")
+            off = U.copy()
+            off[:3, 3] += [0.0, 0.03, 0.0]  # the cube's estimate is 3 cm off, the box's exact
+            for name, E in (("box", T), ("cube", off)):
+                f.write(json.dumps({"frame_index": i, "object": name, "T_cam_obj": E.tolist(),
+                                    "confidence": 0.9, "state": "TRACKING"}) + "\n")
+    res = cli.evaluate(D.load_ground_truth(rec), D.load_estimates(log), auc="trapezoid")
+    assert set(res.objects) == {"box", "cube"}
+    assert res.objects["box"]["n"] == res.objects["cube"]["n"] == 12
+    assert res.objects["box"]["add_auc"] == pytest.approx(100.0)
+    assert res.objects["cube"]["add_auc"] == pytest.approx(70.0, abs=0.6)  # 1 - 3 cm / 10 cm
+    assert res.mean["add_auc"] == pytest.approx(85.0, abs=0.3)

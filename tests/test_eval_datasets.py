@@ -175,3 +175,73 @@ def test_bench_metrics_on_a_small_keyframe_set(tmp_path):
     assert r["half"]["add_auc"] == pytest.approx((0.01 * 0.05 + 0.09 * 0.5) * 1000, abs=0.05)
     assert r["half"]["adds_auc"] >= r["half"]["add_auc"]  # ADD-S <= ADD on every instance
     assert r["half"]["per_object"]["025_mug"]["n"] == 20
+
+
+def _shifted(T, dx):
+    T = T.copy()
+    T[0, 3] += dx
+    return T
+
+
+def _write_bop_two_instances(root):
+    """One image holding two instances of object 3 (BOP allows several of one obj_id) and one of object 4."""
+    gts = _write_bop(root, n_images=1)
+    box = trimesh.creation.box(extents=(40.0, 60.0, 80.0))
+    box.export(str(root / "models" / "obj_000004.ply"))
+    info = json.loads((root / "models" / "models_info.json").read_text())
+    info["4"] = {k: v for k, v in info["3"].items() if k != "symmetries_discrete"}
+    (root / "models" / "models_info.json").write_text(json.dumps(info))
+    scene = root / "test" / "000002"
+    a, b, c = _pose(0), _shifted(_pose(0), 0.2), _pose(5)
+    F.write_bop_scene_gt(scene / "scene_gt.json", {0: [(3, a), (3, b), (4, c)]})
+    (scene / "scene_gt_info.json").write_text(json.dumps({"0": [{"visib_fract": 0.9}] * 3}))
+    return a, b, c
+
+
+def test_bop_multi_instance_matching_is_greedy_by_score_and_error(tmp_path):
+    a, b, c = _write_bop_two_instances(tmp_path)
+    gt = D.load_ground_truth(tmp_path)
+    assert [g.obj for g in gt.instances] == ["obj_000003", "obj_000003", "obj_000004"]
+    near_b, near_a = _shifted(b, 0.002), _shifted(a, 0.004)
+    est = [D.Estimate((2, 0), "obj_000003", near_b, 0.9),   # listed first, but it is B's estimate
+           D.Estimate((2, 0), "obj_000003", near_a, 0.8),
+           D.Estimate((2, 0), "obj_000003", _shifted(a, 0.001), 0.1),  # beyond n = 2 instances: not considered
+           D.Estimate((2, 0), "obj_000004", c, 0.5)]
+    pairs, notes = D.match(gt, est)
+    np.testing.assert_allclose(pairs[0][1].T_cam_obj, near_a)
+    np.testing.assert_allclose(pairs[1][1].T_cam_obj, near_b)
+    np.testing.assert_allclose(pairs[2][1].T_cam_obj, c)
+    assert any("multi-instance" in n and n.startswith("1 ") for n in notes)
+    # The higher-scored estimate takes the instance nearest to it; one far from both takes none.
+    far = _shifted(a, 1.0)
+    pairs, notes = D.match(gt, [D.Estimate((2, 0), "obj_000003", far, 0.9),
+                                D.Estimate((2, 0), "obj_000003", near_a, 0.5)])
+    assert pairs[0][1].T_cam_obj is near_a and pairs[1][1] is None
+    assert any(n.startswith("1 estimates") and "matched no instance" in n for n in notes)
+    assert any(n.startswith("2 of 3 ground-truth instances") for n in notes)
+
+
+def test_multi_instance_scores_each_instance(tmp_path):
+    from tracker.eval import cli
+    a, b, c = _write_bop_two_instances(tmp_path)
+    gt = D.load_ground_truth(tmp_path)
+    est = [D.Estimate((2, 0), "obj_000003", b, 0.9), D.Estimate((2, 0), "obj_000003", a, 0.8),
+           D.Estimate((2, 0), "obj_000004", c, 0.7)]
+    res = cli.evaluate(gt, est)
+    assert res.objects["obj_000003"]["n"] == 2 and res.objects["obj_000003"]["missing"] == 0
+    assert res.objects["obj_000003"]["add_or_adds_01d"] == pytest.approx(100.0)
+    # Before BOP matching, both instances took the same best-scored estimate: one of them was 20 cm off.
+    assert all(r.adds < 1e-9 for r in res.instances)
+
+
+def test_native_recording_with_several_objects_reads_each_mesh(tmp_path):
+    rec = tmp_path / "rec"
+    (rec / "objects").mkdir(parents=True)
+    trimesh.creation.box(extents=(0.04, 0.06, 0.08)).export(str(rec / "objects" / "box.glb"))
+    trimesh.creation.icosphere(radius=0.03).export(str(rec / "objects" / "ball.glb"))
+    with (rec / "gt.jsonl").open("w") as f:
+        f.write(json.dumps({"index": 0, "objects": {"box": _pose(0).tolist(), "ball": _pose(1).tolist()}}) + "\n")
+    gt = D.load_ground_truth(rec)
+    assert gt.object_names == ["ball", "box"]
+    assert gt.objects["ball"].diameter == pytest.approx(0.06, rel=0.02)
+    assert gt.objects["box"].diameter == pytest.approx(np.linalg.norm([0.04, 0.06, 0.08]))

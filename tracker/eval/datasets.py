@@ -18,6 +18,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from devices import formats as F
+from tracker.eval import metrics as M
 
 log = logging.getLogger(__name__)
 
@@ -276,11 +277,14 @@ def read_native_gt(root: str | Path) -> GroundTruth:
         for name, T in objs.items():
             inst.append(GtInstance((None, index), name, T, K, w, h, stamp, dp if dp.is_file() else None, scale))
     gt = GroundTruth("native", root, inst)
-    # tracker/sim/synthetic.py recordings carry their object's mesh.
-    if (root / "object.glb").is_file() and len(gt.object_names) == 1:
-        from tracker.model.object_model import load_mesh
-        name = gt.object_names[0]
-        gt.objects[name] = object_from_mesh(name, load_mesh(root / "object.glb", units="m"))
+    # tracker/sim recordings carry their objects' meshes: object.glb (one object) or objects/NAME.glb
+    for name in gt.object_names:
+        mesh = root / "objects" / f"{name}.glb"
+        if not mesh.is_file() and len(gt.object_names) == 1:
+            mesh = root / "object.glb"
+        if mesh.is_file():
+            from tracker.model.object_model import load_mesh
+            gt.objects[name] = object_from_mesh(name, load_mesh(mesh, units="m"))
     return gt
 
 
@@ -516,11 +520,42 @@ def load_estimates(path: str | Path) -> list[Estimate]:
     return read_ycbv_estimates(p)
 
 
+MATCH_GATE = 1.0  # multi-instance matching: an estimate pairs with an instance only below this error
+
+
+def match_error(gt: GroundTruth, g: GtInstance, e: Estimate) -> float:
+    """The error multi-instance matching ranks by: MSSD over the object's diameter (symmetry-aware, as BOP's
+    matching), or without a model the translation error over 10 cm; inf for a missing estimate."""
+    if e.T_cam_obj is None:
+        return float("inf")
+    obj = gt.objects.get(g.obj)
+    if obj is None:
+        return M.translation_error(e.T_cam_obj[:3, 3], g.T_cam_obj[:3, 3]) / 0.1
+    return M.mssd(e.T_cam_obj, g.T_cam_obj, obj.points, obj.symmetries) / max(obj.diameter, 1e-9)
+
+
+def match_instances(gt: GroundTruth, insts: Sequence[GtInstance], ests: Sequence[Estimate]
+                    ) -> tuple[list[Estimate | None], int]:
+    """BOP's rule for several instances of one object in one image: the n highest-scored estimates (n = the
+    number of instances) in order of score each take the unmatched instance with the smallest match_error,
+    if it is below MATCH_GATE (one diameter: above every BOP threshold). Returns one estimate (or None) per
+    instance and the number of estimates left without an instance."""
+    ranked = sorted(ests, key=lambda e: -e.score)[:len(insts)]
+    out: list[Estimate | None] = [None] * len(insts)
+    for e in ranked:
+        errs = [math.inf if out[i] is not None else match_error(gt, g, e) for i, g in enumerate(insts)]
+        i = int(np.argmin(errs))
+        if errs[i] < MATCH_GATE:
+            out[i] = e
+    return out, len(ests) - sum(o is not None for o in out)
+
+
 def match(gt: GroundTruth, estimates: Sequence[Estimate], lost_as_missing: bool = False
           ) -> tuple[list[tuple[GtInstance, Estimate | None]], list[str]]:
     """Pair each ground-truth instance with its estimate (or None) and return notes on what was assumed.
 
-    Several estimates for one (key, object): the highest score wins (BOP), the last line on ties (logs).
+    One instance of an object in a frame: its highest-scored estimate wins (BOP), the last line on ties
+    (logs). Several instances of one object in a frame: match_instances (BOP's greedy matching).
     A log without sequence ids matches ground truth with one sequence; a log and ground truth with one
     object each are paired whatever their names.
     """
@@ -540,21 +575,37 @@ def match(gt: GroundTruth, estimates: Sequence[Estimate], lost_as_missing: bool 
     if not est_objs & set(gt.object_names) and len(est_objs) == 1 and len(gt.object_names) == 1:
         alias = {next(iter(est_objs)): gt.object_names[0]}
         notes.append(f"estimates of {next(iter(est_objs))!r} scored against ground truth {gt.object_names[0]!r}")
-    best: dict[tuple[Key, str], Estimate] = {}
+    grouped: dict[tuple[Key, str], list[Estimate]] = {}
     for e in estimates:
         k = ((None if drop_seq else e.key[0], e.key[1]), alias.get(e.obj, e.obj))
         if lost_as_missing and e.state is not None and e.state.upper() != "TRACKING":
             e = Estimate(e.key, e.obj, None, e.score, e.stamp_ns, e.state, e.time_s)
-        old = best.get(k)
-        if old is None or e.score >= old.score or old.T_cam_obj is None:
-            best[k] = e
-    pairs = []
+        grouped.setdefault(k, []).append(e)
+    instances: dict[tuple[Key, str], list[GtInstance]] = {}
     for g in gt.instances:
-        k = ((None if drop_seq else g.key[0], g.key[1]), g.obj)
-        pairs.append((g, best.get(k)))
-    unmatched = len(best) - sum(1 for _, e in pairs if e is not None)
+        instances.setdefault(((None if drop_seq else g.key[0], g.key[1]), g.obj), []).append(g)
+    paired: dict[int, Estimate | None] = {}
+    left_over = multi = 0
+    for k, insts in instances.items():
+        ests = grouped.get(k, [])
+        if len(insts) == 1:
+            best = None
+            for e in ests:
+                if best is None or e.score >= best.score or best.T_cam_obj is None:
+                    best = e
+            paired[id(insts[0])] = best
+            continue
+        multi += 1
+        chosen, n_left = match_instances(gt, insts, ests)
+        left_over += n_left
+        paired.update((id(g), e) for g, e in zip(insts, chosen))
+    pairs = [(g, paired[id(g)]) for g in gt.instances]
+    unmatched = sum(1 for k in grouped if k not in instances)
     if unmatched:
         notes.append(f"{unmatched} estimates have no ground truth and were ignored")
+    if left_over:
+        notes.append(f"{left_over} estimates in {multi} frame-object groups with several instances matched "
+                     "no instance (BOP multi-instance matching) and were ignored")
     missing = sum(1 for _, e in pairs if e is None or e.T_cam_obj is None)
     if missing:
         notes.append(f"{missing} of {len(pairs)} ground-truth instances have no estimate (counted as failures)")

@@ -1,5 +1,9 @@
 """The main job: Source -> (register once) -> Tracker -> sinks. `any6d run` and the demo use it.
 
+Several objects (`objects:` in the config, or repeated `--object NAME ...` groups) share the source, the
+frame loop, the renderer and the refiner session: each is registered on the same anchor frame (or loaded),
+then a MultiTracker steps them all on every frame and every sink gets one estimate per object.
+
 The loop never falls behind the camera: live and real-time sources hand over only the newest frame
 and count the ones they dropped. Every sink is flushed on exit, including Ctrl-C and SIGTERM. Bad
 frames (no depth, NaN depth, changed intrinsics) and a truncated recording are counted and logged;
@@ -25,6 +29,7 @@ from devices import SourceError
 from tracker.register.anchor import RegisterConfig, RegistrationError, UnitError, register
 from tracker.model.fusion import FusionConfig, ModelFusion
 from tracker.model.object_model import ObjectModel
+from tracker.track.multi import MultiTracker
 from tracker.track.tracker import Tracker, TrackerConfig
 from tracker.types import PoseEstimate, TrackState
 
@@ -49,6 +54,21 @@ class SinkConfig:
 
 
 @dataclass(frozen=True)
+class ObjectSpec:
+    """One object of a run and where its model comes from: a registered model directory, or a shape and an
+    anchor mask (a PNG, one label of a multi-label PNG, a box or a click) on the anchor frame."""
+
+    name: str | None = None
+    model: str | None = None
+    shape: str | None = None
+    mask: str | None = None           # PATH | "recording"
+    label: int | None = None          # the object's id in a multi-label mask PNG (as BOP's visible masks)
+    bbox: tuple[int, int, int, int] | None = None
+    click: tuple[int, int] | None = None
+    obj_id: int | None = None         # its obj_id in the BOP results CSV
+
+
+@dataclass(frozen=True)
 class PipelineConfig:
     source: str = "synthetic:demo"
     realtime: bool = False
@@ -59,6 +79,9 @@ class PipelineConfig:
     mask: str | None = None           # PATH | "recording" (the source's anchor mask)
     bbox: tuple[int, int, int, int] | None = None
     click: tuple[int, int] | None = None
+    label: int | None = None          # with mask: PATH, the object's id in a multi-label PNG
+    obj_id: int | None = None         # BOP obj_id in the results CSV
+    objects: tuple[ObjectSpec, ...] = ()  # several objects; the one-object keys above are then not used
     refiner_model: str | None = None
     threads: int = 0
     max_frames: int | None = None
@@ -93,8 +116,39 @@ def load_config(path: str | Path | None, overrides: dict[str, Any] | None = None
     reg = _dc(RegisterConfig, raw.pop("register", None), "register")
     fusion = _dc(FusionConfig, raw.pop("fusion", None), "fusion")
     sinks = _dc(SinkConfig, raw.pop("sinks", None), "sinks")
+    objects = object_list(raw.pop("objects", None))
     cfg = _dc(PipelineConfig, raw, "config")
-    return replace(cfg, tracker=tracker, register=reg, fusion=fusion, sinks=sinks)
+    return replace(cfg, tracker=tracker, register=reg, fusion=fusion, sinks=sinks, objects=objects)
+
+
+def object_list(raw) -> tuple[ObjectSpec, ...]:
+    """The `objects:` list of a config: [{name, model | shape, mask [label] | bbox | click, obj_id}, ...]."""
+    if not raw:
+        return ()
+    if not isinstance(raw, (list, tuple)) or not all(isinstance(d, (dict, ObjectSpec)) for d in raw):
+        raise ValueError("objects: must be a list of mappings (name, shape or model, mask / bbox / click)")
+    specs = tuple(d if isinstance(d, ObjectSpec) else _dc(ObjectSpec, d, f"objects[{i}]") for i, d in enumerate(raw))
+    names = [s.name for s in specs]
+    for i, o in enumerate(specs):
+        if not o.name:
+            raise ValueError(f"objects[{i}]: needs a name")
+        if not o.model and not o.shape:
+            raise ValueError(f"object {o.name!r}: give a model (a registered model directory) or a shape")
+        if sum(v is not None for v in (o.mask, o.bbox, o.click)) > 1:
+            raise ValueError(f"object {o.name!r}: give one of mask, bbox and click")
+        if o.label is not None and o.mask in (None, "recording"):
+            raise ValueError(f"object {o.name!r}: label {o.label} needs mask: a multi-label PNG")
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise ValueError(f"objects: names must be unique, {repeated} repeated")
+    return specs
+
+
+def object_specs(cfg: PipelineConfig) -> list[ObjectSpec]:
+    """The run's objects: the `objects:` list, or the one object of the top-level keys."""
+    if cfg.objects:
+        return list(cfg.objects)
+    return [ObjectSpec(cfg.object, cfg.model, cfg.shape, cfg.mask, cfg.label, cfg.bbox, cfg.click, cfg.obj_id)]
 
 
 @dataclass
@@ -118,6 +172,7 @@ class RunStats:
     interrupted: bool = False
     register_s: float | None = None   # the first-frame registration, on the loop
     dropped_at_register: int = 0      # source drops counted when tracking began
+    per_object: dict = field(default_factory=dict)  # several objects: name -> {states, add_m, adds_m}
 
     def fps(self) -> float:
         return self.frames / max(time.monotonic() - self.started, 1e-9)
@@ -150,12 +205,12 @@ class _Stop:
             signal.signal(sig, h)
 
 
-def make_sinks(cfg: SinkConfig, out_objects: list[str]):
+def make_sinks(cfg: SinkConfig, out_objects: list[str], bop_obj_ids: dict[str, int] | None = None):
     from tracker.sinks.posefile import PoseLogSink
     sinks = []
     if cfg.pose_log:
         Path(cfg.pose_log).parent.mkdir(parents=True, exist_ok=True)
-        sinks.append(PoseLogSink(cfg.pose_log, bop_path=cfg.bop_csv, tum_path=cfg.tum))
+        sinks.append(PoseLogSink(cfg.pose_log, bop_path=cfg.bop_csv, tum_path=cfg.tum, bop_obj_ids=bop_obj_ids))
     if cfg.video:
         from tracker.sinks.overlay import OverlayVideoSink
         Path(cfg.video).parent.mkdir(parents=True, exist_ok=True)
@@ -171,11 +226,13 @@ def make_sinks(cfg: SinkConfig, out_objects: list[str]):
     return sinks
 
 
-def anchor_mask(cfg: PipelineConfig, frame) -> np.ndarray | None:
-    from tracker.register.masks import load_mask, mask_from_bbox, mask_from_click
+def anchor_mask(cfg: PipelineConfig | ObjectSpec, frame) -> np.ndarray | None:
+    from tracker.register.masks import load_label_mask, load_mask, mask_from_bbox, mask_from_click
     K = frame.intrinsics.K
     if cfg.mask == "recording":
         return frame.mask
+    if cfg.mask and cfg.label is not None:
+        return load_label_mask(cfg.mask, frame.depth.shape, cfg.label)
     if cfg.mask:
         return load_mask(cfg.mask, frame.depth.shape)
     if cfg.bbox:
@@ -186,18 +243,25 @@ def anchor_mask(cfg: PipelineConfig, frame) -> np.ndarray | None:
 
 
 class Pipeline:
-    """Wires a source, the registration, the tracker and the sinks together for one object."""
+    """Wires a source, the registration, the tracker and the sinks together for one object or several."""
 
     def __init__(self, cfg: PipelineConfig, source=None, sinks=None, refiner=None):
         self.cfg = cfg
+        self.specs = object_specs(cfg)
         self.stats = RunStats()
         self._source = source
         self._sinks = sinks
         self._refiner = refiner
-        self.model: ObjectModel | None = None
-        self.tracker: Tracker | None = None
-        self._gt_points = None
-        self._model_in_gt = np.eye(4)
+        self.models: list[ObjectModel | None] = [None] * len(self.specs)  # registered or loaded, one per spec
+        self._anchors: list[tuple[np.ndarray, int] | None] = [None] * len(self.specs)
+        self.tracker: Tracker | MultiTracker | None = None  # a Tracker for one object, a MultiTracker for several
+        self._gt_points: dict[str, np.ndarray] = {}
+        self._model_in_gt: dict[str, np.ndarray] = {}
+
+    @property
+    def model(self) -> ObjectModel | None:
+        """The object's model in a one-object run."""
+        return self.models[0] if len(self.specs) == 1 else None
 
     def _open(self):
         from tracker.sim.synthetic import open_source
@@ -214,75 +278,109 @@ class Pipeline:
             self._refiner = Refiner(self.cfg.refiner_model, threads=self.cfg.threads or None)
         return self._refiner
 
-    def _register(self, frame) -> bool:
+    def _save_path(self, i: int) -> str | None:
+        """Where object i's model is saved: save_model itself, or save_model/<name> with several objects."""
+        if not self.cfg.save_model or len(self.specs) == 1:
+            return self.cfg.save_model
+        return str(Path(self.cfg.save_model) / self.specs[i].name)
+
+    def _start(self, frame) -> bool:
+        """Register on this frame every object that has no model yet; once all have one, start tracking."""
+        for i, model in enumerate(self.models):
+            if model is None:
+                self._register(i, frame)
+            elif self._anchors[i] is None:
+                if model.T_anchor is None:
+                    raise RegistrationError(f"the model of {model.name} has no anchor pose to start from")
+                self._anchors[i] = (model.T_anchor, frame.stamp_ns)
+        if any(m is None for m in self.models):
+            return False
+        trackers = [self._make_tracker(m) for m in self.models]
+        for tr, (T, stamp_ns) in zip(trackers, self._anchors):
+            tr.init(T, stamp_ns)
+        self.tracker = trackers[0] if len(trackers) == 1 else MultiTracker({m.name: t for m, t in
+                                                                             zip(self.models, trackers)})
+        return True
+
+    def _register(self, i: int, frame) -> bool:
         from tracker.model.shape import parse_shape
-        cfg = self.cfg
+        cfg, spec = self.cfg, self.specs[i]
         try:
-            mask = anchor_mask(cfg, frame)
+            mask = anchor_mask(spec, frame)
             if mask is None:
                 raise RegistrationError("no anchor mask: pass --mask, --bbox or --click (or a model)")
-            reg = register(frame.rgb, frame.depth, frame.intrinsics.K, mask, parse_shape(cfg.shape),
-                           self._refiner_or_none(), cfg.register, name=cfg.object, stamp_ns=frame.stamp_ns)
+            reg = register(frame.rgb, frame.depth, frame.intrinsics.K, mask, parse_shape(spec.shape),
+                           self._refiner_or_none(), cfg.register, name=spec.name, stamp_ns=frame.stamp_ns)
         except UnitError:
             raise  # the user's mesh is in the wrong unit: no later frame will fix that
         except (RegistrationError, ValueError) as e:
             self.stats.register_failures += 1
-            log.warning("frame %d: registration failed (%s); trying the next frame", frame.index, e)
+            log.warning("frame %d: registration%s failed (%s); trying the next frame", frame.index,
+                        f" of {spec.name}" if len(self.specs) > 1 else "", e)
             return False
-        self.model = reg.model
-        self.stats.register_s = reg.timings_s.get("total", 0)
+        self.models[i] = reg.model
+        self._anchors[i] = (reg.T_cam_obj, frame.stamp_ns)
+        self.stats.register_s = (self.stats.register_s or 0.0) + reg.timings_s.get("total", 0)
         log.info("registered %s on frame %d in %.2f s (confidence %.2f, extents %s mm)", reg.model.name, frame.index,
                  reg.timings_s.get("total", 0), reg.confidence, np.round(reg.model.extents * 1000, 1).tolist())
-        if cfg.save_model:
-            reg.model.save(cfg.save_model)
-        self.tracker = self._make_tracker()
-        self.tracker.init(reg.T_cam_obj, frame.stamp_ns)
+        if self._save_path(i):
+            reg.model.save(self._save_path(i))
         return True
 
-    def _make_tracker(self) -> Tracker:
-        """A tracker for self.model; model-free shapes (depth, mesh:) also get online fusion."""
+    def _make_tracker(self, model: ObjectModel) -> Tracker:
+        """A tracker for `model`; model-free shapes (depth, mesh:) also get online fusion. Trackers made with
+        one refiner share its renderer and ONNX session."""
         refiner = self._refiner_or_none()
         fusion = None
-        if self.cfg.fusion.enabled and self.model.provenance.get("shape_source") in ("depth", "mesh"):
-            fusion = ModelFusion(self.model, self.cfg.fusion, prepare=Tracker.prepare_model)
+        if self.cfg.fusion.enabled and model.provenance.get("shape_source") in ("depth", "mesh"):
+            fusion = ModelFusion(model, self.cfg.fusion, prepare=Tracker.prepare_model)
         tcfg = self.cfg.tracker
         if tcfg.recovery == "worker" and not self._paced():
             # an unpaced replay hands over the next frame as soon as the last is done: a search on the worker
             # would see a 45-frame occlusion pass in 20 ms, so each LOST frame waits for its search instead
             tcfg = replace(tcfg, recovery="wait")
-        return Tracker(self.model, refiner, tcfg, fusion=fusion)
+        return Tracker(model, refiner, tcfg, fusion=fusion)
+
+    def _trackers(self) -> list[Tracker]:
+        if self.tracker is None:
+            return []
+        return list(self.tracker.trackers.values()) if isinstance(self.tracker, MultiTracker) else [self.tracker]
+
+    def _step(self, frame) -> list[PoseEstimate]:
+        out = self.tracker.step(frame)
+        return list(out.values()) if isinstance(out, dict) else [out]
 
     def _paced(self) -> bool:
         """Frames arrive on a clock (a live camera, or a replay with --realtime)."""
         return self.cfg.realtime or self.cfg.source.split(":", 1)[0] == "oak" or self._source is not None
 
     def _finish_fusion(self) -> None:
-        """Fold in what is queued, save the grown model, and stop the fusion thread."""
-        fusion = self.tracker.fusion if self.tracker is not None else None
-        if fusion is None:
-            return
-        try:
-            model = fusion.flush()
-            if self.cfg.save_model and model.version > 0:
-                model.save(self.cfg.save_model)
-                log.info("saved the fused model v%d (%s)", model.version, fusion.stats)
-        finally:
-            fusion.close()
+        """Fold in what is queued, save the grown models, and stop the fusion threads."""
+        for i, tracker in enumerate(self._trackers()):
+            fusion = tracker.fusion
+            if fusion is None:
+                continue
+            try:
+                model = fusion.flush()
+                if self._save_path(i) and model.version > 0:
+                    model.save(self._save_path(i))
+                    log.info("saved the fused model v%d (%s)", model.version, fusion.stats)
+            finally:
+                fusion.close()
 
     def run(self) -> RunStats:
-        cfg = self.cfg
         from tracker.threads import pin_threads
         pin_threads()
-        if cfg.model:
-            self.model = ObjectModel.load(cfg.model)
-            if cfg.object:
-                self.model = replace(self.model, name=cfg.object)
+        for i, spec in enumerate(self.specs):
+            if spec.model:
+                model = ObjectModel.load(spec.model)
+                self.models[i] = replace(model, name=spec.name) if spec.name else model
         with _Stop() as stop:
             try:
                 return self._run(stop)
             finally:
                 if self.tracker is not None:
-                    self.tracker.close()   # the recovery worker stops with the loop
+                    self.tracker.close()   # the recovery workers stop with the loop
 
     def _run(self, stop: "_Stop") -> RunStats:
         cfg = self.cfg
@@ -295,7 +393,9 @@ class Pipeline:
         try:
             source = self._open()
             if sinks is None:
-                sinks = make_sinks(cfg.sinks, [self.model.name] if self.model else ([cfg.object] if cfg.object else []))
+                names = [m.name if m is not None else s.name for m, s in zip(self.models, self.specs)]
+                obj_ids = {n: s.obj_id for n, s in zip(names, self.specs) if n and s.obj_id is not None}
+                sinks = make_sinks(cfg.sinks, [n for n in names if n], obj_ids or None)
             total = getattr(source, "length", None)
             it = iter(source)
             while not stop.event.is_set():
@@ -315,19 +415,15 @@ class Pipeline:
                     log.warning("frame %d: intrinsics changed (%s -> %s)", frame.index, intr, frame.intrinsics)
                 intr = frame.intrinsics
                 if self.tracker is None:
-                    if self.model is not None:
-                        self.tracker = self._make_tracker()
-                        if self.model.T_anchor is None:
-                            raise RegistrationError("the model has no anchor pose to start from")
-                        self.tracker.init(self.model.T_anchor, frame.stamp_ns)
-                    elif not self._register(frame):
+                    if not self._start(frame):
                         if st.register_failures >= cfg.register_retries:
                             log.error("registration failed on %d frames; giving up", st.register_failures)
                             break
                         continue
                     for s in sinks:
                         if hasattr(s, "set_model"):
-                            s.set_model(self.model)
+                            for m in self.models:
+                                s.set_model(m)
                     mark_drops = True
                 elif mark_drops:
                     # frames that went stale while the first frame was being registered arrived before
@@ -335,20 +431,24 @@ class Pipeline:
                     st.dropped_at_register = getattr(source, "dropped", 0)
                     mark_drops = False
                 t0 = time.perf_counter()
-                est = self.tracker.step(frame)
+                ests = self._step(frame)
                 if self.tracker.stats.bad_frames != st.bad_depth_frames:
                     st.bad_depth_frames = self.tracker.stats.bad_frames
                     if st.bad_depth_frames in (1, 10, 100) or st.bad_depth_frames % 1000 == 0:
                         log.warning("frame %d: depth is all zero or has NaN (%d such frames so far)",
                                     frame.index, st.bad_depth_frames)
                 t_track = time.perf_counter()
-                for s in sinks:
-                    s.write(est, frame)
+                for est in ests:
+                    for s in sinks:
+                        s.write(est, frame)
                 io_ms = (time.perf_counter() - t_track) * 1e3
                 lat = (time.perf_counter() - t0) * 1e3
-                est_stages = dict(est.stages_ms)
+                est_stages: dict[str, float] = {}
+                for est in ests:  # several objects: each stage's time summed over them
+                    for k, v in est.stages_ms.items():
+                        est_stages[k] = est_stages.get(k, 0.0) + v
                 est_stages["io"] = io_ms
-                self._account(est, frame, lat, est_stages)
+                self._account(ests, frame, lat, est_stages)
                 self._source_counts(source)
                 now = time.monotonic()
                 if now - last_status > 1.0:
@@ -357,7 +457,7 @@ class Pipeline:
                         s.update_status(status)
                     last_status = now
                 if cfg.progress:
-                    self._progress(total, est)
+                    self._progress(total, ests)
                 if cfg.max_frames and st.frames >= cfg.max_frames:
                     break
             st.interrupted = stop.event.is_set()
@@ -384,39 +484,54 @@ class Pipeline:
         st.bad_frame_paths = list(getattr(source, "bad_frame_paths", ()))
         st.unpaired = {k: getattr(source, k) for k in ("unpaired_rgb", "unpaired_depth") if hasattr(source, k)}
 
-    def _account(self, est: PoseEstimate, frame, lat_ms: float, stages: dict) -> None:
+    def _account(self, ests: list[PoseEstimate], frame, lat_ms: float, stages: dict) -> None:
         st = self.stats
         st.frames += 1
-        st.states[est.state.value] = st.states.get(est.state.value, 0) + 1
         st.latencies_ms.append(lat_ms)
         for k, v in stages.items():
             st.stages_ms.setdefault(k, []).append(v)
         gts = frame.gt or {}
-        gt = gts.get(self.model.name) if self.model else None
-        if gt is None and len(gts) == 1:  # a single-object recording names its object its own way
-            gt = next(iter(gts.values()))
-        if gt is not None:
-            if self._gt_points is None:
-                self._gt_points = self.model.sample_points(1000)
+        several = len(self.models) > 1
+        for model, est in zip(self.models, ests):
+            st.states[est.state.value] = st.states.get(est.state.value, 0) + 1
+            mine = st.per_object.setdefault(model.name, {"states": {}, "add_m": [], "adds_m": []}) if several \
+                else {"states": {}, "add_m": st.add_m, "adds_m": st.adds_m}
+            mine["states"][est.state.value] = mine["states"].get(est.state.value, 0) + 1
+            gt = gts.get(model.name)
+            if gt is None and len(gts) == 1 and not several:  # a single-object recording names its object its own way
+                gt = next(iter(gts.values()))
+            if gt is None:
+                continue
+            if model.name not in self._gt_points:
+                self._gt_points[model.name] = model.sample_points(1000)
                 # a mesh: or depth model has its own frame: tie it to the GT object's frame once, at the
                 # first scored frame (the anchor), so later errors measure the tracking
-                self._model_in_gt = np.linalg.inv(gt) @ est.T_cam_obj
+                self._model_in_gt[model.name] = np.linalg.inv(gt) @ est.T_cam_obj
             from tracker.eval.metrics import add, adds
-            gt_model = gt @ self._model_in_gt
-            st.add_m.append(add(est.T_cam_obj, gt_model, self._gt_points))
-            st.adds_m.append(adds(est.T_cam_obj, gt_model, self._gt_points))
+            gt_model = gt @ self._model_in_gt[model.name]
+            mine["add_m"].append(add(est.T_cam_obj, gt_model, self._gt_points[model.name]))
+            mine["adds_m"].append(adds(est.T_cam_obj, gt_model, self._gt_points[model.name]))
 
     def status(self, final: bool = False) -> dict:
         st = self.stats
         lat = st.latencies_ms[-100:]
-        return {"state": self.tracker.state.value if self.tracker else "INIT", "fps": st.fps(), "frames": st.frames,
+        names = [m.name if m is not None else s.name for m, s in zip(self.models, self.specs)]
+        if self.tracker is None:
+            state = "INIT"
+        elif isinstance(self.tracker, MultiTracker):  # the run's state is its worst object's: LOST, INIT, TRACKING
+            states = {s.value for s in self.tracker.states.values()}
+            state = next((s for s in ("LOST", "INIT") if s in states), "TRACKING")
+        else:
+            state = self.tracker.state.value
+        return {"state": state, "fps": st.fps(), "frames": st.frames,
                 "drops": st.dropped, "bad_frames": st.bad_frames, "bad_frame_paths": st.bad_frame_paths,
                 "bad_depth_frames": st.bad_depth_frames, "ended_early": st.ended_early,
                 "latency_ms": float(np.median(lat)) if lat else None,
-                "device": self.cfg.source, "model": self.model.name if self.model else None,
+                "device": self.cfg.source,
+                "model": ",".join(map(str, names)) if len(names) > 1 else self.model.name if self.model else None,
                 "uptime_s": time.monotonic() - st.started, "final": final}
 
-    def _progress(self, total, est: PoseEstimate) -> None:
+    def _progress(self, total, ests: list[PoseEstimate]) -> None:
         st = self.stats
         if not sys.stderr.isatty():  # logs and CI: one line per 10% (or per 100 frames when live)
             step = max(1, (total or 1000) // 10)
@@ -430,7 +545,12 @@ class Pipeline:
             line = f"\r[{bar}] {st.frames}/{total} "
         else:
             line = "\r"
-        line += f"{st.fps():5.1f} fps  {lat:5.1f} ms  conf {est.confidence:.2f}  {est.state.value:<8}  drops {st.dropped}"
+        if len(ests) == 1:
+            est = ests[0]
+            what = f"conf {est.confidence:.2f}  {est.state.value:<8}"
+        else:
+            what = f"{sum(e.state == TrackState.TRACKING for e in ests)}/{len(ests)} TRACKING"
+        line += f"{st.fps():5.1f} fps  {lat:5.1f} ms  {what}  drops {st.dropped}"
         sys.stderr.write(line if sys.stderr.isatty() else line.lstrip("\r") + "\n")
         sys.stderr.flush()
 
@@ -451,19 +571,54 @@ def summary(st: RunStats) -> dict:
         out["add_auc"] = round(float(auc_ycbv(np.asarray(st.add_m))), 2)
         out["adds_auc"] = round(float(auc_ycbv(np.asarray(st.adds_m))), 2)
         out["add_mm_median"] = round(float(np.median(st.add_m)) * 1000, 2)
+    if st.per_object:
+        out["per_object"] = {}
+        for name, o in st.per_object.items():
+            out["per_object"][name] = {"states": o["states"]}
+            if o["add_m"]:
+                out["per_object"][name].update(
+                    add_auc=round(float(auc_ycbv(np.asarray(o["add_m"]))), 2),
+                    adds_auc=round(float(auc_ycbv(np.asarray(o["adds_m"]))), 2),
+                    add_mm_median=round(float(np.median(o["add_m"])) * 1000, 2))
     return out
+
+
+class _ObjectFlag(argparse.Action):
+    """`--object NAME` opens an object's group; the per-object flags after it belong to that object, so
+    `--object a --shape ... --mask ... --object b --model ...` gives several objects in one command."""
+
+    EXCLUSIVE = ("mask", "bbox", "click")
+
+    def __call__(self, parser, ns, value, option=None):
+        groups = ns.object_groups = list(getattr(ns, "object_groups", None) or [])
+        if self.dest == "object":
+            groups.append({"name": value})
+        elif not groups:
+            ns.object_loose = [*(getattr(ns, "object_loose", None) or []), option]
+        group = groups[-1] if groups else vars(ns)
+        if self.dest in self.EXCLUSIVE:
+            other = next((k for k in self.EXCLUSIVE if k != self.dest and group.get(k) is not None), None)
+            if other:
+                parser.error(f"argument {option}: not allowed with argument --{other}")
+        if groups and self.dest != "object":
+            if self.dest in group:
+                parser.error(f"argument {option}: given twice for object {group['name']!r}")
+            group[self.dest] = value
+        setattr(ns, self.dest, value)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default="config/default.yaml", help="YAML config (command-line flags override it)")
     p.add_argument("--source", help="oak | oak:CONFIG | replay:PATH | rosbag:PATH[?rgb=&depth=&info=] | synthetic:SPEC")
-    p.add_argument("--object", help="object name used in poses and topics")
-    p.add_argument("--model", help="a registered model directory (skips registration)")
-    p.add_argument("--shape", help="mesh:PATH | cad:PATH | depth (register on the first frame)")
-    g = p.add_mutually_exclusive_group()
-    g.add_argument("--mask", help="anchor mask PNG, or 'recording' to use the source's mask")
-    g.add_argument("--bbox", help="anchor box x0,y0,x1,y1 (pixels)")
-    g.add_argument("--click", help="anchor pixel x,y on the object")
+    p.add_argument("--object", action=_ObjectFlag, help="object name used in poses and topics; repeat it, each "
+                   "followed by its own --model/--shape/--mask/--label/--bbox/--click/--obj-id, for several objects")
+    p.add_argument("--model", action=_ObjectFlag, help="a registered model directory (skips registration)")
+    p.add_argument("--shape", action=_ObjectFlag, help="mesh:PATH | cad:PATH | depth (register on the first frame)")
+    p.add_argument("--mask", action=_ObjectFlag, help="anchor mask PNG, or 'recording' to use the source's mask")
+    p.add_argument("--label", action=_ObjectFlag, type=int, help="with --mask: the object's id in a multi-label PNG")
+    p.add_argument("--bbox", action=_ObjectFlag, help="anchor box x0,y0,x1,y1 (pixels)")
+    p.add_argument("--click", action=_ObjectFlag, help="anchor pixel x,y on the object")
+    p.add_argument("--obj-id", action=_ObjectFlag, type=int, help="the object's obj_id in the BOP results CSV")
     p.add_argument("--realtime", action="store_true", default=None, help="pace replay by its stamps, dropping stale frames")
     p.add_argument("--max-frames", type=int)
     p.add_argument("--out", help="directory for the pose log, overlay video and model (overrides the sinks' paths)")
@@ -476,16 +631,48 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(p, short="mel")  # -c is not taken: --config is the pipeline's YAML
 
 
+def _ints(text: str | None, n: int, flag: str) -> tuple[int, ...] | None:
+    if text is None:
+        return None
+    try:
+        v = tuple(int(x) for x in str(text).split(","))
+    except ValueError:
+        v = ()
+    if len(v) != n:
+        raise ValueError(f"{flag} {text!r}: expected {n} comma-separated integers")
+    return v
+
+
+def objects_from_args(args) -> tuple[ObjectSpec, ...]:
+    """The objects of repeated `--object NAME ...` groups (two or more); () for a one-object command."""
+    groups = getattr(args, "object_groups", None) or []
+    if len(groups) < 2:
+        return ()
+    if getattr(args, "object_loose", None):
+        raise ValueError(f"{', '.join(args.object_loose)} before the first --object: with several objects, "
+                         "give each object's flags after its --object NAME")
+    return object_list([ObjectSpec(g["name"], g.get("model"), g.get("shape"), g.get("mask"), g.get("label"),
+                                   _ints(g.get("bbox"), 4, "--bbox"), _ints(g.get("click"), 2, "--click"),
+                                   g.get("obj_id")) for g in groups])
+
+
 def config_from_args(args) -> PipelineConfig:
-    ov: dict[str, Any] = {"source": args.source, "object": args.object, "model": args.model, "shape": args.shape,
-                          "mask": args.mask, "realtime": args.realtime, "max_frames": args.max_frames}
-    if args.bbox:
-        ov["bbox"] = tuple(int(v) for v in args.bbox.split(","))
-        ov["mask"] = None
-    if args.click:
-        ov["click"] = tuple(int(v) for v in args.click.split(","))
-        ov["mask"] = None
+    objects = objects_from_args(args)
+    ov: dict[str, Any] = {"source": args.source, "realtime": args.realtime, "max_frames": args.max_frames}
+    if not objects:
+        ov.update(object=args.object, model=args.model, shape=args.shape, mask=args.mask,
+                  label=getattr(args, "label", None), obj_id=getattr(args, "obj_id", None))
+        if args.bbox:
+            ov["bbox"] = _ints(args.bbox, 4, "--bbox")
+            ov["mask"] = None
+        if args.click:
+            ov["click"] = _ints(args.click, 2, "--click")
+            ov["mask"] = None
     cfg = load_config(args.config if args.config and Path(args.config).is_file() else None, ov)
+    if objects:
+        cfg = replace(cfg, objects=objects)
+    elif cfg.objects and getattr(args, "object_groups", None):
+        raise ValueError("the config lists objects: give every object as its own --object NAME group, or none")
     sinks = cfg.sinks
     if getattr(args, "out", None):
         o = Path(args.out)
@@ -509,8 +696,12 @@ def config_from_args(args) -> PipelineConfig:
 
 
 def run(args) -> int:
-    cfg = config_from_args(args)
-    if not cfg.model and not cfg.shape:
+    try:
+        cfg = config_from_args(args)
+    except ValueError as e:  # a bad key or value in the config or the flags
+        print(f"any6d run: {e}", file=sys.stderr)
+        return 2
+    if not cfg.objects and not cfg.model and not cfg.shape:
         raise SystemExit("any6d run: give --model DIR, or --shape (with --mask/--bbox/--click) to register")
     try:
         st = Pipeline(cfg).run()

@@ -1,4 +1,5 @@
-"""First masks from a bounding box or a pixel click: the connected surface there, support plane removed.
+"""First masks from a file, a multi-label file, a bounding box or a pixel click (the connected surface
+there, support plane removed).
 
 Getting a mask is where users of such tools most often stall, so a box or one click is enough: the
 support plane is fitted with RANSAC around the region and removed, then the surface is grown from the
@@ -25,6 +26,23 @@ def load_mask(path: str, shape: tuple[int, int]) -> np.ndarray:
     if img.shape[:2] != shape:
         raise MaskError(f"{path}: mask is {img.shape[1]}x{img.shape[0]} but the frame is {shape[1]}x{shape[0]}")
     return img > 0
+
+
+def load_label_mask(path: str, shape: tuple[int, int], label: int) -> np.ndarray:
+    """The pixels of one object in a multi-label PNG (one integer id per object, 0 = background), as
+    several objects' visible masks of one frame are stored; 8- or 16-bit single-channel."""
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise MaskError(f"{path}: label image is missing or corrupt")
+    if img.ndim != 2:
+        raise MaskError(f"{path}: a label image has one channel (one id per pixel), this one has {img.shape[2]}")
+    if img.shape != shape:
+        raise MaskError(f"{path}: labels are {img.shape[1]}x{img.shape[0]} but the frame is {shape[1]}x{shape[0]}")
+    m = img == int(label)
+    if not m.any():
+        ids = sorted(int(v) for v in np.unique(img) if v)
+        raise MaskError(f"{path}: no pixel has label {label} (labels present: {ids or 'none'})")
+    return m
 
 
 def fit_plane(pts: np.ndarray, rng: np.random.Generator, iters: int = 200, tol: float = 0.008):

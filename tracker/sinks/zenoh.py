@@ -365,6 +365,7 @@ class ZenohSink:
             self._ros2 = _Ros2Output(s, self.config.ros2, self.tracker_id) if self.config.ros2 else None
             for name in self.config.objects:
                 self._declare(name)
+                self._objects[name] = {"state": None}  # the status lists every object from the start
             self._token = s.liveliness().declare_token(alive_key(self.prefix))
         except Exception:
             if self._own_session:

@@ -68,6 +68,7 @@ class Recorder:
         self.frames_written = 0
         self._last_stamp: int | None = None
         self._has_masks = False
+        self._labels: dict[str, int] = {}   # per-object masks: the label of each object in masks/
         self._gt = None
         self._csv = open(self.root / "frames.csv", "w", buffering=1)
         self._csv.write("index,stamp_ns\n")
@@ -78,6 +79,8 @@ class Recorder:
         meta = {"schema": SCHEMA, "intrinsics": self.intrinsics.to_dict(), "depth_units": "mm",
                 "depth_scale_m": 0.001, "device": self.device, "frame_count": self.frames_written,
                 "complete": complete, "has_masks": self._has_masks, "created_unix": time.time()}
+        if self._labels:
+            meta["mask_labels"] = dict(self._labels)
         tmp = self.root / "meta.json.tmp"
         tmp.write_text(json.dumps(meta, indent=2))
         os.replace(tmp, self.root / "meta.json")
@@ -88,7 +91,16 @@ class Recorder:
         name = f"{i:06d}.png"
         _write_png(self.root / "rgb" / name, cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
         _write_png(self.root / "depth" / name, depth_to_mm(frame.depth))
-        if frame.mask is not None:
+        per_object = frame.extras.get("masks")
+        if per_object:   # {name: bool HxW}: one label image (0 = none), labels named in meta.json
+            labels = np.zeros(frame.depth.shape, np.uint8)
+            for obj, m in per_object.items():
+                k = self._labels.setdefault(obj, len(self._labels) + 1)
+                labels[np.asarray(m, bool)] = k
+            (self.root / "masks").mkdir(exist_ok=True)
+            _write_png(self.root / "masks" / name, labels)
+            self._has_masks = True
+        elif frame.mask is not None:
             (self.root / "masks").mkdir(exist_ok=True)
             _write_png(self.root / "masks" / name, frame.mask.astype(np.uint8) * 255)
             self._has_masks = True

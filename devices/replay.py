@@ -46,6 +46,9 @@ def read_image(path: Path, kind: str) -> np.ndarray:
     elif kind == "depth":
         if img.ndim != 2 or img.dtype not in (np.uint16, np.uint8, np.float32):
             raise BadFrameError(str(path), f"depth must be a single-channel 16-bit PNG, got {img.dtype} {img.shape}")
+    elif kind == "labels":
+        if img.ndim == 3:
+            img = img[..., 0]
     elif kind == "mask":
         if img.ndim == 3:
             img = img[..., :3].max(axis=2)
@@ -65,6 +68,7 @@ class FrameRef:
     gt: dict | None = None
     K: np.ndarray | None = None
     depth_scale_m: float = 1e-3
+    labels: dict | None = None    # {object: label} when the mask is a label image of several objects
 
 
 class ReplaySource(SourceBase):
@@ -103,13 +107,20 @@ class ReplaySource(SourceBase):
             raise BadFrameError(str(ref.depth), f"depth is {raw.shape[1]}x{raw.shape[0]} but rgb {ref.rgb.name} is "
                                 f"{rgb.shape[1]}x{rgb.shape[0]}")
         depth = raw.astype(np.float32) if raw.dtype == np.float32 else raw.astype(np.float32) * ref.depth_scale_m
-        mask = read_image(ref.mask, "mask") if ref.mask is not None and ref.mask.is_file() else None
+        has_mask = ref.mask is not None and ref.mask.is_file()
+        extras = {}
+        if has_mask and ref.labels:
+            lab = read_image(ref.mask, "labels")
+            mask = lab > 0
+            extras["masks"] = {obj: lab == k for obj, k in ref.labels.items()}
+        else:
+            mask = read_image(ref.mask, "mask") if has_mask else None
         intr = self._intrinsics
         if ref.K is not None:
             intr = Intrinsics.from_K(ref.K, rgb.shape[1], rgb.shape[0])
         try:
             return Frame(rgb=rgb, depth=depth, intrinsics=intr, stamp_ns=ref.stamp_ns, index=ref.index,
-                         mask=mask, gt=ref.gt)
+                         mask=mask, gt=ref.gt, extras=extras)
         except FrameError as e:
             raise SourceError(f"{ref.rgb}: {e}") from None
 
@@ -210,6 +221,7 @@ def _native(root: Path) -> tuple[list[FrameRef], Intrinsics]:
     except (KeyError, FrameError, TypeError, ValueError) as e:
         raise SourceError(f"{root / 'meta.json'}: bad intrinsics ({e})") from None
     scale = float(meta.get("depth_scale_m", 1e-3))
+    labels = {str(k): int(v) for k, v in meta["mask_labels"].items()} if meta.get("mask_labels") else None
     gt: dict[int, dict] = {}
     if (root / "gt.jsonl").is_file():
         try:
@@ -230,7 +242,7 @@ def _native(root: Path) -> tuple[list[FrameRef], Intrinsics]:
         name = f"{i:06d}.png"
         mask = root / "masks" / name
         refs.append(FrameRef(i, stamp, root / "rgb" / name, root / "depth" / name,
-                             mask if mask.is_file() else None, gt.get(i), None, scale))
+                             mask if mask.is_file() else None, gt.get(i), None, scale, labels))
     if _native_truncated(root, len(refs)):
         log.warning("%s: recording is truncated (interrupted?); replaying its %d complete frames", root, len(refs))
     if refs and not refs[-1].rgb.is_file() and meta.get("complete") is False:

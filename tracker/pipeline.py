@@ -230,7 +230,9 @@ def anchor_mask(cfg: PipelineConfig | ObjectSpec, frame) -> np.ndarray | None:
     from tracker.register.masks import load_label_mask, load_mask, mask_from_bbox, mask_from_click
     K = frame.intrinsics.K
     if cfg.mask == "recording":
-        return frame.mask
+        own = (frame.extras or {}).get("masks") or {}  # a multi-object recording: one mask per object
+        name = getattr(cfg, "name", None) or getattr(cfg, "object", None)
+        return own[name] if name in own else frame.mask
     if cfg.mask and cfg.label is not None:
         return load_label_mask(cfg.mask, frame.depth.shape, cfg.label)
     if cfg.mask:

@@ -158,3 +158,21 @@ def test_two_objects_end_to_end_over_zenoh(two_objects, tmp_path):
     assert res.objects["box_5"]["n"] == 16 and res.objects["box_5"]["add_auc"] > 80
     for name in ("box_5", "blob_3"):
         assert res.objects[name]["adds_auc"] == pytest.approx(s["per_object"][name]["adds_auc"], abs=5)
+
+
+def test_register_one_object_of_a_label_png(two_objects, tmp_path, capsys):
+    """`any6d register --mask LABELS.png --label K`: the object with that id, at its ground-truth pose."""
+    from devices import formats as F
+    from tracker.cli import main
+    rec = Path(two_objects)
+    label = json.loads((rec / "meta.json").read_text())["mask_labels"]["box_5"]
+    rc = main(["register", "--anchor", f"{rec}:0", "--mask", str(rec / "masks" / "000000.png"), "--label",
+               str(label), "--shape", f"cad:{rec / 'objects' / 'box_5.glb'}@m", "--name", "box", "--out",
+               str(tmp_path / "box")])
+    assert rc == 0
+    T = np.asarray(json.loads(capsys.readouterr().out)["T_cam_obj_anchor"]["T"])
+    gt = F.read_gt_jsonl(rec / "gt.jsonl")[0][2]["box_5"]
+    assert np.linalg.norm(T[:3, 3] - gt[:3, 3]) < 0.01
+    rc = main(["register", "--anchor", f"{rec}:0", "--mask", str(rec / "masks" / "000000.png"), "--label", "9",
+               "--shape", "depth", "--out", str(tmp_path / "none")])
+    assert rc == 2 and "no pixel has label 9" in capsys.readouterr().err

@@ -19,6 +19,7 @@ def add_mask_arguments(p) -> None:
 def add_arguments(p) -> None:
     p.add_argument("--anchor", required=True, help="RECORDING[:index] (native, BOP scene or frame, YCBInEOAT)")
     add_mask_arguments(p)
+    p.add_argument("--label", type=int, help="with --mask: the object's id in a multi-label PNG (0 = background)")
     p.add_argument("--shape", required=True, help="mesh:PATH | cad:PATH[@m|cm|mm] | depth")
     p.add_argument("--units", choices=("m", "cm", "mm", "auto"), help="units of a cad: mesh (default: auto, "
                    "from its size; a size that disagrees with the observed object is an error naming the unit)")
@@ -44,14 +45,19 @@ def load_frame(spec: str):
 
 
 def resolve_mask(args, frame) -> np.ndarray:
-    from tracker.register.masks import MaskError, load_mask, mask_from_bbox, mask_from_click
+    from tracker.register.masks import MaskError, load_label_mask, load_mask, mask_from_bbox, mask_from_click
     K = frame.intrinsics.K
     if args.bbox:
         return mask_from_bbox(frame.depth, K, tuple(int(v) for v in args.bbox.split(",")))
     if args.click:
         return mask_from_click(frame.depth, K, tuple(int(v) for v in args.click.split(",")))
     if args.mask and args.mask != "recording":
+        if getattr(args, "label", None) is not None:
+            return load_label_mask(args.mask, frame.depth.shape, args.label)
         return load_mask(args.mask, frame.depth.shape)
+    own = frame.extras.get("masks") or {}  # a multi-object recording: each object's own mask
+    if args.name in own:
+        return own[args.name]
     if frame.mask is None:
         raise MaskError("no mask: give --mask PNG, --bbox or --click (the recording has no mask for this frame)")
     return frame.mask

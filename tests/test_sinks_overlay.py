@@ -174,6 +174,25 @@ def test_video_sink_png_fallback_every_and_objects_on_one_frame(tmp_path, box, c
     assert _count(img, CONTOUR_COLOR) > 20 and _count(img, (255, 140, 0)) > 5  # both objects drawn
 
 
+def test_video_sink_draws_each_object_in_its_own_colour(tmp_path, box):
+    from tracker.sinks.overlay import OBJECT_COLORS
+    other = ObjectModel(name="lid", mesh=trimesh.creation.box(extents=(0.03, 0.03, 0.03)))
+    with OverlayVideoSink(tmp_path / "ov.mp4", models={"box": box, "lid": other}, codec="XXXX") as sink:
+        for f, e in _frames(1, _pose()):
+            sink.write(e, f)
+            T = e.T_cam_obj.copy()
+            T[1, 3] += 0.05
+            sink.write(PoseEstimate("lid", T, 0.9, TrackState.TRACKING, e.stamp_ns, e.frame_index), f)
+    img = cv2.cvtColor(cv2.imread(str(tmp_path / "ov_frames" / "000000.png")), cv2.COLOR_BGR2RGB)
+    ys = {}
+    for name, colour in zip(("box", "lid"), OBJECT_COLORS):
+        hit = np.all(img == np.array(colour, np.uint8), axis=-1)
+        hit[:20] = False  # leave out the text rows
+        assert hit.sum() > 20, name
+        ys[name] = np.nonzero(hit)[0].mean()
+    assert ys["lid"] > ys["box"] + 5  # the lid, 5 cm lower, is drawn in the second colour
+
+
 def test_video_sink_drops_when_the_encoder_is_behind_and_flushes_on_close(tmp_path, box):
     spy = SpyRenderer(delay_s=0.05)
     sink = OverlayVideoSink(tmp_path / "v.mp4", model=box, queue_size=1, renderer=spy)

@@ -153,6 +153,7 @@ def test_two_objects_end_to_end_over_zenoh(two_objects, tmp_path):
     s = P.summary(st)
     assert set(s["per_object"]) == {"box_5", "blob_3"}
     assert s["per_object"]["box_5"]["add_auc"] > 80
+    assert all(o["latency_ms_p50"] > 0 and sum(o["states"].values()) == 16 for o in s["per_object"].values())
     res = eval_cli.evaluate(D.load_ground_truth(rec), D.load_estimates(out / "poses.jsonl"))
     assert set(res.objects) == {"box_5", "blob_3"}
     assert res.objects["box_5"]["n"] == 16 and res.objects["box_5"]["add_auc"] > 80

@@ -172,7 +172,7 @@ class RunStats:
     interrupted: bool = False
     register_s: float | None = None   # the first-frame registration, on the loop
     dropped_at_register: int = 0      # source drops counted when tracking began
-    per_object: dict = field(default_factory=dict)  # several objects: name -> {states, add_m, adds_m}
+    per_object: dict = field(default_factory=dict)  # several objects: name -> {states, latency_ms, add_m, adds_m}
 
     def fps(self) -> float:
         return self.frames / max(time.monotonic() - self.started, 1e-9)
@@ -496,9 +496,10 @@ class Pipeline:
         several = len(self.models) > 1
         for model, est in zip(self.models, ests):
             st.states[est.state.value] = st.states.get(est.state.value, 0) + 1
-            mine = st.per_object.setdefault(model.name, {"states": {}, "add_m": [], "adds_m": []}) if several \
-                else {"states": {}, "add_m": st.add_m, "adds_m": st.adds_m}
+            mine = st.per_object.setdefault(model.name, {"states": {}, "latency_ms": [], "add_m": [], "adds_m": []}) \
+                if several else {"states": {}, "latency_ms": [], "add_m": st.add_m, "adds_m": st.adds_m}
             mine["states"][est.state.value] = mine["states"].get(est.state.value, 0) + 1
+            mine["latency_ms"].append(est.latency_ms)
             gt = gts.get(model.name)
             if gt is None and len(gts) == 1 and not several:  # a single-object recording names its object its own way
                 gt = next(iter(gts.values()))
@@ -576,7 +577,8 @@ def summary(st: RunStats) -> dict:
     if st.per_object:
         out["per_object"] = {}
         for name, o in st.per_object.items():
-            out["per_object"][name] = {"states": o["states"]}
+            out["per_object"][name] = {"states": o["states"],  # latency: the object's own step
+                                       "latency_ms_p50": round(float(np.median(o["latency_ms"])), 2)}
             if o["add_m"]:
                 out["per_object"][name].update(
                     add_auc=round(float(auc_ycbv(np.asarray(o["add_m"]))), 2),

@@ -219,6 +219,11 @@ def test_bop_multi_instance_matching_is_greedy_by_score_and_error(tmp_path):
     assert pairs[0][1].T_cam_obj is near_a and pairs[1][1] is None
     assert any(n.startswith("1 estimates") and "matched no instance" in n for n in notes)
     assert any(n.startswith("2 of 3 ground-truth instances") for n in notes)
+    # a LOST estimate scored as missing takes no instance's slot
+    lost = D.Estimate((2, 0), "obj_000003", _shifted(a, 0.001), 0.99, state="LOST")
+    pairs, _ = D.match(gt, [lost, D.Estimate((2, 0), "obj_000003", near_b, 0.9),
+                            D.Estimate((2, 0), "obj_000003", near_a, 0.8)], lost_as_missing=True)
+    assert pairs[0][1].T_cam_obj is near_a and pairs[1][1].T_cam_obj is near_b
 
 
 def test_multi_instance_scores_each_instance(tmp_path):

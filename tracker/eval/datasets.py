@@ -540,14 +540,14 @@ def match_instances(gt: GroundTruth, insts: Sequence[GtInstance], ests: Sequence
     number of instances) in order of score each take the unmatched instance with the smallest match_error,
     if it is below MATCH_GATE (one diameter: above every BOP threshold). Returns one estimate (or None) per
     instance and the number of estimates left without an instance."""
-    ranked = sorted(ests, key=lambda e: -e.score)[:len(insts)]
+    given = [e for e in ests if e.T_cam_obj is not None]  # a missing estimate (LOST as missing) takes no slot
     out: list[Estimate | None] = [None] * len(insts)
-    for e in ranked:
+    for e in sorted(given, key=lambda e: -e.score)[:len(insts)]:
         errs = [math.inf if out[i] is not None else match_error(gt, g, e) for i, g in enumerate(insts)]
         i = int(np.argmin(errs))
         if errs[i] < MATCH_GATE:
             out[i] = e
-    return out, len(ests) - sum(o is not None for o in out)
+    return out, len(given) - sum(o is not None for o in out)
 
 
 def match(gt: GroundTruth, estimates: Sequence[Estimate], lost_as_missing: bool = False

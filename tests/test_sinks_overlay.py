@@ -175,7 +175,7 @@ def test_video_sink_png_fallback_every_and_objects_on_one_frame(tmp_path, box, c
 
 
 def test_video_sink_draws_each_object_in_its_own_colour(tmp_path, box):
-    from tracker.sinks.overlay import OBJECT_COLORS
+    from tracker.sinks.overlay import OBJECT_COLOURS
     other = ObjectModel(name="lid", mesh=trimesh.creation.box(extents=(0.03, 0.03, 0.03)))
     with OverlayVideoSink(tmp_path / "ov.mp4", models={"box": box, "lid": other}, codec="XXXX") as sink:
         for f, e in _frames(1, _pose()):
@@ -185,7 +185,7 @@ def test_video_sink_draws_each_object_in_its_own_colour(tmp_path, box):
             sink.write(PoseEstimate("lid", T, 0.9, TrackState.TRACKING, e.stamp_ns, e.frame_index), f)
     img = cv2.cvtColor(cv2.imread(str(tmp_path / "ov_frames" / "000000.png")), cv2.COLOR_BGR2RGB)
     ys = {}
-    for name, colour in zip(("box", "lid"), OBJECT_COLORS):
+    for name, colour in zip(("box", "lid"), OBJECT_COLOURS):
         hit = np.all(img == np.array(colour, np.uint8), axis=-1)
         hit[:20] = False  # leave out the text rows
         assert hit.sum() > 20, name

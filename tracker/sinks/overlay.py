@@ -27,7 +27,7 @@ CONTOUR_COLOR = (255, 255, 0)
 CONTOUR_COLOR_UNSURE = (255, 140, 0)  # INIT / LOST: the pose shown is not one the tracker believes
 BOX_COLOR = (0, 255, 255)
 # several objects: each its own contour, box and text colour (the unsure contour stays CONTOUR_COLOR_UNSURE)
-OBJECT_COLORS = ((255, 255, 0), (255, 0, 255), (0, 255, 255), (120, 255, 120), (255, 255, 255), (150, 120, 255))
+OBJECT_COLOURS = ((255, 255, 0), (255, 0, 255), (0, 255, 255), (120, 255, 120), (255, 255, 255), (150, 120, 255))
 TEXT_COLOR = (255, 255, 255)
 TEXT_BG = (20, 20, 20)
 AXIS_LENGTH = 0.5  # times the model diameter
@@ -133,7 +133,7 @@ def status_text(state=None, fps=None, confidence=None, label=None) -> str:
     return "  ".join(parts)
 
 
-def _draw_text(img: np.ndarray, text: str, row: int = 0, color=TEXT_COLOR) -> None:
+def _draw_text(img: np.ndarray, text: str, row: int = 0, colour=TEXT_COLOR) -> None:
     if not text:
         return
     scale = max(0.35, min(img.shape[0], img.shape[1]) / 900.0)
@@ -141,14 +141,14 @@ def _draw_text(img: np.ndarray, text: str, row: int = 0, color=TEXT_COLOR) -> No
     pad = 3
     y0 = row * (th + base + 2 * pad)
     cv2.rectangle(img, (0, y0), (tw + 2 * pad, y0 + th + base + 2 * pad), TEXT_BG, -1)
-    cv2.putText(img, text, (pad, y0 + pad + th), cv2.FONT_HERSHEY_SIMPLEX, scale, color, 1, cv2.LINE_AA)
+    cv2.putText(img, text, (pad, y0 + pad + th), cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
 
 
 def draw_overlay_into(img: np.ndarray, model, T_cam_obj, K, state=None, fps=None, confidence=None, mask=None,
                       *, label=None, renderer: Renderer | None = None, axis_length: float | None = None,
-                      text_row: int = 0, thickness: int | None = None, color=None) -> np.ndarray:
+                      text_row: int = 0, thickness: int | None = None, colour=None) -> np.ndarray:
     """draw_overlay, in place on `img` (RGB uint8, C-contiguous); `text_row` stacks several objects' text and
-    `color` (RGB) tells an object from the others: its box, believed contour and text."""
+    `colour` (RGB) tells an object from the others: its box, believed contour and text."""
     h, w = img.shape[:2]
     Kmat, intr = _K_of(K, w, h)
     T = None if T_cam_obj is None else np.asarray(T_cam_obj, dtype=np.float64)
@@ -160,9 +160,9 @@ def draw_overlay_into(img: np.ndarray, model, T_cam_obj, K, state=None, fps=None
         uv = project(c, Kmat)
         for i, j in BOX_EDGES:
             if c[i, 2] > NEAR_M and c[j, 2] > NEAR_M:
-                _segment(img, uv[i], uv[j], color or BOX_COLOR, max(1, lw // 2))
+                _segment(img, uv[i], uv[j], colour or BOX_COLOR, max(1, lw // 2))
         # contour
-        edge = (color or CONTOUR_COLOR) if believed else CONTOUR_COLOR_UNSURE
+        edge = (colour or CONTOUR_COLOR) if believed else CONTOUR_COLOR_UNSURE
         for pts, closed in _contours(model, T, intr, Kmat, (h, w), mask, renderer):
             cv2.polylines(img, [pts.reshape(-1, 1, 2)], closed, edge, lw + 1, cv2.LINE_AA)
         # axes, farthest first so the nearer ones stay visible
@@ -173,7 +173,7 @@ def draw_overlay_into(img: np.ndarray, model, T_cam_obj, K, state=None, fps=None
             for a in sorted(range(3), key=lambda a: -pts[a + 1, 2]):
                 if pts[a + 1, 2] > NEAR_M:
                     _segment(img, puv[0], puv[a + 1], AXIS_COLORS[a], lw + 1, arrow=True)
-    _draw_text(img, status_text(state, fps, confidence, label), text_row, color or TEXT_COLOR)
+    _draw_text(img, status_text(state, fps, confidence, label), text_row, colour or TEXT_COLOR)
     return img
 
 
@@ -373,14 +373,14 @@ class OverlayVideoSink:
             draw_overlay_into(img, model, est.T_cam_obj, p.intrinsics, est.state, p.fps, est.confidence,
                               label=est.object_name if len(p.ests) > 1 else None, renderer=self._renderer,
                               axis_length=self._axis_len.get(est.object_name), text_row=row,
-                              color=self.color_of(est.object_name, order) if len(p.ests) > 1 else None)
+                              colour=self.colour_of(est.object_name, order) if len(p.ests) > 1 else None)
         return img
 
     @staticmethod
-    def color_of(name: str, order: list[str]):
+    def colour_of(name: str, order: list[str]):
         """An object's colour: by its place among the registered models (then by its name's hash)."""
         i = order.index(name) if name in order else sum(map(ord, name))
-        return OBJECT_COLORS[i % len(OBJECT_COLORS)]
+        return OBJECT_COLOURS[i % len(OBJECT_COLOURS)]
 
     def _encode(self, rgb: np.ndarray) -> None:
         h, w = rgb.shape[:2]

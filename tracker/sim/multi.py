@@ -3,9 +3,9 @@
 The objects move on depth lanes across the view of a static camera, over the realistic scene and through
 the sensor model of tracker/sim/synthetic.py and tracker/sim/sensor.py:
 - object 1 (the middle lane) turns its broad face to the camera and drifts slowly;
-- object 2 (the back lane) slides in from one side, passes behind object 1, stays on its viewing ray for
-  `hidden` frames (fully hidden: slightly longer, as cover starts before its centre reaches the ray) and
-  slides out to the other side;
+- object 2 (the back lane) drifts in from one side, crosses behind object 1's edge in 8 frames, stays on
+  its viewing ray for `hidden` frames (fully hidden about that long: cover starts a little before its centre
+  reaches the ray), crosses out to the other side in 8 frames and drifts on;
 - objects 3 and 4 sweep across on lanes in front, above and below the middle, covering parts of the others.
 Each frame records every object's GT pose (gt.jsonl) and its visible mask (masks/ as a label image, labels
 in meta.json `mask_labels`); meta.json `objects` gives each object's mesh file, diameter and the frames it is
@@ -35,7 +35,7 @@ from tracker.stage.render import Renderer
 
 log = logging.getLogger(__name__)
 
-MULTI_VERSION = 1
+MULTI_VERSION = 2
 DEFAULT_OBJECTS = ("ycb:003_cracker_box", "ycb:004_sugar_box", "ycb:006_mustard_bottle")
 
 
@@ -73,7 +73,7 @@ class MultiSpec:
     @property
     def hide_window(self) -> tuple[int, int]:
         n = self.base.frames
-        start = max(int(n * 0.4), 10)
+        start = max(int(n * 0.4), 12)
         return start, start + self.hidden
 
 
@@ -114,14 +114,22 @@ def trajectories(spec: MultiSpec, meshes: list, rng: np.random.Generator) -> np.
                              0.05 * np.sin(2 * np.pi * t[i] / 6.0)])
         out[0, i] = make_T(wob @ R1, [x1[i], y1[i], lanes[0]])
     a, e = spec.hide_window if spec.hidden else (n // 2, n // 2)
+    ramp = 8
     side = float(rng.choice([-1.0, 1.0]))
     for j in range(1, k):
         z = lanes[j]
-        if j == 1:   # in from one side, on object 1's ray over [a, e), out to the other side
+        if j == 1:   # in from one side, fast across object 1's edge, on its ray over [a, e), out to the other
             ray_x, ray_y = x1 * z / lanes[0], y1 * z / lanes[0]
             edge = 0.7 * half_w(z)
-            x = np.where(f < a, side * edge + (ray_x - side * edge) * np.clip(f / max(a, 1), 0, 1), ray_x)
-            x = np.where(f >= e, ray_x + (-side * edge - ray_x) * np.clip((f - e) / max(n - e, 1), 0, 1), x)
+            clear = np.sort(meshes[0].extents)[1] / 2 * z / lanes[0] + np.linalg.norm(meshes[j].extents) / 2
+            x = ray_x.copy()
+            for lo, hi, x_from, x_to in ((0, a - ramp, side * edge, ray_x + side * clear),
+                                         (a - ramp, a, ray_x + side * clear, ray_x),
+                                         (e, e + ramp, ray_x, ray_x - side * clear),
+                                         (e + ramp, n, ray_x - side * clear, -side * edge)):
+                sl = slice(max(lo, 0), min(hi, n))
+                u = (f[sl] - lo) / max(hi - lo, 1)
+                x[sl] = np.broadcast_to(x_from, (n,))[sl] * (1 - u) + np.broadcast_to(x_to, (n,))[sl] * u
             y = ray_y
         else:        # sweeps across in front, above or below the middle
             period = rng.uniform(5.0, 7.0)

@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from tracker.stage.crop import crop_observed, render_crops
+from tracker.stage.occlusion import known_occluded
 from tracker.stage.render import Renderer, default_renderer
 from tracker.stage.twins import TwinConfig, appearance_crop
 
@@ -74,10 +75,10 @@ def _obs_normals(xyz: np.ndarray) -> np.ndarray:
 
 
 def _score_one(r_depth, r_nrm, r_rgb, r_mask, o_xyz, o_rgb, o_valid, tau, cfg: ScoreConfig) -> Score:
-    n_ren = int(r_mask.sum())
+    d_obs = o_xyz[..., 2]
+    n_ren = int((r_mask & ~known_occluded(d_obs)).sum())   # what another tracked object hides is not expected
     if n_ren < 10:
         return Score(0.0, 0.0, 0.0, 0.0, 0.0, n_ren, 0)
-    d_obs = o_xyz[..., 2]
     both = r_mask & o_valid
     diff = d_obs - r_depth
     consistent = both & (np.abs(diff) < tau)

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from tracker.stage.occlusion import known_occluded
 from tracker.stage.render import Renderer, default_renderer
 
 _GREY = np.array([0.299, 0.587, 0.114])
@@ -419,12 +420,12 @@ def sparse_score(model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np
     p = vs.pts[view] @ R.T + t
     u, v, z = _project(p, K)
     inside = (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1) & (p[:, 2] > 0)
-    n_ren = int(inside.sum())
+    d, ok = _lookup(depth, u, v)
+    d = d.astype(np.float64)
+    n_ren = int((inside & ~known_occluded(d)).sum())   # what another tracked object hides is not expected
     zero = SparseScore(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, n_ren, 0)
     if n_ren < 10 or t[2] <= 0:
         return zero
-    d, ok = _lookup(depth, u, v)
-    d = d.astype(np.float64)
     both = inside & ok & (d > 0)
     diff = d - z
     con = both & (np.abs(diff) < tau)

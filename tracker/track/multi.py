@@ -10,18 +10,29 @@ Interface (what the pipeline and the bench call):
     mt.stats                                     # MultiStats: frames, bad_frames, per-object TrackerStats
     mt.close()                                   # stops every tracker's recovery worker (idempotent)
 
-Each object keeps its own INIT / TRACKING / LOST state and recovery. The frame's depth is cleaned (NaN -> 0)
-once per frame, not per object. An object that has no pose yet (not initialised) reports INIT with
-confidence 0 until `init` is called.
+Each object keeps its own INIT / TRACKING / LOST state and recovery; their recovery workers share
+`recovery_slots` searches at a time (default 1: on 2 cores, several LOST objects take turns instead of
+oversubscribing them, and the frame loop keeps its core). One lost object never stalls the others: its
+frame step only hands the frame to its worker.
+
+Objects hide each other: before the objects step, every TRACKING object is rendered once at its predicted
+pose on a coarse grid (tracker/stage/occlusion.py); each object steps with the pixels where another one is
+rendered in front of it marked as known occluders (its polish is not pulled there, its score does not
+expect to see them), and a LOST object searches with every other object's silhouette marked. Objects whose
+renders do not overlap step exactly as they would alone. The frame's depth is cleaned (NaN -> 0) once per
+frame, not per object. An object not initialised yet reports INIT with confidence 0 until `init`.
 """
 from __future__ import annotations
 
+import threading
+import time
 from dataclasses import dataclass, field, replace
 from typing import Mapping
 
 import numpy as np
 
 from devices.frame import Frame
+from tracker.stage.occlusion import occluder_masks
 from tracker.track.tracker import Tracker, TrackerConfig, TrackerStats
 from tracker.types import PoseEstimate, TrackState
 
@@ -30,28 +41,36 @@ from tracker.types import PoseEstimate, TrackState
 class MultiStats:
     frames: int = 0
     bad_frames: int = 0          # frames with NaN or no valid depth, counted once for all objects
+    occluded_steps: int = 0      # object steps that had known occluders
+    occluders_ms: float = 0.0    # time spent rendering and ordering the occluders, all frames
     per_object: dict[str, TrackerStats] = field(default_factory=dict)
 
 
 class MultiTracker:
     """Tracks several registered objects through one stream of Frames."""
 
-    def __init__(self, trackers: Mapping[str, Tracker]):
+    def __init__(self, trackers: Mapping[str, Tracker], occlusion: bool = True, recovery_slots: int = 1):
         if not trackers:
             raise ValueError("MultiTracker needs at least one object")
         self.trackers: dict[str, Tracker] = dict(trackers)
+        self.occlusion = occlusion
+        slots = threading.Semaphore(recovery_slots) if recovery_slots > 0 else None
+        for tr in self.trackers.values():
+            tr.recovery_slots = slots
+        self._renderer = next(iter(self.trackers.values())).renderer
         self._stats = MultiStats()
         self._closed = False
 
     @classmethod
     def build(cls, models: Mapping[str, object], refiner, cfg: TrackerConfig = TrackerConfig(),
-              renderer=None, fusion: Mapping[str, object] | None = None) -> "MultiTracker":
-        """One Tracker per model, all sharing one renderer and one refiner session."""
+              renderer=None, fusion: Mapping[str, object] | None = None, **kw) -> "MultiTracker":
+        """One Tracker per model, all sharing one renderer and one refiner session (kw: occlusion,
+        recovery_slots)."""
         from tracker.stage.render import default_renderer
         renderer = renderer or (refiner.renderer if refiner is not None else default_renderer())
         fusion = fusion or {}
         return cls({name: Tracker(m, refiner, cfg, renderer=renderer, fusion=fusion.get(name))
-                    for name, m in models.items()})
+                    for name, m in models.items()}, **kw)
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -73,7 +92,22 @@ class MultiTracker:
         """One estimate per object for this frame, in construction order."""
         self._stats.frames += 1
         frame = self._clean(frame)
-        return {name: tr.step(frame) for name, tr in self.trackers.items()}
+        masks = self._occluders(frame) if self.occlusion and len(self.trackers) > 1 else {}
+        out = {}
+        for name, tr in self.trackers.items():
+            occ = masks.get(name)
+            self._stats.occluded_steps += occ is not None
+            out[name] = tr.step(frame, occluders=occ)
+        return out
+
+    def _occluders(self, frame: Frame) -> dict[str, np.ndarray | None]:
+        t = time.perf_counter()
+        trs = list(self.trackers.values())
+        poses = [tr.predict(frame.stamp_ns) for tr in trs]
+        masks = occluder_masks(self._renderer, [tr.model for tr in trs], poses, frame.intrinsics.K,
+                               (frame.height, frame.width))
+        self._stats.occluders_ms += (time.perf_counter() - t) * 1e3
+        return dict(zip(self.trackers, masks))
 
     def _clean(self, frame: Frame) -> Frame:
         depth = frame.depth

@@ -60,10 +60,12 @@ class RecoveryWorker:
     can follow it to the newest frame before it reports.
 
     `submit` never blocks (a pending job is replaced by the newer one); `poll(generation)` returns the
-    latest result of that generation once. `close()` stops the thread and joins it."""
+    latest result of that generation once. `close()` stops the thread and joins it. Workers given one
+    `slots` semaphore take turns: several LOST objects do not oversubscribe the cores."""
 
-    def __init__(self, search, name: str = "any6d-recovery"):
+    def __init__(self, search, name: str = "any6d-recovery", slots: threading.Semaphore | None = None):
         self._search = search
+        self._slots = slots   # shared by the workers of several objects: at most that many search at once
         self._cv = threading.Condition()
         self._job: Job | None = None
         self._result: Result | None = None
@@ -136,7 +138,11 @@ class RecoveryWorker:
                 job, self._job = self._job, None
                 self._busy = True
             try:
-                res = self._search(job, self._stop, newer=self._take)
+                if self._slots is None:
+                    res = self._search(job, self._stop, newer=self._take)
+                else:
+                    with self._slots:
+                        res = None if self._stop.is_set() else self._search(job, self._stop, newer=self._take)
             except Exception:  # a failed search must not kill recovery for the rest of the stream
                 self.errors += 1
                 log.exception("recovery search failed on frame %d", job.index)

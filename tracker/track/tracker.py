@@ -26,6 +26,7 @@ from devices.frame import Frame
 from tracker.stage.crop import crop_windows
 from tracker.geometry import inv_T, make_T, random_rotation, rotvec_to_mat, mat_to_rotvec
 from tracker.stage.icp import IcpConfig, icp
+from tracker.stage.occlusion import mark_occluders
 from tracker.model.object_model import ObjectModel
 from tracker.track.recovery import Appearance, Job, RecoveryWorker, Result, hypothesis_centres, rotations_at
 from tracker.stage.refiner import Refiner
@@ -137,6 +138,7 @@ class Tracker:
         self._twin_last = -cfg.twin_min_gap     # frame of the last twin check
         self._appearance = Appearance.from_rgb(self.views.rgb)
         self._worker: RecoveryWorker | None = None
+        self.recovery_slots = None   # a threading.Semaphore several trackers' recovery workers share, or None
         self._closed = False
         self._search_views = None
         if self.refiner is not None:
@@ -170,7 +172,13 @@ class Tracker:
         """Block until the recovery worker has finished its pending search (offline evaluation, tests)."""
         return self._worker.wait_idle(timeout) if self._worker is not None else True
 
-    def step(self, frame: Frame, hint_mask: np.ndarray | None = None) -> PoseEstimate:
+    def predict(self, stamp_ns: int) -> np.ndarray | None:
+        """The pose the tracker expects at stamp_ns, or None unless TRACKING (other objects' occluders)."""
+        return self._predict(stamp_ns) if self.state == TrackState.TRACKING and self.T is not None else None
+
+    def step(self, frame: Frame, hint_mask: np.ndarray | None = None,
+             occluders: np.ndarray | None = None) -> PoseEstimate:
+        """occluders: bool HxW, pixels other tracked objects hide this one at (tracker/stage/occlusion.py)."""
         t0 = time.perf_counter()
         self.stats.frames += 1
         stages: dict[str, float] = {}
@@ -178,6 +186,8 @@ class Tracker:
         has_nan = not np.isfinite(depth).all()
         if has_nan:
             depth = np.where(np.isfinite(depth), depth, 0).astype(np.float32)
+        if occluders is not None:
+            depth = mark_occluders(depth, occluders)
         empty = not (depth > 0).any()
         if has_nan or empty:  # counted here once; the pipeline reports the count
             self.stats.bad_frames += 1
@@ -374,7 +384,8 @@ class Tracker:
             stages["search"] = (time.perf_counter() - t) * 1e3
         else:
             if self._worker is None:
-                self._worker = RecoveryWorker(self._search, name=f"any6d-recovery-{self.model.name}")
+                self._worker = RecoveryWorker(self._search, name=f"any6d-recovery-{self.model.name}",
+                                              slots=self.recovery_slots)
             if cfg.recovery == "wait":   # offline evaluation: search this very frame, then go on
                 self._worker.submit(self._job(rgb, depth, K, frame))
                 self._worker.wait_idle()

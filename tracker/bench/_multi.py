@@ -1,0 +1,178 @@
+"""`any6d bench track --objects-per-frame N`: several objects on one camera, crossing each other.
+
+On one multi-object synthetic recording (tracker/sim/multi.py, 640x480, one object fully hidden behind
+another) the MultiTracker steps every object each frame; then each object is tracked alone on the same
+frames (its own Tracker, frames read again) and, as an ablation, all together without the known occluders.
+Every case starts each object from its GT pose on frame 0 (the single-object bench's accuracy_gt_init
+case) and hands frames over at the camera rate. Figures: the whole step's latency for all objects, ms per
+object, per object ADD / ADD-S AUC next to the same object alone, recovery frames of the hidden object
+after it reappears, and whether the others stayed TRACKING throughout.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tracker.bench.common import latency
+
+DEFAULT_OBJECTS = ("ycb:003_cracker_box", "ycb:004_sugar_box", "ycb:006_mustard_bottle", "ycb:005_tomato_soup_can")
+
+
+def spec_for(n_objects: int, frames: int, extra: str = "") -> str:
+    objs = "+".join(DEFAULT_OBJECTS[:n_objects])
+    return f"objects={objs},frames={frames},hidden=28,seed=7" + (f",{extra.strip(',')}" if extra.strip(",") else "")
+
+
+def run_case(rec: Path, make_tracker, names: list[str], pace: bool = True):
+    """Step `make_tracker()` (a MultiTracker, or a Tracker for names == [one]) over the recording from the GT
+    poses on frame 0; per frame: the whole step's latency and thread CPU, the time to read the frame, per
+    object state, pose, step latency, GT and visible pixels."""
+    from devices import open_source
+    from tracker.track.multi import MultiTracker
+    tr = make_tracker()
+    multi = isinstance(tr, MultiTracker)
+    rows = []
+    try:
+        with open_source(f"replay:{rec}") as src:
+            it = iter(src)
+            f0 = next(it)
+            for nm in names:
+                (tr.init(nm, f0.gt[nm], f0.stamp_ns) if multi else tr.init(f0.gt[nm], f0.stamp_ns))
+            t_wall, s0 = time.perf_counter(), f0.stamp_ns
+            while True:
+                t_read = time.perf_counter()
+                f = next(it, None)
+                if f is None:
+                    break
+                read_ms = (time.perf_counter() - t_read) * 1e3
+                if pace:
+                    due = t_wall + (f.stamp_ns - s0) * 1e-9
+                    now = time.perf_counter()
+                    if now < due:
+                        time.sleep(due - now)
+                c, t = time.thread_time(), time.perf_counter()
+                est = tr.step(f) if multi else {names[0]: tr.step(f)}
+                rows.append({"index": f.index, "latency_ms": (time.perf_counter() - t) * 1e3,
+                             "cpu_ms": (time.thread_time() - c) * 1e3, "read_ms": read_ms, "K": f.intrinsics,
+                             "objects": {nm: {"state": e.state.value, "T": e.T_cam_obj, "latency_ms": e.latency_ms,
+                                              "gt": f.gt[nm], "visible_px": int(f.extras["masks"][nm].sum())}
+                                         for nm, e in est.items()}})
+    finally:
+        tr.close()
+    return rows, tr.stats
+
+
+def score_object(rows, name: str, model, renderer, min_visible_px: int = 200, visible_again: float = 0.3,
+                 windows=()) -> dict:
+    """ADD / ADD-S AUC over the frames where the object is visible (LOST = miss); recovery frames after each
+    full occlusion window (from the first frame >= visible_again of its silhouette shows to the first
+    TRACKING frame within 0.1 d); frames not TRACKING."""
+    from tracker.eval.metrics import add, adds, auc_vocap
+    pts = model.sample_points(1000)
+    add_e, adds_e, per = [], [], []
+    for r in rows:
+        o = r["objects"][name]
+        e_add = add(o["T"], o["gt"], pts)
+        per.append((r["index"], o["state"], e_add, o["visible_px"], r))
+        if o["visible_px"] >= min_visible_px:
+            add_e.append(e_add if o["state"] == "TRACKING" else np.inf)
+            adds_e.append(adds(o["T"], o["gt"], pts) if o["state"] == "TRACKING" else np.inf)
+    d = model.diameter
+    rec = []
+    for a, b in windows:
+        back = None
+        for idx, _, _, vis, r in per:
+            if idx >= b and vis > 0:
+                full = int(renderer.render(model.mesh, r["objects"][name]["gt"], r["K"], shade=False).mask[0].sum())
+                if vis >= visible_again * full:
+                    back = idx
+                    break
+        if back is None:
+            continue
+        ok = next((idx for idx, st, e, _, _ in per if idx >= back and st == "TRACKING" and e < 0.1 * d), None)
+        rec.append({"hidden": [a, b], "visible_again": back,
+                    "recovery_frames": (ok - back) if ok is not None else None})
+    not_tracking = sum(1 for _, st, _, _, _ in per if st != "TRACKING")
+    return {"add_auc": float(auc_vocap(add_e)), "adds_auc": float(auc_vocap(adds_e)), "frames_scored": len(add_e),
+            "not_tracking_frames": not_tracking, "recoveries": rec}
+
+
+def config(args) -> dict:
+    return {"objects_per_frame": args.objects_per_frame, "frames": args.frames, "resolution": "640x480",
+            "spec": spec_for(args.objects_per_frame, args.frames, args.sim),
+            "init": "GT pose of every object on frame 0 (as the single-object accuracy_gt_init case)",
+            "paced": "frames handed over at the camera rate (30 fps), never dropped" if not args.no_pace else "no",
+            "cases": "together (MultiTracker, known occluders); alone (one Tracker per object, same frames); "
+                     "together without occluders (ablation)",
+            "scored_frames": "object visible >= 200 px; LOST frames count as misses",
+            "recovery_frames": "from the first frame >= 30% of the silhouette is visible after the full "
+                               "occlusion to the first TRACKING frame within 0.1 d"}
+
+
+def run(args, refiner, tcfg) -> dict:
+    """The `--objects-per-frame` case: results dict for bench JSON."""
+    from dataclasses import replace
+    from tracker.sim.multi import load_models, resolve
+    from tracker.stage.render import default_renderer
+    from tracker.track.multi import MultiTracker
+    from tracker.track.tracker import Tracker
+    n = args.objects_per_frame
+    rec = resolve(spec_for(n, args.frames, args.sim))
+    meta = json.loads((rec / "meta.json").read_text())
+    models = load_models(rec)
+    names = list(models)
+    n_frames = int(meta["frame_count"])
+    pace = not args.no_pace
+    # as the single-object bench's paced cases: the recovery worker searches while the loop goes on
+    tcfg = replace(tcfg, recovery="worker" if pace else "wait")
+    renderer = refiner.renderer if refiner is not None else default_renderer()
+
+    def together(occlusion: bool):
+        return lambda: MultiTracker.build(models, refiner, tcfg, renderer=renderer, occlusion=occlusion)
+    rows, stats = run_case(rec, together(True), names, pace)
+    alone = {nm: run_case(rec, lambda nm=nm: Tracker(models[nm], refiner, tcfg, renderer=renderer),
+                          [nm], pace)[0] for nm in names}
+    rows_no, _ = run_case(rec, together(False), names, pace)
+    per, hidden = {}, []
+    for nm in names:
+        windows = [w for w in meta["objects"][nm]["full_occlusion"] if w[0] > 0 and w[1] < n_frames]
+        s = score_object(rows, nm, models[nm], renderer, windows=windows)
+        a = score_object(alone[nm], nm, models[nm], renderer, windows=windows)
+        o = score_object(rows_no, nm, models[nm], renderer, windows=windows)
+        s.update(alone_add_auc=a["add_auc"], alone_adds_auc=a["adds_auc"], alone_recoveries=a["recoveries"],
+                 no_occluders_add_auc=o["add_auc"], no_occluders_adds_auc=o["adds_auc"],
+                 hidden_frames=sum(b - a_ for a_, b in windows),
+                 step_ms=latency([r["objects"][nm]["latency_ms"] for r in rows]),
+                 alone_step_ms=latency([r["objects"][nm]["latency_ms"] for r in alone[nm]]),
+                 tracker_stats={k: v for k, v in vars(stats.per_object[nm]).items() if isinstance(v, (int, float))})
+        per[nm] = s
+        if windows:
+            hidden.append(nm)
+    decode_ms = float(np.median([r["read_ms"] for r in rows]))
+    lat = [r["latency_ms"] for r in rows]
+    cpu = [r["cpu_ms"] for r in rows]
+    alone_cpu = np.sum([[r["cpu_ms"] for r in alone[nm]] for nm in names], axis=0)
+    alone_lat = np.sum([[r["latency_ms"] for r in alone[nm]] for nm in names], axis=0)
+    others = [nm for nm in names if nm not in hidden]
+    speed = {"latency_ms": dict(latency(lat), max=float(max(lat))),
+             "ms_per_object": float(np.median(lat)) / n,
+             "step_cpu_ms": dict(latency(cpu), max=float(max(cpu))),
+             "occluders_ms_per_frame": stats.occluders_ms / max(stats.frames, 1),
+             "occluded_object_steps": stats.occluded_steps,
+             "no_occluders_latency_ms": latency([r["latency_ms"] for r in rows_no]),
+             # three separate processes: each steps its object alone and decodes every frame itself
+             "separate_processes": {"latency_ms_sum": latency(list(alone_lat)), "step_cpu_ms_sum": latency(list(alone_cpu)),
+                                    "read_ms_per_frame_each": decode_ms,
+                                    "cpu_ms_per_frame": float(np.median(alone_cpu)) + n * decode_ms},
+             "shared_cpu_ms_per_frame": float(np.median(cpu)) + decode_ms,
+             "frames": len(rows)}
+    rec_frames = [r["recovery_frames"] for nm in hidden for r in per[nm]["recoveries"]]
+    return {"speed": speed, "per_object": per,
+            "hidden_objects": hidden,
+            "hidden_recovery_frames": rec_frames,
+            "others_tracking_throughout": all(per[nm]["not_tracking_frames"] == 0 for nm in others),
+            "recording": {"path": str(rec), "frames": n_frames, "objects": names,
+                          "full_occlusion": {nm: meta["objects"][nm]["full_occlusion"] for nm in names}}}

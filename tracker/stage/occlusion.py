@@ -1,0 +1,83 @@
+"""Known occluders: where another tracked object hides this one, from renders at their current poses.
+
+An object's polish and score must not be pulled by, nor count against, pixels that another tracked object
+covers in front of it. `occluder_masks` renders every object once per frame on a coarse grid and orders
+them by rendered depth; `mark_occluders` writes the result into the object's view of the depth as a
+sentinel just in front of the camera (KNOWN_OCCLUDER_M), so every stage treats those pixels as what they
+are, something in front: no correspondence, no contour edge, neither consistent nor contradicting in the
+score, which (`known_occluded`) also leaves them out of the silhouette it expects to see.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from tracker.stage.crop import crop_windows
+from tracker.stage.render import window_K
+
+KNOWN_OCCLUDER_M = 1e-3   # no depth sensor reports 1 mm: the value cannot be a measurement
+_BELOW_M = 2e-3
+
+
+def known_occluded(depth: np.ndarray) -> np.ndarray:
+    """Where a depth image (or samples of one) carries the known-occluder sentinel."""
+    return (depth > 0) & (depth < _BELOW_M)
+
+
+def mark_occluders(depth: np.ndarray, occluders: np.ndarray) -> np.ndarray:
+    """A copy of float32 depth with the known occluders' pixels set to the sentinel."""
+    return np.where(occluders, np.float32(KNOWN_OCCLUDER_M), depth).astype(np.float32, copy=False)
+
+
+def occluder_masks(renderer, models: list, poses: list, K: np.ndarray, shape: tuple[int, int],
+                   cell_px: int | None = None, band: int = 3) -> list[np.ndarray | None]:
+    """Per object (with .mesh, .diameter), the full-resolution bool mask of pixels other objects hide it at
+    (None: none).
+
+    poses[i] is object i's current (predicted) pose, or None when it has none it believes (LOST, INIT).
+    For an object with a pose, another object is an occluder only where it is rendered in front of it, and
+    only on and within `band` grid cells of its rendered silhouette; for one without a pose, every other
+    object's silhouette is (its search must not find it there). Renders on a grid of `cell_px` pixels, and
+    only the objects whose projected spheres overlap another's (all of them while one has no pose)."""
+    h, w = shape
+    s = cell_px or max(1, int(round(w / 160)))
+    n = len(models)
+    posed = [i for i, T in enumerate(poses) if T is not None]
+    boxes = {}
+    for i in posed:
+        x0, y0, side, _ = crop_windows(np.asarray(poses[i])[None], K, models[i].diameter, 1.1)[0]
+        boxes[i] = (x0 - band * s, y0 - band * s, x0 + side + band * s, y0 + side + band * s)
+
+    def overlap(i, j):
+        a, b = boxes[i], boxes[j]
+        return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
+    lost = len(posed) < n
+    need = [i for i in posed if lost or any(overlap(i, j) for j in posed if j != i)]
+    if not need:
+        return [None] * n
+    gw, gh = max(1, w // s), max(1, h // s)
+    Kg = window_K(K, (0.0, 0.0, gw * s, gh * s), (gw, gh))
+    z: dict[int, np.ndarray] = {}
+    for i in need:
+        r = renderer.render(models[i].mesh, poses[i], Kg, image_size=(gw, gh), shade=False)
+        z[i] = np.where(r.mask[0], r.depth[0], np.inf).astype(np.float32)
+    kernel = np.ones((2 * band + 1, 2 * band + 1), np.uint8)
+    out: list[np.ndarray | None] = []
+    for i in range(n):
+        others = [z[j] for j in need if j != i and (i not in boxes or overlap(i, j))]
+        if not others or (i in boxes and i not in z):
+            out.append(None)
+            continue
+        front = np.minimum.reduce(others) if len(others) > 1 else others[0]
+        if i in z:
+            near = cv2.erode(z[i], kernel)          # this object's nearest surface, out to the band
+            occ = np.isfinite(near) & (front < near)
+        else:
+            occ = np.isfinite(front)
+        if not occ.any():
+            out.append(None)
+            continue
+        full = np.zeros((h, w), np.uint8)
+        full[:gh * s, :gw * s] = cv2.resize(occ.astype(np.uint8), (gw * s, gh * s), interpolation=cv2.INTER_NEAREST)
+        out.append(full.astype(bool))
+    return out

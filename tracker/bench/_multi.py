@@ -4,9 +4,11 @@ On one multi-object synthetic recording (tracker/sim/multi.py, 640x480, one obje
 another) the MultiTracker steps every object each frame; then each object is tracked alone on the same
 frames (its own Tracker, frames read again) and, as an ablation, all together without the known occluders.
 Every case starts each object from its GT pose on frame 0 (the single-object bench's accuracy_gt_init
-case) and hands frames over at the camera rate. Figures: the whole step's latency for all objects, ms per
-object, per object ADD / ADD-S AUC next to the same object alone, recovery frames of the hidden object
-after it reappears, and whether the others stayed TRACKING throughout.
+case) and hands frames over at the camera rate with recovery on the worker; the offline cases (together
+and alone) repeat it unpaced with `recovery: wait`, as the single-object bench's accuracy_offline_wait.
+Figures: the whole step's latency for all objects, ms per object, per object ADD / ADD-S AUC next to the
+same object alone, recovery frames of the hidden object after it reappears, whether the others stayed
+TRACKING throughout, and the CPU per frame against N separate processes (each reads every frame).
 """
 from __future__ import annotations
 
@@ -43,11 +45,11 @@ def run_case(rec: Path, make_tracker, names: list[str], pace: bool = True):
                 (tr.init(nm, f0.gt[nm], f0.stamp_ns) if multi else tr.init(f0.gt[nm], f0.stamp_ns))
             t_wall, s0 = time.perf_counter(), f0.stamp_ns
             while True:
-                t_read = time.perf_counter()
+                c_read = time.thread_time()
                 f = next(it, None)
                 if f is None:
                     break
-                read_ms = (time.perf_counter() - t_read) * 1e3
+                read_ms = (time.thread_time() - c_read) * 1e3   # CPU to read and decode the frame
                 if pace:
                     due = t_wall + (f.stamp_ns - s0) * 1e-9
                     now = time.perf_counter()
@@ -112,6 +114,20 @@ def config(args) -> dict:
                                "occlusion to the first TRACKING frame within 0.1 d"}
 
 
+def _scored(rows, alone, rows_no, models, renderer, windows) -> dict:
+    out = {}
+    for nm, m in models.items():
+        s = score_object(rows, nm, m, renderer, windows=windows[nm])
+        a = score_object(alone[nm], nm, m, renderer, windows=windows[nm])
+        s.update(alone_add_auc=a["add_auc"], alone_adds_auc=a["adds_auc"], alone_recoveries=a["recoveries"],
+                 alone_not_tracking_frames=a["not_tracking_frames"])
+        if rows_no is not None:
+            o = score_object(rows_no, nm, m, renderer, windows=windows[nm])
+            s.update(no_occluders_add_auc=o["add_auc"], no_occluders_adds_auc=o["adds_auc"])
+        out[nm] = s
+    return out
+
+
 def run(args, refiner, tcfg) -> dict:
     """The `--objects-per-frame` case: results dict for bench JSON."""
     from dataclasses import replace
@@ -126,53 +142,58 @@ def run(args, refiner, tcfg) -> dict:
     names = list(models)
     n_frames = int(meta["frame_count"])
     pace = not args.no_pace
-    # as the single-object bench's paced cases: the recovery worker searches while the loop goes on
-    tcfg = replace(tcfg, recovery="worker" if pace else "wait")
     renderer = refiner.renderer if refiner is not None else default_renderer()
+    windows = {nm: [w for w in meta["objects"][nm]["full_occlusion"] if w[0] > 0 and w[1] < n_frames] for nm in names}
+    hidden = [nm for nm in names if windows[nm]]
+    others = [nm for nm in names if nm not in hidden]
 
-    def together(occlusion: bool):
-        return lambda: MultiTracker.build(models, refiner, tcfg, renderer=renderer, occlusion=occlusion)
-    rows, stats = run_case(rec, together(True), names, pace)
-    alone = {nm: run_case(rec, lambda nm=nm: Tracker(models[nm], refiner, tcfg, renderer=renderer),
-                          [nm], pace)[0] for nm in names}
-    rows_no, _ = run_case(rec, together(False), names, pace)
-    per, hidden = {}, []
+    def cases(cfg, paced: bool, ablation: bool):
+        def together(occlusion: bool):
+            return lambda: MultiTracker.build(models, refiner, cfg, renderer=renderer, occlusion=occlusion)
+        rows, stats = run_case(rec, together(True), names, paced)
+        alone = {nm: run_case(rec, lambda nm=nm: Tracker(models[nm], refiner, cfg, renderer=renderer), [nm],
+                              paced)[0] for nm in names}
+        rows_no = run_case(rec, together(False), names, paced)[0] if ablation else None
+        return rows, stats, alone, rows_no
+    # as the single-object bench's paced cases, the recovery worker searches while the loop goes on; offline
+    # (`recovery: wait`, unpaced) each LOST frame waits for its search
+    rows, stats, alone, rows_no = cases(replace(tcfg, recovery="worker" if pace else "wait"), pace, True)
+    per = _scored(rows, alone, rows_no, models, renderer, windows)
+    off_rows, _, off_alone, _ = cases(replace(tcfg, recovery="wait"), False, False)
+    offline = _scored(off_rows, off_alone, None, models, renderer, windows)
     for nm in names:
-        windows = [w for w in meta["objects"][nm]["full_occlusion"] if w[0] > 0 and w[1] < n_frames]
-        s = score_object(rows, nm, models[nm], renderer, windows=windows)
-        a = score_object(alone[nm], nm, models[nm], renderer, windows=windows)
-        o = score_object(rows_no, nm, models[nm], renderer, windows=windows)
-        s.update(alone_add_auc=a["add_auc"], alone_adds_auc=a["adds_auc"], alone_recoveries=a["recoveries"],
-                 no_occluders_add_auc=o["add_auc"], no_occluders_adds_auc=o["adds_auc"],
-                 hidden_frames=sum(b - a_ for a_, b in windows),
-                 step_ms=latency([r["objects"][nm]["latency_ms"] for r in rows]),
-                 alone_step_ms=latency([r["objects"][nm]["latency_ms"] for r in alone[nm]]),
-                 tracker_stats={k: v for k, v in vars(stats.per_object[nm]).items() if isinstance(v, (int, float))})
-        per[nm] = s
-        if windows:
-            hidden.append(nm)
-    decode_ms = float(np.median([r["read_ms"] for r in rows]))
+        per[nm].update(hidden_frames=sum(b - a for a, b in windows[nm]),
+                       step_ms=latency([r["objects"][nm]["latency_ms"] for r in rows]),
+                       alone_step_ms=latency([r["objects"][nm]["latency_ms"] for r in alone[nm]]),
+                       offline={k: offline[nm][k] for k in ("add_auc", "adds_auc", "alone_add_auc", "alone_adds_auc",
+                                                             "recoveries", "alone_recoveries", "not_tracking_frames")},
+                       tracker_stats={k: v for k, v in vars(stats.per_object[nm]).items()
+                                      if isinstance(v, (int, float))})
+    read_ms = float(np.median([r["read_ms"] for r in rows]))
     lat = [r["latency_ms"] for r in rows]
     cpu = [r["cpu_ms"] for r in rows]
     alone_cpu = np.sum([[r["cpu_ms"] for r in alone[nm]] for nm in names], axis=0)
     alone_lat = np.sum([[r["latency_ms"] for r in alone[nm]] for nm in names], axis=0)
-    others = [nm for nm in names if nm not in hidden]
     speed = {"latency_ms": dict(latency(lat), max=float(max(lat))),
              "ms_per_object": float(np.median(lat)) / n,
              "step_cpu_ms": dict(latency(cpu), max=float(max(cpu))),
+             "step_cpu_ms_per_object": float(np.median(cpu)) / n,
              "occluders_ms_per_frame": stats.occluders_ms / max(stats.frames, 1),
              "occluded_object_steps": stats.occluded_steps,
              "no_occluders_latency_ms": latency([r["latency_ms"] for r in rows_no]),
-             # three separate processes: each steps its object alone and decodes every frame itself
-             "separate_processes": {"latency_ms_sum": latency(list(alone_lat)), "step_cpu_ms_sum": latency(list(alone_cpu)),
-                                    "read_ms_per_frame_each": decode_ms,
-                                    "cpu_ms_per_frame": float(np.median(alone_cpu)) + n * decode_ms},
-             "shared_cpu_ms_per_frame": float(np.median(cpu)) + decode_ms,
+             "no_occluders_step_cpu_ms": latency([r["cpu_ms"] for r in rows_no]),
+             # N separate processes: each steps its object alone and reads and decodes every frame itself
+             "separate_processes": {"latency_ms_sum": latency(list(alone_lat)),
+                                    "step_cpu_ms_sum": latency(list(alone_cpu)),
+                                    "read_cpu_ms_per_frame_each": read_ms,
+                                    "cpu_ms_per_frame": float(np.median(alone_cpu)) + n * read_ms},
+             "shared_cpu_ms_per_frame": float(np.median(cpu)) + read_ms,
              "frames": len(rows)}
-    rec_frames = [r["recovery_frames"] for nm in hidden for r in per[nm]["recoveries"]]
-    return {"speed": speed, "per_object": per,
-            "hidden_objects": hidden,
-            "hidden_recovery_frames": rec_frames,
+    return {"speed": speed, "per_object": per, "hidden_objects": hidden,
+            "hidden_recovery_frames": [r["recovery_frames"] for nm in hidden for r in per[nm]["recoveries"]],
+            "hidden_recovery_frames_offline": [r["recovery_frames"] for nm in hidden
+                                               for r in per[nm]["offline"]["recoveries"]],
             "others_tracking_throughout": all(per[nm]["not_tracking_frames"] == 0 for nm in others),
+            "others_tracking_throughout_offline": all(offline[nm]["not_tracking_frames"] == 0 for nm in others),
             "recording": {"path": str(rec), "frames": n_frames, "objects": names,
                           "full_occlusion": {nm: meta["objects"][nm]["full_occlusion"] for nm in names}}}

@@ -110,7 +110,8 @@ def trajectories(spec: MultiSpec, meshes: list, rng: np.random.Generator) -> np.
     x1 = 0.25 * half_w(lanes[0]) * np.sin(2 * np.pi * t / 9.0 + ph[0])
     y1 = 0.08 * half_h(lanes[0]) * np.sin(2 * np.pi * t / 7.0 + ph[1])
     for i in range(n):
-        wob = rotvec_to_mat([0.08 * np.sin(2 * np.pi * t[i] / 4.0 + ph[2]), 0.1 * np.sin(2 * np.pi * t[i] / 5.0 + ph[3]),
+        wob = rotvec_to_mat([0.08 * np.sin(2 * np.pi * t[i] / 4.0 + ph[2]),
+                             0.1 * np.sin(2 * np.pi * t[i] / 5.0 + ph[3]),
                              0.05 * np.sin(2 * np.pi * t[i] / 6.0)])
         out[0, i] = make_T(wob @ R1, [x1[i], y1[i], lanes[0]])
     a, e = spec.hide_window if spec.hidden else (n // 2, n // 2)
@@ -194,7 +195,8 @@ def generate(spec: MultiSpec, out_dir: str | Path, renderer: Renderer | None = N
     meta["objects"] = {}
     for nm, o, m in zip(names, spec.objects, meshes):
         m.export(str(tmp / "objects" / f"{nm}.glb"))
-        meta["objects"][nm] = {"mesh": o, "mesh_file": f"objects/{nm}.glb", "diameter_m": float(np.linalg.norm(m.extents)),
+        meta["objects"][nm] = {"mesh": o, "mesh_file": f"objects/{nm}.glb",
+                               "diameter_m": float(np.linalg.norm(m.extents)),
                                "extents_m": [float(x) for x in m.extents], "full_occlusion": _runs(hidden_frames[nm])}
     meta["hide_window"] = list(spec.hide_window) if spec.hidden else None
     meta["difficulty"] = "real"

@@ -26,11 +26,13 @@ def known_occluded(depth: np.ndarray) -> np.ndarray:
 
 def mark_occluders(depth: np.ndarray, occluders: np.ndarray) -> np.ndarray:
     """A copy of float32 depth with the known occluders' pixels set to the sentinel."""
-    return np.where(occluders, np.float32(KNOWN_OCCLUDER_M), depth).astype(np.float32, copy=False)
+    out = np.array(depth, dtype=np.float32, copy=True)
+    np.copyto(out, np.float32(KNOWN_OCCLUDER_M), where=occluders)
+    return out
 
 
 def occluder_masks(renderer, models: list, poses: list, K: np.ndarray, shape: tuple[int, int],
-                   cell_px: int | None = None, band: int = 3) -> list[np.ndarray | None]:
+                   cell_px: int | None = None, band: int = 2) -> list[np.ndarray | None]:
     """Per object (with .mesh, .diameter), the full-resolution bool mask of pixels other objects hide it at
     (None: none).
 
@@ -40,7 +42,7 @@ def occluder_masks(renderer, models: list, poses: list, K: np.ndarray, shape: tu
     object's silhouette is (its search must not find it there). Renders on a grid of `cell_px` pixels, and
     only the objects whose projected spheres overlap another's (all of them while one has no pose)."""
     h, w = shape
-    s = cell_px or max(1, int(round(w / 160)))
+    s = cell_px or max(1, int(round(w / 100)))   # 6 px at 640 x 480
     n = len(models)
     posed = [i for i, T in enumerate(poses) if T is not None]
     boxes = {}
@@ -77,7 +79,8 @@ def occluder_masks(renderer, models: list, poses: list, K: np.ndarray, shape: tu
         if not occ.any():
             out.append(None)
             continue
-        full = np.zeros((h, w), np.uint8)
-        full[:gh * s, :gw * s] = cv2.resize(occ.astype(np.uint8), (gw * s, gh * s), interpolation=cv2.INTER_NEAREST)
-        out.append(full.astype(bool))
+        up = cv2.resize(occ.view(np.uint8), (gw * s, gh * s), interpolation=cv2.INTER_NEAREST).view(bool)
+        if up.shape != (h, w):
+            up = np.pad(up, ((0, h - up.shape[0]), (0, w - up.shape[1])))
+        out.append(up)
     return out

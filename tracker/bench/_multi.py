@@ -128,6 +128,47 @@ def _scored(rows, alone, rows_no, models, renderer, windows) -> dict:
     return out
 
 
+def recovery_sharing(rec: Path, models: dict, refiner, tcfg, renderer, frames: int = 90) -> dict:
+    """All objects but the first start 0.3 m off their GT pose, so they are LOST and search at once for
+    `frames` paced frames while the first one tracks: the frame loop's step latency, the tracked object's
+    step latency and the wide searches run, with the workers taking turns (one slot) and without a limit."""
+    from devices import open_source
+    from tracker.track.multi import MultiTracker
+    names = list(models)
+    out = {}
+    for label, slots in (("one_slot", 1), ("unlimited", 0)):
+        mt = MultiTracker.build(models, refiner, tcfg, renderer=renderer, recovery_slots=slots)
+        lat, first, cpu0 = [], [], time.process_time()
+        try:
+            with open_source(f"replay:{rec}") as src:
+                it = iter(src)
+                f0 = next(it)
+                for k, nm in enumerate(names):
+                    T = f0.gt[nm].copy()
+                    T[:3, 3] += [0.3, 0.0, 0.0] if k else 0.0
+                    mt.init(nm, T, f0.stamp_ns)
+                t_wall = time.perf_counter()
+                for f in it:
+                    if f.index > frames:
+                        break
+                    due = t_wall + (f.stamp_ns - f0.stamp_ns) * 1e-9
+                    if time.perf_counter() < due:
+                        time.sleep(due - time.perf_counter())
+                    t = time.perf_counter()
+                    est = mt.step(f)
+                    lat.append((time.perf_counter() - t) * 1e3)
+                    first.append(est[names[0]].latency_ms)
+        finally:
+            mt.close()
+        st = mt.stats
+        out[label] = {"latency_ms": latency(lat), "tracked_object_step_ms": latency(first),
+                      "wide_searches": int(sum(s.global_searches for s in st.per_object.values())),
+                      "recoveries": int(sum(s.recoveries for s in st.per_object.values())),
+                      "process_cpu_ms_per_frame": (time.process_time() - cpu0) * 1e3 / max(len(lat), 1),
+                      "tracked_object_lost": st.per_object[names[0]].losses > 0}
+    return out
+
+
 def run(args, refiner, tcfg) -> dict:
     """The `--objects-per-frame` case: results dict for bench JSON."""
     from dataclasses import replace
@@ -169,6 +210,7 @@ def run(args, refiner, tcfg) -> dict:
                                                              "recoveries", "alone_recoveries", "not_tracking_frames")},
                        tracker_stats={k: v for k, v in vars(stats.per_object[nm]).items()
                                       if isinstance(v, (int, float))})
+    sharing = recovery_sharing(rec, models, refiner, replace(tcfg, recovery="worker"), renderer) if pace else None
     read_ms = float(np.median([r["read_ms"] for r in rows]))
     lat = [r["latency_ms"] for r in rows]
     cpu = [r["cpu_ms"] for r in rows]
@@ -195,5 +237,6 @@ def run(args, refiner, tcfg) -> dict:
                                                for r in per[nm]["offline"]["recoveries"]],
             "others_tracking_throughout": all(per[nm]["not_tracking_frames"] == 0 for nm in others),
             "others_tracking_throughout_offline": all(offline[nm]["not_tracking_frames"] == 0 for nm in others),
+            "recovery_sharing": sharing,
             "recording": {"path": str(rec), "frames": n_frames, "objects": names,
                           "full_occlusion": {nm: meta["objects"][nm]["full_occlusion"] for nm in names}}}

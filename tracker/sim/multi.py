@@ -30,7 +30,7 @@ from devices.frame import Frame
 from devices.recorder import Recorder
 from tracker.geometry import make_T, rotvec_to_mat
 from tracker.sim.synthetic import (SIM_VERSION, SimSpec, _backdrop, _fresh_part_dir, _light_at, _unit_rays,
-                                   _working_layer, cache_dir, composite, object_mesh, relight)
+                                   _working_layer, cache_dir, cached, composite, object_mesh, relight)
 from tracker.stage.render import Renderer
 
 log = logging.getLogger(__name__)
@@ -229,11 +229,11 @@ def resolve(text: str, root: str | Path | None = None) -> Path:
     """The recording for a multi-object spec: generated on first use, reused afterwards."""
     spec = MultiSpec.parse(text)
     out = Path(root or cache_dir()) / f"multi-{spec.key()}"
-    meta = out / "meta.json"
-    if meta.is_file() and json.loads(meta.read_text()).get("complete"):
-        return out
-    log.info("generating multi-object recording %s (%d frames) -> %s", text, spec.base.frames, out)
-    return generate(spec, out)
+
+    def make():
+        log.info("generating multi-object recording %s (%d frames) -> %s", text, spec.base.frames, out)
+        return generate(spec, out)
+    return cached(out, make)
 
 
 def load_models(rec: str | Path) -> dict:

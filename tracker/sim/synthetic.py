@@ -738,15 +738,23 @@ def cache_dir() -> Path:
     return Path(os.environ.get("ANY6D_CACHE", Path.home() / ".cache" / "any6d")) / "synthetic"
 
 
+def cached(out: Path, make) -> Path:
+    """The complete recording at out, or make() writing it there first."""
+    meta = out / "meta.json"
+    if meta.is_file() and json.loads(meta.read_text()).get("complete"):
+        return out
+    return make()
+
+
 def resolve(text: str, root: str | Path | None = None) -> Path:
     """The recording for a synthetic spec: generated on first use, reused afterwards."""
     spec = SimSpec.parse(text)
     out = Path(root or cache_dir()) / f"{spec.profile}-{spec.key()}"
-    meta = out / "meta.json"
-    if meta.is_file() and json.loads(meta.read_text()).get("complete"):
-        return out
-    log.info("generating synthetic recording %s (%d frames) -> %s", text or "demo", spec.frames, out)
-    return generate(spec, out)
+
+    def make():
+        log.info("generating synthetic recording %s (%d frames) -> %s", text or "demo", spec.frames, out)
+        return generate(spec, out)
+    return cached(out, make)
 
 
 def open_source(spec: str, **options):

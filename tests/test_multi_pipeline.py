@@ -149,6 +149,13 @@ def test_two_objects_end_to_end_over_zenoh(two_objects, tmp_path):
     assert len(rows) == len(tracking) and {r.obj_id for r in rows} == {5, 3}
     # each model was saved on its own
     assert (out / "model" / "box_5" / "model.json").is_file() and (out / "model" / "blob_3" / "model.json").is_file()
+    # the saved registrations start a second run of both objects, with no registration
+    again = P.Pipeline(P.PipelineConfig(
+        source=f"replay:{rec}", save_model=None, progress=False, max_frames=4, tracker=TrackerConfig(use_refiner=False),
+        objects=tuple(P.ObjectSpec(n, model=str(out / "model" / n)) for n in ("box_5", "blob_3")),
+        sinks=P.SinkConfig(pose_log=str(tmp_path / "again.jsonl"), video=None, zenoh=False))).run()
+    assert again.frames == 4 and again.register_failures == 0 and again.register_s is None
+    assert [p.object_name for p in read_pose_log(tmp_path / "again.jsonl")] == ["box_5", "blob_3"] * 4
     # the run's own per-object scores, and `any6d eval` on its log: per-object ADD / ADD-S AUC
     s = P.summary(st)
     assert set(s["per_object"]) == {"box_5", "blob_3"}

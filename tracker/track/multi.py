@@ -102,12 +102,15 @@ class MultiTracker:
 
     def _occluders(self, frame: Frame) -> dict[str, np.ndarray | None]:
         t = time.perf_counter()
-        trs = list(self.trackers.values())
+        live = [n for n, tr in self.trackers.items() if tr.T is not None]   # not INIT: tracking or searching
+        if len(live) < 2:
+            return {}
+        trs = [self.trackers[n] for n in live]
         poses = [tr.predict(frame.stamp_ns) for tr in trs]
         masks = occluder_masks(self._renderer, [tr.model for tr in trs], poses, frame.intrinsics.K,
                                (frame.height, frame.width))
         self._stats.occluders_ms += (time.perf_counter() - t) * 1e3
-        return dict(zip(self.trackers, masks))
+        return dict(zip(live, masks))
 
     def _clean(self, frame: Frame) -> Frame:
         depth = frame.depth

@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from tracker.geometry import make_T, rotvec_to_mat
+from tracker.stage.occlusion import known_occluded
 
 log = logging.getLogger(__name__)
 
@@ -186,7 +187,8 @@ def colour_regions(rgb: np.ndarray, depth: np.ndarray, app: Appearance, obj_px: 
     model = app.hist * (img_hist.sum() / max(float(app.hist.sum()), 1e-9))
     ratio = (np.minimum(model / np.maximum(img_hist, 1e-9), 1.0) * 255).astype(np.float32)
     bp = cv2.calcBackProject([hsv], [0, 1], ratio, [0, 180, 0, 256], 1).astype(np.float32)
-    bp[depth[::step, ::step] <= 0] = 0
+    d = depth[::step, ::step]
+    bp[(d <= 0) | known_occluded(d)] = 0   # no depth, or another tracked object there
     k = max(3, int(obj_px / step * 0.6)) | 1
     blur = cv2.boxFilter(bp, -1, (k, k))
     out = []
@@ -253,7 +255,7 @@ def hypothesis_centres(job: Job, diameter: float, radius: float, app: Appearance
         for u, v, _ in colour_regions(job.rgb, job.depth, app, obj_px):
             ui, vi = int(round(u)), int(round(v))
             win = job.depth[max(vi - 4, 0):vi + 5, max(ui - 4, 0):ui + 5]
-            win = win[win > 0]
+            win = win[(win > 0) & ~known_occluded(win)]
             if len(win):
                 coloured.append(_ray_point(K, u, v, float(np.median(win)) + radius * 0.5))
     for u, v, z in depth_segments(job.depth, K, diameter, seed=job.round):

@@ -186,9 +186,9 @@ class Tracker:
         has_nan = not np.isfinite(depth).all()
         if has_nan:
             depth = np.where(np.isfinite(depth), depth, 0).astype(np.float32)
-        if occluders is not None:
-            depth = mark_occluders(depth, occluders)
         empty = not (depth > 0).any()
+        if occluders is not None and not empty:
+            depth = mark_occluders(depth, occluders)
         if has_nan or empty:  # counted here once; the pipeline reports the count
             self.stats.bad_frames += 1
         if self.T is None:

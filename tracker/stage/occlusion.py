@@ -5,7 +5,8 @@ covers in front of it. `occluder_masks` renders every object once per frame on a
 them by rendered depth; `mark_occluders` writes the result into the object's view of the depth as a
 sentinel just in front of the camera (KNOWN_OCCLUDER_M), so every stage treats those pixels as what they
 are, something in front: no correspondence, no contour edge, neither consistent nor contradicting in the
-score, which (`known_occluded`) also leaves them out of the silhouette it expects to see.
+score, which (`known_occluded`, `expected_px`) also leaves them out of the silhouette it expects to see,
+down to 40% of it: a pose more than 60% hidden has that much less evidence.
 """
 from __future__ import annotations
 
@@ -17,11 +18,21 @@ from tracker.stage.render import window_K
 
 KNOWN_OCCLUDER_M = 1e-3   # no depth sensor reports 1 mm: the value cannot be a measurement
 _BELOW_M = 2e-3
+MIN_EXPECTED = 0.4
 
 
 def known_occluded(depth: np.ndarray) -> np.ndarray:
     """Where a depth image (or samples of one) carries the known-occluder sentinel."""
     return (depth > 0) & (depth < _BELOW_M)
+
+
+def expected_px(rendered: np.ndarray, hidden: np.ndarray) -> int:
+    """How many of a pose's rendered pixels (or points) a score expects to see: those no known occluder
+    hides, but never fewer than MIN_EXPECTED of all, so that a pose mostly behind another object cannot
+    score high on the few points left of it."""
+    n = int(rendered.sum())
+    k = int((rendered & hidden).sum())
+    return max(n - k, int(np.ceil(MIN_EXPECTED * n))) if k else n
 
 
 def mark_occluders(depth: np.ndarray, occluders: np.ndarray) -> np.ndarray:

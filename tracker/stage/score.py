@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from tracker.stage.crop import crop_observed, render_crops
-from tracker.stage.occlusion import known_occluded
+from tracker.stage.occlusion import expected_px, known_occluded
 from tracker.stage.render import Renderer, default_renderer
 from tracker.stage.twins import TwinConfig, appearance_crop
 
@@ -76,7 +76,7 @@ def _obs_normals(xyz: np.ndarray) -> np.ndarray:
 
 def _score_one(r_depth, r_nrm, r_rgb, r_mask, o_xyz, o_rgb, o_valid, tau, cfg: ScoreConfig) -> Score:
     d_obs = o_xyz[..., 2]
-    n_ren = int((r_mask & ~known_occluded(d_obs)).sum())   # what another tracked object hides is not expected
+    n_ren = expected_px(r_mask, known_occluded(d_obs))   # what another tracked object hides is not expected
     if n_ren < 10:
         return Score(0.0, 0.0, 0.0, 0.0, 0.0, n_ren, 0)
     both = r_mask & o_valid

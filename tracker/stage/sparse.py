@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from tracker.stage.occlusion import known_occluded
+from tracker.stage.occlusion import expected_px, known_occluded
 from tracker.stage.render import Renderer, default_renderer
 
 _GREY = np.array([0.299, 0.587, 0.114])
@@ -422,7 +422,7 @@ def sparse_score(model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np
     inside = (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1) & (p[:, 2] > 0)
     d, ok = _lookup(depth, u, v)
     d = d.astype(np.float64)
-    n_ren = int((inside & ~known_occluded(d)).sum())   # what another tracked object hides is not expected
+    n_ren = expected_px(inside, known_occluded(d))   # what another tracked object hides is not expected
     zero = SparseScore(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, n_ren, 0)
     if n_ren < 10 or t[2] <= 0:
         return zero

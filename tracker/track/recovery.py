@@ -205,6 +205,7 @@ def depth_segments(depth: np.ndarray, K: np.ndarray, diameter: float, seed: int,
     """(u, v, z) of object-sized depth segments, on a subsampled image (support plane removed)."""
     from tracker.register.masks import MaskError, _surface_without_plane
     d = np.ascontiguousarray(depth[::step, ::step])
+    d[known_occluded(d)] = 0   # another tracked object: neither a segment nor support plane
     Ks = K.copy()
     Ks[:2] /= step
     h, w = d.shape

@@ -166,3 +166,22 @@ def test_recorder_writes_per_object_masks_as_labels(tmp_path, small_intr):
     for f in frames:
         assert np.array_equal(f.extras["masks"]["x"], m1) and np.array_equal(f.extras["masks"]["y"], m2)
         assert np.array_equal(f.mask, m1 | m2) and set(f.gt) == {"x", "y"}
+
+
+def test_a_lost_object_searches_on_the_worker_while_the_others_track(crossing):
+    import threading
+    models = load_models(crossing)
+    names = list(models)
+    with open_source(f"replay:{crossing}:0:20") as src:
+        frames = list(src)
+    with MultiTracker.build(models, _refiner(), TrackerConfig(recovery="worker")) as mt:
+        for nm in names:
+            T = frames[0].gt[nm].copy()
+            T[:3, 3] += [0.3, 0.0, 0.0] if nm == "005_tomato_soup_can" else 0.0   # wrong: it goes LOST
+            mt.init(nm, T, frames[0].stamp_ns)
+        states = [mt.step(f) for f in frames[1:]]
+        assert states[2]["005_tomato_soup_can"].state == TrackState.LOST
+        assert all(s[nm].state == TrackState.TRACKING for s in states for nm in ("003_cracker_box",
+                                                                                "006_mustard_bottle"))
+        assert any(t.name.startswith("any6d-recovery") for t in threading.enumerate())
+    assert not any(t.name.startswith("any6d-recovery") and t.is_alive() for t in threading.enumerate())

@@ -29,9 +29,17 @@ def add_arguments(p) -> None:
     p.add_argument("--no-gt-init", action="store_true", help="skip the GT-initialised case")
     p.add_argument("--model-free", type=int, default=3, metavar="N",
                    help="model-free (depth + fusion) against cad: on N turntable sequences (0: skip)")
-    p.add_argument("--objects-per-frame", type=int, default=1, metavar="N",
+    p.add_argument("--objects-per-frame", type=_objects_per_frame, default=1, metavar="N",
                    help="N (2-4) objects crossing each other on one camera, together and each alone, instead of "
                    "the single-object cases (tracker/bench/_multi.py)")
+
+
+def _objects_per_frame(text: str) -> int:
+    import argparse
+    n = int(text) if text.isdigit() else 0
+    if not 1 <= n <= 4:
+        raise argparse.ArgumentTypeError(f"objects per frame must be 1 to 4, not {text!r}")
+    return n
 
 
 def spec_for(name: str, frames: int, seed: int, extra: str = "") -> str:
@@ -266,9 +274,14 @@ def run(args) -> int:
     dense = replace(tcfg, polish="dense", score="dense")
     pace = not args.no_pace
     if args.objects_per_frame > 1:
+        import sys
         from tracker.bench._multi import config as multi_config, run as multi
-        emit("track", dict(multi_config(args), threads=pinned, refiner=refiner is not None),
-             multi(args, refiner, tcfg), args.json_path)
+        try:
+            results = multi(args, refiner, tcfg)
+        except ValueError as e:   # a spec the multi-object simulator refuses (too few frames, --sim keys)
+            print(f"any6d bench track: {e}", file=sys.stderr)
+            return 2
+        emit("track", dict(multi_config(args), threads=pinned, refiner=refiner is not None), results, args.json_path)
         return 0
     recs = [resolve(spec_for(name, args.frames, seed=100 + i, extra=args.sim))
             for i, name in enumerate(OBJECTS[: args.objects])]

@@ -13,7 +13,8 @@ Interface (what the pipeline and the bench call):
 Each object keeps its own INIT / TRACKING / LOST state and recovery; their recovery workers share
 `recovery_slots` searches at a time (default 1: on 2 cores, several LOST objects take turns instead of
 oversubscribing them, and the frame loop keeps its core). One lost object never stalls the others: its
-frame step only hands the frame to its worker.
+frame step only hands the frame to its worker (with `recovery: wait`, for offline evaluation, each LOST
+object's search runs in the step, as it does for one object).
 
 Objects hide each other: before the objects step, every TRACKING object is rendered once at its predicted
 pose on a coarse grid (tracker/stage/occlusion.py); each object steps with the pixels where another one is

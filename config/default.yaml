@@ -3,12 +3,12 @@
 # `any6d run --config config/default.yaml [flags]`; flags override these values.
 source: "synthetic:demo"          # oak | oak:config/oak-d.yaml | replay:PATH | synthetic:SPEC
 realtime: false                   # true: pace replay by stamps and drop stale frames like a camera
-object: demo_bottle
+object: null                      # default: the shape's file name, or the recording's name for shape: depth
 shape: null                       # mesh:PATH | cad:PATH | depth; `any6d demo` supplies a mesh: shape
 mask: recording                   # PATH | recording (use the source's anchor mask); or set bbox / click
 bbox: null                        # [x0, y0, x1, y1]
 click: null                       # [x, y]
-refiner_model: null               # default: models/refiner.onnx
+refiner_model: null               # default: the shipped models/refiner.onnx
 threads: 0                        # 0 = all cores
 max_frames: null
 save_model: out/model

@@ -1,5 +1,4 @@
 """`any6d eval` end to end on a native recording the test writes, with an injected analytic depth renderer."""
-import argparse
 import json
 
 import cv2
@@ -8,7 +7,8 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from tracker.eval import cli
+from tracker.cli import main
+from tracker.eval import report
 from tracker.eval import datasets as D
 
 W, H = 80, 60
@@ -74,18 +74,18 @@ def test_evaluate_with_injected_renderer_writes_report_and_plots(recording, tmp_
     rec, log = recording
     gt = D.load_ground_truth(rec)
     assert "box" in gt.objects and gt.objects["box"].mesh is not None
-    res = cli.evaluate(gt, D.load_estimates(log), render_depth=box_depth)
+    res = report.evaluate(gt, D.load_estimates(log), render_depth=box_depth)
     assert res.vsd_available
     o = res.objects["box"]
     assert o["n"] == 12 and o["missing"] == 1
     assert 0 < o["ar_vsd"] <= 100 and 0 < o["adds_auc"] <= 100 and 0 < o["ar"] <= 100
     # The perfect-pose control: VSD error 0 where the estimate equals the ground truth.
     perfect = [D.Estimate((None, i), "box", T) for i, T in enumerate(_poses())]
-    res0 = cli.evaluate(gt, perfect, render_depth=box_depth, auc="trapezoid")
+    res0 = report.evaluate(gt, perfect, render_depth=box_depth, auc="trapezoid")
     assert res0.objects["box"]["ar_vsd"] == pytest.approx(100.0)
     assert res0.objects["box"]["add_auc"] == pytest.approx(100.0)
     out = tmp_path / "report"
-    files = cli.write_report(res, out, "test run", str(log), str(rec))
+    files = report.write_report(res, out, "test run", str(log), str(rec))
     names = {p.name for p in files}
     assert {"report.md", "per_instance.csv", "summary.json", "recall_add.png", "recall_adds.png",
             "errors_box.png"} <= names
@@ -102,12 +102,9 @@ def test_evaluate_with_injected_renderer_writes_report_and_plots(recording, tmp_
 
 def test_cli_run_without_renderer_notes_missing_vsd(recording, tmp_path, capsys):
     rec, log = recording
-    p = argparse.ArgumentParser()
-    cli.add_arguments(p)
     out = tmp_path / "o"
-    args = p.parse_args(["--run", str(log), "--gt", str(rec), "--out", str(out), "--vsd", "off",
-                         "--lost-as-missing"])
-    assert cli.run(args) == 0
+    assert main(["eval", "--run", str(log), "--gt", str(rec), "--out", str(out), "--vsd", "off",
+                 "--lost-as-missing"]) == 0
     text = capsys.readouterr().out
     assert "VSD skipped" in text and "| box |" in text
     summary = json.loads((out / "summary.json").read_text())
@@ -117,8 +114,6 @@ def test_cli_run_without_renderer_notes_missing_vsd(recording, tmp_path, capsys)
 
 
 def test_cli_reports_bad_input(tmp_path, capsys):
-    p = argparse.ArgumentParser()
-    cli.add_arguments(p)
-    args = p.parse_args(["--run", str(tmp_path / "none.jsonl"), "--gt", str(tmp_path)])
-    assert cli.run(args) == 2
-    assert "any6d eval:" in capsys.readouterr().out
+    assert main(["eval", "--run", str(tmp_path / "none.jsonl"), "--gt", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "any6d eval:" in err and "Traceback" not in err

@@ -108,14 +108,19 @@ def test_seconds_limit_on_a_paced_replay(native, tmp_path):
     assert 2 <= len(read_all(out)) <= 30
 
 
-def test_errors_are_named(native, tmp_path, caplog):
-    assert main(["record", "--source", f"replay:{tmp_path / 'nowhere'}", "--out", str(tmp_path / "o")]) == 1
-    assert "recording not found" in caplog.text
-    assert main(["record", "--source", "webcam:0", "--out", str(tmp_path / "o")]) == 1
-    assert "unknown source spec 'webcam:0'" in caplog.text
+def test_errors_are_one_line_with_status_2(native, tmp_path, capsys):
+    def err_line():
+        err = capsys.readouterr().err
+        lines = [ln for ln in err.splitlines() if ln.startswith("any6d record: ")]
+        assert len(lines) == 1 and "Traceback" not in err
+        return lines[0]
+    assert main(["record", "--source", f"replay:{tmp_path / 'nowhere'}", "--out", str(tmp_path / "o")]) == 2
+    assert "recording not found" in err_line()
+    assert main(["record", "--source", "webcam:0", "--out", str(tmp_path / "o")]) == 2
+    assert "unknown source spec 'webcam:0'" in err_line()
     src = native(2)
-    assert main(["record", "--source", f"replay:{src}", "--out", str(src)]) == 1
-    assert "not empty" in caplog.text
+    assert main(["record", "--source", f"replay:{src}", "--out", str(src)]) == 2
+    assert "not empty" in err_line()
     out = tmp_path / "again"
     out.mkdir()
     (out / "old.txt").write_text("x")

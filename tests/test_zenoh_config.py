@@ -6,9 +6,9 @@ from pathlib import Path
 import pytest
 
 from tracker.bench.zenoh import free_port
-from tracker.wire.zenoh_config import (ROUTER_YAML, ZenohConfigError, ZenohSessionError, ZenohSettings,
-                                  add_zenoh_arguments, build_config, close_session, open_session,
-                                  settings_from_args)
+from tracker.cli.options import add_zenoh_arguments, zenoh_settings as settings_from_args
+from tracker.wire.zenoh_config import (ROUTER_YAML, ZenohConfigError, ZenohSessionError, ZenohSettings, build_config,
+                                       close_session, open_session)
 
 
 def _get(cfg, key):

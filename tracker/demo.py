@@ -1,4 +1,4 @@
-"""`make demo` / `any6d demo`: the whole pipeline on the embedded default, no camera, no downloads.
+"""The demo behind `make demo` / `any6d demo`: the whole pipeline on the embedded default, no camera, no downloads.
 
 It generates a synthetic recording (first run only; cached), makes an "image-to-3D"-like shape from the
 object's mesh (unknown scale, random frame, noisy vertices), registers it on the first frame, tracks the
@@ -17,13 +17,6 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 
-def add_arguments(p) -> None:
-    p.add_argument("--config", default="config/default.yaml")
-    p.add_argument("--out", default="out")
-    p.add_argument("--spec", default="demo", help="synthetic SPEC of the demo recording")
-    p.add_argument("--no-zenoh", action="store_true")
-
-
 def damaged_shape(mesh_path: Path, out: Path, seed: int = 0) -> Path:
     """The object mesh as an image-to-3D model would give it: arbitrary scale and frame, noisy surface."""
     import trimesh
@@ -40,17 +33,18 @@ def damaged_shape(mesh_path: Path, out: Path, seed: int = 0) -> Path:
     return out
 
 
-def run(args) -> int:
+def demo(config: str | Path, out: str | Path = "out", spec: str = "demo", zenoh: bool = True) -> int:
+    """Run the demo with the pipeline `config`; outputs go under `out`. 0 when poses came out."""
     from tracker.pipeline import Pipeline, load_config, summary
     from tracker.sim.synthetic import resolve
-    out = Path(args.out)
-    rec = resolve(args.spec)
+    out = Path(out)
+    rec = resolve(spec)
     meta = json.loads((rec / "meta.json").read_text())
     obj = next(iter(meta["objects"]))
     shape = damaged_shape(rec / "object.glb", out / "demo_shape_image_to_3d.glb")
-    cfg = load_config(args.config if Path(args.config).is_file() else None)
+    cfg = load_config(config)
     sinks = replace(cfg.sinks, pose_log=str(out / "poses.jsonl"), video=str(out / "overlay.mp4"),
-                    zenoh=cfg.sinks.zenoh and not args.no_zenoh)
+                    zenoh=cfg.sinks.zenoh and zenoh)
     cfg = replace(cfg, source=f"replay:{rec}", shape=f"mesh:{shape}", mask="recording", object=obj,
                   save_model=str(out / "model"), sinks=sinks)
     print(f"demo: recording {rec} ({meta['frame_count']} frames), shape {shape}, outputs in {out}/")

@@ -7,21 +7,19 @@ the stream goes on.
 """
 from __future__ import annotations
 
-import argparse
-import json
 import logging
 import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from devices import SourceError
+from tracker import config
 from tracker.register.anchor import RegisterConfig, RegistrationError, UnitError, register
 from tracker.model.fusion import FusionConfig, ModelFusion
 from tracker.model.object_model import ObjectModel
@@ -71,30 +69,9 @@ class PipelineConfig:
     sinks: SinkConfig = SinkConfig()
 
 
-def _dc(cls, d: dict | None, where: str):
-    d = dict(d or {})
-    names = {f.name: f for f in fields(cls)}
-    bad = set(d) - set(names)
-    if bad:
-        raise ValueError(f"{where}: unknown keys {sorted(bad)}")
-    for k, v in list(d.items()):
-        if isinstance(v, list):
-            d[k] = tuple(v)
-    return cls(**d)
-
-
 def load_config(path: str | Path | None, overrides: dict[str, Any] | None = None) -> PipelineConfig:
-    raw = yaml.safe_load(Path(path).read_text()) if path else {}
-    raw = raw or {}
-    for k, v in (overrides or {}).items():
-        if v is not None:
-            raw[k] = v
-    tracker = _dc(TrackerConfig, raw.pop("tracker", None), "tracker")
-    reg = _dc(RegisterConfig, raw.pop("register", None), "register")
-    fusion = _dc(FusionConfig, raw.pop("fusion", None), "fusion")
-    sinks = _dc(SinkConfig, raw.pop("sinks", None), "sinks")
-    cfg = _dc(PipelineConfig, raw, "config")
-    return replace(cfg, tracker=tracker, register=reg, fusion=fusion, sinks=sinks)
+    """The run's config from a YAML file (None: the defaults); unknown keys are a ConfigError."""
+    return config.load(PipelineConfig, path, overrides)
 
 
 @dataclass
@@ -452,76 +429,3 @@ def summary(st: RunStats) -> dict:
         out["adds_auc"] = round(float(auc_ycbv(np.asarray(st.adds_m))), 2)
         out["add_mm_median"] = round(float(np.median(st.add_m)) * 1000, 2)
     return out
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default="config/default.yaml", help="YAML config (command-line flags override it)")
-    p.add_argument("--source", help="oak | oak:CONFIG | replay:PATH | rosbag:PATH[?rgb=&depth=&info=] | synthetic:SPEC")
-    p.add_argument("--object", help="object name used in poses and topics")
-    p.add_argument("--model", help="a registered model directory (skips registration)")
-    p.add_argument("--shape", help="mesh:PATH | cad:PATH | depth (register on the first frame)")
-    g = p.add_mutually_exclusive_group()
-    g.add_argument("--mask", help="anchor mask PNG, or 'recording' to use the source's mask")
-    g.add_argument("--bbox", help="anchor box x0,y0,x1,y1 (pixels)")
-    g.add_argument("--click", help="anchor pixel x,y on the object")
-    p.add_argument("--realtime", action="store_true", default=None, help="pace replay by its stamps, dropping stale frames")
-    p.add_argument("--max-frames", type=int)
-    p.add_argument("--out", help="directory for the pose log, overlay video and model (overrides the sinks' paths)")
-    p.add_argument("--no-zenoh", action="store_true")
-    p.add_argument("--no-video", action="store_true")
-    p.add_argument("--bop-csv", help="also write BOP results CSV here")
-    p.add_argument("--tum", help="also write a TUM trajectory here")
-    p.add_argument("--no-progress", action="store_true")
-    from tracker.wire.zenoh_config import add_zenoh_arguments
-    add_zenoh_arguments(p, short="mel")  # -c is not taken: --config is the pipeline's YAML
-
-
-def config_from_args(args) -> PipelineConfig:
-    ov: dict[str, Any] = {"source": args.source, "object": args.object, "model": args.model, "shape": args.shape,
-                          "mask": args.mask, "realtime": args.realtime, "max_frames": args.max_frames}
-    if args.bbox:
-        ov["bbox"] = tuple(int(v) for v in args.bbox.split(","))
-        ov["mask"] = None
-    if args.click:
-        ov["click"] = tuple(int(v) for v in args.click.split(","))
-        ov["mask"] = None
-    cfg = load_config(args.config if args.config and Path(args.config).is_file() else None, ov)
-    sinks = cfg.sinks
-    if getattr(args, "out", None):
-        o = Path(args.out)
-        sinks = replace(sinks, pose_log=str(o / "poses.jsonl"), video=None if sinks.video is None else str(o / "overlay.mp4"))
-        cfg = replace(cfg, save_model=str(o / "model"))
-    if args.no_zenoh:
-        sinks = replace(sinks, zenoh=False)
-    if getattr(args, "mode", None) or getattr(args, "connect", None) or getattr(args, "listen", None) \
-            or getattr(args, "zenoh_config", None) or getattr(args, "zenoh_port", 7447) != 7447:
-        sinks = replace(sinks, zenoh_mode=args.mode or sinks.zenoh_mode,
-                        zenoh_connect=tuple(args.connect) or sinks.zenoh_connect,
-                        zenoh_listen=tuple(args.listen) or sinks.zenoh_listen,
-                        zenoh_config=args.zenoh_config or sinks.zenoh_config, zenoh_port=args.zenoh_port)
-    if args.no_video:
-        sinks = replace(sinks, video=None)
-    if args.bop_csv:
-        sinks = replace(sinks, bop_csv=args.bop_csv)
-    if args.tum:
-        sinks = replace(sinks, tum=args.tum)
-    return replace(cfg, sinks=sinks, progress=not args.no_progress)
-
-
-def run(args) -> int:
-    cfg = config_from_args(args)
-    if not cfg.model and not cfg.shape:
-        raise SystemExit("any6d run: give --model DIR, or --shape (with --mask/--bbox/--click) to register")
-    try:
-        st = Pipeline(cfg).run()
-    except SourceError as e:  # the source cannot be opened: a missing or unreadable recording, no camera
-        print(f"any6d run: {e}", file=sys.stderr)
-        return 2
-    except UnitError as e:
-        print(f"any6d run: UnitError: {e}", file=sys.stderr)
-        return 2
-    print(json.dumps(summary(st), indent=2))
-    if st.ended_early:
-        log.error("the stream ended early (%s)", st.ended_early)
-        return 1
-    return 0 if st.frames > 0 else 1

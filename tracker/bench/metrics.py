@@ -20,14 +20,6 @@ PUBLISHED = {"posecnn_rss2018": (53.7, 75.9), "posecnn_icp_rss2018": (79.3, 93.0
 TOLERANCE = 0.2
 
 
-def add_arguments(p) -> None:
-    p.add_argument("--ycbv-keyframes", required=True, metavar="PATH",
-                   help="folder with poses/<method>/SSSS_NNN_name.txt, points/ and ycbv_models_info.json")
-    p.add_argument("--methods", nargs="*", default=None, help="only these method folders (default: all)")
-    p.add_argument("--per-object", action="store_true", help="also report AUCs per object")
-    p.add_argument("--workers", type=int, default=-1, help="KD-tree query threads (default -1: all cores)")
-
-
 def score_method(gt: D.GroundTruth, estimates: list[D.Estimate], workers: int = 1) -> dict:
     """ADD and ADD-S errors of one method, pooled and per object, with their AUCs."""
     pairs, _ = D.match(gt, estimates)

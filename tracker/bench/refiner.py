@@ -12,17 +12,6 @@ import numpy as np
 from tracker.bench.common import emit, latency
 
 
-def add_arguments(p) -> None:
-    p.add_argument("--model", default=None, help="ONNX refiner (default models/refiner.onnx)")
-    p.add_argument("--cases", type=int, default=8, help="cases per object")
-    p.add_argument("--objects", type=int, default=12, help="held-out YCB objects (plus 3 unseen procedural)")
-    p.add_argument("--iters", type=int, default=3, help="refiner iterations in the stage")
-    p.add_argument("--lmo", default=None, help="path of the real LM-O frame (../shared/data/real/lmo_scene2_frame3)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--sensor", choices=("real", "easy"), default="real",
-                   help="sensor model of the scenes: the realistic one (default) or the easy simulator's")
-
-
 def _errors(T, T_gt):
     from tracker.geometry import rotation_error_deg
     return rotation_error_deg(T[:3, :3], T_gt[:3, :3]), float(np.linalg.norm(T[:3, 3] - T_gt[:3, 3]) * 1000)

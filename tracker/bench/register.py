@@ -15,22 +15,6 @@ from scipy.spatial import cKDTree
 from tracker.bench.common import emit
 
 
-def add_arguments(p) -> None:
-    p.add_argument("--objects", type=int, default=8, help="held-out YCB meshes (plus 2 unseen procedural)")
-    p.add_argument("--cases", type=int, default=2, help="anchors per object")
-    p.add_argument("--pairs", type=int, default=2, help="relative-pose pairs per object")
-    p.add_argument("--dexycb", default=None, help="../shared/data/real/dexycb_mustard")
-    p.add_argument("--twins", type=int, default=24, help="anchors in the twins case (0 skips it)")
-    p.add_argument("--only", default=None,
-                   help="comma list of cases to run: synthetic (with ablations and relative), twins, real")
-    p.add_argument("--ycbv-frame", default=None, help="../shared/data/real/ycbv_frame2 (object 9, textured mesh)")
-    p.add_argument("--ycbv-mesh", default=None, help="textured mesh of object 9 in cm (default: "
-                   "FRAME/../../meshes/ycb_textured/010_potted_meat_can/textured.obj)")
-    p.add_argument("--lmo", default=None, help="../shared/data/real/lmo_scene2_frame3 (cad: per object)")
-    p.add_argument("--with-refiner", action="store_true", help="put the ONNX refiner in the stage (off by default)")
-    p.add_argument("--seed", type=int, default=0)
-
-
 def damage(mesh: trimesh.Trimesh, rng: np.random.Generator):
     """O_N as image-to-3D gives it: random frame, +-10% per-axis stretch, smoothing, vertex noise, [-1, 1].
 

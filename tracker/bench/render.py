@@ -10,12 +10,6 @@ from tracker.bench.common import emit, latency
 from tracker.geometry import look_at, make_T
 
 
-def add_arguments(p) -> None:
-    p.add_argument("--repeats", type=int, default=50)
-    p.add_argument("--mesh", default="ycb:006_mustard_bottle", help="ycb:NAME or a mesh path")
-    p.add_argument("--backend", default="auto", choices=["auto", "embree", "raster"])
-
-
 def _mesh(spec: str):
     from tracker.model.meshes import apply_texture, random_texture, textured_ycb
     from tracker.model.object_model import load_mesh

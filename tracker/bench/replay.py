@@ -14,13 +14,6 @@ from tracker.bench.common import emit, latency
 TARGET_FPS = {"raw": 200.0, "compressed": 60.0}
 
 
-def add_arguments(p) -> None:
-    p.add_argument("--frames", type=int, default=60, help="distinct synthetic 640x480 frames (default 60)")
-    p.add_argument("--seconds", type=float, default=3.0, help="minimum timed replay per case (default 3)")
-    p.add_argument("--big-gb", type=float, default=1.0, help="size of the bag for the memory case (0 skips it)")
-    p.add_argument("--tmp", default=None, help="directory for the generated data (default: the system temp dir)")
-
-
 def _rss_mb() -> float:
     with open("/proc/self/statm") as f:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20

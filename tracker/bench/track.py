@@ -16,21 +16,6 @@ MODEL_FREE_OBJECTS = ("003_cracker_box", "004_sugar_box", "006_mustard_bottle")
 OBJECTS = ("003_cracker_box", "004_sugar_box", "005_tomato_soup_can", "006_mustard_bottle", "010_potted_meat_can")
 
 
-def add_arguments(p) -> None:
-    p.add_argument("--frames", type=int, default=300)
-    p.add_argument("--objects", type=int, default=len(OBJECTS))
-    p.add_argument("--soak", action="store_true", help="also run 10,000 looped frames through the pipeline")
-    p.add_argument("--soak-frames", type=int, default=10_000)
-    p.add_argument("--no-refiner", action="store_true", help="track without the ONNX refiner")
-    p.add_argument("--sim", default="", metavar="EXTRA",
-                   help="spec items appended to every sequence's synthetic spec, e.g. shadow=0 or difficulty=easy")
-    p.add_argument("--no-pace", action="store_true", help="feed frames as fast as the tracker takes them instead "
-                   "of at the recording's camera rate (the recovery worker then sees fewer frames)")
-    p.add_argument("--no-gt-init", action="store_true", help="skip the GT-initialised case")
-    p.add_argument("--model-free", type=int, default=3, metavar="N",
-                   help="model-free (depth + fusion) against cad: on N turntable sequences (0: skip)")
-
-
 def spec_for(name: str, frames: int, seed: int, extra: str = "") -> str:
     return (f"object=ycb:{name},frames={frames},profile=mixed,occluders=2,full_occlusion=30,seed={seed},"
             f"distance=0.6" + (f",{extra.strip(',')}" if extra.strip(",") else ""))

@@ -207,14 +207,6 @@ def stop_child(proc: subprocess.Popen, timeout: float = 15.0) -> tuple[int, dict
 
 # --- the bench -----------------------------------------------------------------------------------
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--seconds", type=float, default=60.0, help="duration of each rate case (default 60)")
-    p.add_argument("--block-seconds", type=float, default=10.0,
-                   help="duration of each slow/frozen/gone subscriber case (default 10)")
-    p.add_argument("--objects", type=int, default=5)
-    p.add_argument("--port", type=int, default=None, help="loopback port (default: a free one)")
-
-
 class _Child:
     def __init__(self, argv: list[str]):
         env = dict(os.environ)

@@ -21,6 +21,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from tracker.config import SpecError
 from tracker.geometry import backproject
 from tracker.model.object_model import _UNIT_SCALE, MeshError, check_mesh, detect_unit_scale, load_mesh
 
@@ -241,11 +242,11 @@ def parse_shape(spec: str, units: str | None = None) -> ShapeSource:
         path, at, u = arg.rpartition("@")
         if at and u in UNITS:
             if units and units != u:
-                raise ValueError(f"{spec}: unit @{u} disagrees with --units {units}")
+                raise SpecError(f"{spec}: unit @{u} disagrees with --units {units}")
             return CadShape(path, u)
         if units and units not in UNITS:
-            raise ValueError(f"unknown unit {units!r}: use m, cm, mm or auto")
+            raise SpecError(f"unknown unit {units!r}: use m, cm, mm or auto")
         return CadShape(arg, units or "auto")
     if kind == "depth":
         return DepthShape()
-    raise ValueError(f"unknown shape source {spec!r}: use mesh:PATH, cad:PATH[@m|cm|mm] or depth")
+    raise SpecError(f"unknown shape source {spec!r}: use mesh:PATH, cad:PATH[@m|cm|mm] or depth")

@@ -19,7 +19,6 @@ from the spec (0 = off): shadow, jitter, axial, smooth, holes, exposure, wb, vig
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import logging
@@ -32,6 +31,7 @@ import trimesh
 
 from devices.frame import Frame, Intrinsics
 from devices.recorder import Recorder
+from tracker.config import SpecError
 from tracker.geometry import make_T, rotvec_to_mat
 from tracker.stage.render import Renderer
 
@@ -97,22 +97,22 @@ class SimSpec:
             key, eq, val = part.partition("=")
             key = key.strip()
             if not eq or key not in types:
-                raise ValueError(f"synthetic spec: bad item {part!r}; keys are {', '.join(types)}")
+                raise SpecError(f"synthetic spec: bad item {part!r}; keys are {', '.join(types)}")
             t = str(types[key]).replace(" | None", "")
             try:
                 kw[key] = (val.lower() in ("1", "true", "yes")) if t == "bool" else \
                     int(float(val)) if t == "int" else float(val) if t == "float" else val
             except ValueError:
-                raise ValueError(f"synthetic spec: {key} needs a number, got {val!r}") from None
+                raise SpecError(f"synthetic spec: {key} needs a number, got {val!r}") from None
         spec = cls(**kw)
         if spec.profile not in PROFILES:
-            raise ValueError(f"synthetic spec: unknown profile {spec.profile!r}; use one of {PROFILES}")
+            raise SpecError(f"synthetic spec: unknown profile {spec.profile!r}; use one of {PROFILES}")
         if spec.difficulty not in DIFFICULTIES:
-            raise ValueError(f"synthetic spec: unknown difficulty {spec.difficulty!r}; use one of {DIFFICULTIES}")
+            raise SpecError(f"synthetic spec: unknown difficulty {spec.difficulty!r}; use one of {DIFFICULTIES}")
         if spec.difficulty == "easy" and any(getattr(spec, k) is not None for k in EFFECT_KEYS):
-            raise ValueError("synthetic spec: sensor/scene effects need difficulty=real")
+            raise SpecError("synthetic spec: sensor/scene effects need difficulty=real")
         if spec.frames < 1:
-            raise ValueError("synthetic spec: frames must be at least 1")
+            raise SpecError("synthetic spec: frames must be at least 1")
         return spec
 
     def key(self) -> str:
@@ -753,14 +753,3 @@ def open_source(spec: str, **options):
     """devices.open_source with the synthetic resolver injected."""
     from devices import open_source as _open
     return _open(spec, resolvers={"synthetic": resolve}, **options)
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("spec", help="synthetic SPEC, e.g. object=ycb:006_mustard_bottle,frames=300,profile=mixed")
-    p.add_argument("--out", required=True, help="recording directory to write")
-
-
-def run(args) -> int:
-    out = generate(SimSpec.parse(args.spec), args.out)
-    print(out)
-    return 0

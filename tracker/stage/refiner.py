@@ -16,11 +16,12 @@ from pathlib import Path
 
 import numpy as np
 
+from tracker.config import data_path
 from tracker.stage.crop import crop_observed, crop_windows, make_input
 from tracker.geometry import rotvec_to_mat
 from tracker.stage.render import Renderer, default_renderer
 
-MODELS_DIR = Path(os.environ.get("ANY6D_MODELS", Path(__file__).resolve().parents[2] / "models"))
+MODELS_DIR = Path(os.environ.get("ANY6D_MODELS", data_path("models")))
 DEFAULT_MODEL = MODELS_DIR / "refiner.onnx"
 
 

@@ -1,4 +1,4 @@
-"""`any6d subscribe`: watch live poses over Zenoh, one line per object with rate and latency, plus the
+"""Watch live poses (`any6d subscribe`) over Zenoh, one line per object with rate and latency, plus the
 trackers' liveliness, status and events.
 
     any6d subscribe                      # every tracker under any6d/* on this machine, live table
@@ -11,31 +11,27 @@ poses did not arrive in time).
 """
 from __future__ import annotations
 
-import argparse
 import collections
 import json
 import queue
 import sys
 import time
+from dataclasses import dataclass
 
-from tracker.wire.zenoh_config import ZenohConfigError, ZenohSessionError, add_zenoh_arguments, close_session, \
-    open_session, settings_from_args
+from tracker.wire.zenoh_config import ZenohSettings, close_session, open_session
 
 _WINDOW_S = 2.0
 _BLOCK_END = "=" * 40  # ends each table refresh when stdout is not a terminal
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--key", default="any6d/*", metavar="PREFIX",
-                   help="tracker prefix to watch, wildcards allowed (default: any6d/*, every tracker)")
-    out = p.add_mutually_exclusive_group()
-    out.add_argument("--json", dest="as_json", action="store_true", help="one JSON object per line")
-    out.add_argument("--table", dest="as_json", action="store_false", help="live table (default)")
-    p.add_argument("--count", type=int, default=None, help="stop after this many poses")
-    p.add_argument("--seconds", type=float, default=None, help="stop after this many seconds")
-    p.add_argument("--interval", type=float, default=0.5, help="table refresh period, seconds")
-    p.add_argument("--object", dest="objects", action="append", default=None, help="only this object (repeatable)")
-    add_zenoh_arguments(p)
+@dataclass(frozen=True)
+class WatchOptions:
+    key: str = "any6d/*"                  # tracker prefix, wildcards allowed
+    as_json: bool = False                 # one JSON object per line, else a live table
+    count: int | None = None              # stop after this many poses
+    seconds: float | None = None          # stop after this many seconds
+    interval: float = 0.5                 # table refresh period, seconds
+    objects: tuple[str, ...] | None = None  # only these objects
 
 
 class _ObjectStats:
@@ -100,15 +96,12 @@ def _table(stats: dict, alive: set, status: dict, events: collections.deque, now
     return "\n".join(lines)
 
 
-def run(args) -> int:
+def watch(settings: ZenohSettings, args: WatchOptions) -> int:
+    """Print poses, liveliness, status and events until the bounds in `args`; 1 when --count fell short."""
     from tracker.wire.client import PoseClient
     from tracker.sinks.zenoh import watch_key
 
-    try:
-        session = open_session(settings_from_args(args))
-    except (ZenohConfigError, ZenohSessionError) as e:
-        print(f"any6d subscribe: {e}", file=sys.stderr)
-        return 2
+    session = open_session(settings)
     as_json = bool(args.as_json)
     notes: queue.SimpleQueue = queue.SimpleQueue()  # (type, payload) from zenoh threads
     stats: dict[tuple[str, str], _ObjectStats] = {}

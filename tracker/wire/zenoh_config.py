@@ -11,16 +11,17 @@ simply the process that owns the port. For several machines use client mode to r
 """
 from __future__ import annotations
 
-import argparse
 import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from tracker.config import data_path
+
 DEFAULT_PORT = 7447
 MODES = ("peer", "client", "router")
-ROUTER_YAML = Path(__file__).resolve().parents[2] / "config" / "router.yaml"
+ROUTER_YAML = data_path("config", "router.yaml")
 
 # Ceiling on how long a DROP put may wait for room in a full transmit queue before dropping
 # (zenoh's default is 1000 us); the tracker's publish call must stay under 1 ms.
@@ -270,35 +271,3 @@ def close_session(session, timeout: float = 1.0) -> bool:
         log.warning("zenoh: session close: %s", _zenoh_message(errors[0]))
         return False
     return True
-
-
-def add_zenoh_arguments(parser: argparse.ArgumentParser, short: bool | str = True) -> argparse.ArgumentParser:
-    """Add the zenoh examples' flags: -m/--mode, -e/--connect, -l/--listen, -c/--config, plus
-    --zenoh-port. `short` picks which one-letter forms to add (True: all of "melc", False: none, or
-    e.g. "mel" for a command whose -c means something else); without "c" the long form is
-    --zenoh-config."""
-    letters = "melc" if short is True else (short or "")
-    g = parser.add_argument_group("zenoh")
-
-    def names(letter: str, long: str) -> list[str]:
-        return [f"-{letter}", long] if letter in letters else [long]
-
-    g.add_argument(*names("m", "--mode"), choices=MODES, default=None,
-                   help="zenoh mode (default: peer; client for a zenohd router)")
-    g.add_argument(*names("e", "--connect"), action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable)")
-    g.add_argument(*names("l", "--listen"), action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint to listen on (repeatable)")
-    g.add_argument(*names("c", "--config" if "c" in letters else "--zenoh-config"), dest="zenoh_config",
-                   default=None, metavar="FILE", help="zenoh config file (.yaml/.json5), e.g. config/router.yaml")
-    g.add_argument("--zenoh-port", type=int, default=DEFAULT_PORT, metavar="PORT",
-                   help=f"loopback rendezvous port for the default peer setup (default {DEFAULT_PORT})")
-    return parser
-
-
-def settings_from_args(args: argparse.Namespace) -> ZenohSettings:
-    return ZenohSettings(mode=getattr(args, "mode", None),
-                         connect=tuple(getattr(args, "connect", None) or ()),
-                         listen=tuple(getattr(args, "listen", None) or ()),
-                         config_file=getattr(args, "zenoh_config", None),
-                         port=int(getattr(args, "zenoh_port", DEFAULT_PORT) or DEFAULT_PORT))

@@ -1,29 +1,17 @@
-"""`any6d train refiner --config config/train_refiner.yaml`: shards -> training -> ONNX -> model card."""
+"""Train the refiner (`any6d train refiner --config ...`): shards -> training -> ONNX -> model card."""
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import os
 import platform
 import time
-from dataclasses import asdict, fields
+from dataclasses import asdict
 from pathlib import Path
 
-import yaml
+from tracker.config import ConfigError, from_mapping, read_yaml
 
 log = logging.getLogger(__name__)
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("what", choices=["refiner"])
-    p.add_argument("--config", default="config/train_refiner.yaml")
-    p.add_argument("--samples", type=int, help="override data.samples")
-    p.add_argument("--minutes", type=float, help="override train.max_minutes")
-    p.add_argument("--out", help="override out.model (the card goes beside it)")
-    p.add_argument("--resume", action="store_true", help="continue the run from its torch checkpoint (out.checkpoint)")
-    p.add_argument("--init", help="start from this model (.onnx, or a torch checkpoint .pt) instead of from scratch; "
-                   "overrides init in the config")
 
 
 def _fail(message: str) -> int:
@@ -33,15 +21,10 @@ def _fail(message: str) -> int:
     return 2
 
 
-def _build(cls, d: dict | None):
-    names = {f.name for f in fields(cls)}
-    unknown = set(d or {}) - names
-    if unknown:
-        raise SystemExit(_fail(f"train config: unknown keys for {cls.__name__}: {sorted(unknown)}"))
-    return cls(**(d or {}))
-
-
-def run(args) -> int:
+def train_refiner(config: str | Path, *, samples: int | None = None, minutes: float | None = None,
+                  out: str | None = None, resume: bool = False, init: str | None = None) -> int:
+    """Build the shards, train, export the ONNX model and write its card, as the YAML `config` says;
+    the keyword arguments override single keys (data.samples, train.max_minutes, out.model, init)."""
     try:
         import torch  # noqa: F401
     except ImportError:
@@ -51,23 +34,26 @@ def run(args) -> int:
     from tracker.learn.train import (NetConfig, RefinerNet, ShardData, ShardStream, TrainConfig, export_onnx, macs,
                                      train)
 
-    cfg = yaml.safe_load(Path(args.config).read_text())
+    cfg = read_yaml(config)
+    unknown = sorted(set(cfg) - {"data", "synth", "net", "train", "init", "out"})
+    if unknown:
+        raise ConfigError(f"{config}: unknown key '{unknown[0]}' (known: data, synth, net, train, init, out)")
     data_cfg = cfg.get("data", {})
-    synth = _build(SynthConfig, cfg.get("synth"))
-    net_cfg = _build(NetConfig, cfg.get("net"))
+    synth = from_mapping(SynthConfig, cfg.get("synth"), str(config), "synth.")
+    net_cfg = from_mapping(NetConfig, cfg.get("net"), str(config), "net.")
     tr = dict(cfg.get("train", {}))
-    if args.minutes is not None:
-        tr["max_minutes"] = args.minutes
-    tcfg = _build(TrainConfig, tr)
-    samples = args.samples or int(data_cfg.get("samples", 48000))
-    out = Path(args.out or cfg.get("out", {}).get("model", "models/refiner.onnx"))
+    if minutes is not None:
+        tr["max_minutes"] = minutes
+    tcfg = from_mapping(TrainConfig, tr, str(config), "train.")
+    samples = samples or int(data_cfg.get("samples", 48000))
+    out = Path(out or cfg.get("out", {}).get("model", "models/refiner.onnx"))
     if net_cfg.S != synth.S:
         raise SystemExit(_fail("train config: net.S and synth.S differ"))
-    init = args.init or cfg.get("init")
+    init = init or cfg.get("init")
     ckpt = Path(cfg.get("out", {}).get("checkpoint", ".cache/refiner_train.ckpt.pt"))
     if init and not Path(init).is_file():
         raise SystemExit(_fail(f"train: no model to start from at {init}"))
-    if args.resume and not ckpt.is_file():
+    if resume and not ckpt.is_file():
         raise SystemExit(_fail(f"train: --resume, but there is no checkpoint at {ckpt}"))
     t0 = time.time()
     paths = build_shards(data_cfg.get("dir", ".cache/refiner_data"), samples, int(data_cfg.get("shard_size", 1000)),
@@ -75,7 +61,7 @@ def run(args) -> int:
     synth_min = (time.time() - t0) / 60
     data = ShardStream(paths, tcfg.resident_shards) if tcfg.resident_shards else ShardData(paths)
     net = RefinerNet(net_cfg)
-    if init and not args.resume:  # a resumed run has the weights in its checkpoint
+    if init and not resume:  # a resumed run has the weights in its checkpoint
         init = Path(init)
         if init.suffix == ".onnx":
             from tracker.learn.train import load_onnx_weights
@@ -94,8 +80,8 @@ def run(args) -> int:
 
     def describe(curve, minutes, steps):
         return {"net": asdict(net_cfg), "synth": asdict(synth), "train": asdict(tcfg), "samples": len(data),
-                "init": str(init) if init else None, "config": args.config,
-                "time_bound": args.minutes is not None,
+                "init": str(init) if init else None, "config": str(config),
+                "time_bound": minutes is not None,
                 "synth_minutes": synth_min, "train_minutes": minutes, "steps": steps, "curve": curve,
                 "gmac": macs(net) / 1e9, "params": int(sum(p.numel() for p in net.parameters())),
                 "machine": {"cpus": os.cpu_count(), "arch": platform.machine(), "torch": torch.__version__,
@@ -106,7 +92,7 @@ def run(args) -> int:
         write_card(out.with_name("MODEL_CARD.md"), describe(curve, curve[-1]["minutes"], curve[-1]["step"]))
 
     try:
-        result = train(net, data, tcfg, curve_path, on_epoch=checkpoint, checkpoint=ckpt, resume=args.resume)
+        result = train(net, data, tcfg, curve_path, on_epoch=checkpoint, checkpoint=ckpt, resume=resume)
     except (FileNotFoundError, ValueError) as e:
         raise SystemExit(_fail(f"train: {e}")) from None
     export_onnx(net, out)

@@ -1,24 +1,16 @@
 """`any6d register`: one anchor frame + mask + shape source -> a saved, reloadable ObjectModel."""
 from __future__ import annotations
 
-import json
-import logging
+import argparse
 
-import numpy as np
+from tracker.cli.options import add_mask_arguments
 
-log = logging.getLogger(__name__)
-
-
-def add_mask_arguments(p) -> None:
-    g = p.add_mutually_exclusive_group()
-    g.add_argument("--mask", help="mask PNG, or 'recording' for the recording's own mask of that frame")
-    g.add_argument("--bbox", help="x0,y0,x1,y1: the object is the surface inside this box")
-    g.add_argument("--click", help="x,y: the object is the surface around this pixel")
+RECORDING = "RECORDING[:index] (native, BOP scene or frame, YCBInEOAT)"
 
 
-def add_arguments(p) -> None:
-    p.add_argument("--anchor", required=True, help="RECORDING[:index] (native, BOP scene or frame, YCBInEOAT)")
-    add_mask_arguments(p)
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--anchor", required=True, help=RECORDING)
+    add_mask_arguments(p, "for the recording's own mask of that frame")
     p.add_argument("--shape", required=True, help="mesh:PATH | cad:PATH[@m|cm|mm] | depth")
     p.add_argument("--units", choices=("m", "cm", "mm", "auto"), help="units of a cad: mesh (default: auto, "
                    "from its size; a size that disagrees with the observed object is an error naming the unit)")
@@ -43,13 +35,13 @@ def load_frame(spec: str):
     raise SourceError(f"{spec}: no frame {index}")
 
 
-def resolve_mask(args, frame) -> np.ndarray:
+def resolve_mask(args, frame):
+    """The anchor mask the --mask/--bbox/--click flags ask for, on `frame`."""
     from tracker.register.masks import MaskError, load_mask, mask_from_bbox, mask_from_click
-    K = frame.intrinsics.K
     if args.bbox:
-        return mask_from_bbox(frame.depth, K, tuple(int(v) for v in args.bbox.split(",")))
+        return mask_from_bbox(frame.depth, frame.intrinsics.K, args.bbox)
     if args.click:
-        return mask_from_click(frame.depth, K, tuple(int(v) for v in args.click.split(",")))
+        return mask_from_click(frame.depth, frame.intrinsics.K, args.click)
     if args.mask and args.mask != "recording":
         return load_mask(args.mask, frame.depth.shape)
     if frame.mask is None:
@@ -57,38 +49,34 @@ def resolve_mask(args, frame) -> np.ndarray:
     return frame.mask
 
 
-def _refiner(args):
-    if not getattr(args, "refiner", None):
+def refiner(path: str | None):
+    if not path:
         return None
     from tracker.stage.refiner import Refiner
-    return Refiner(args.refiner)
+    return Refiner(path)
 
 
-def pose_json(T: np.ndarray) -> dict:
+def pose_json(T) -> dict:
+    import numpy as np
     from tracker.geometry import mat_to_quat_xyzw
     return {"T": np.round(T, 6).tolist(), "position_m": np.round(T[:3, 3], 6).tolist(),
             "orientation_xyzw": np.round(mat_to_quat_xyzw(T[:3, :3]), 6).tolist()}
 
 
 def run(args) -> int:
-    import sys
+    import json
     from dataclasses import replace
-    from devices import SourceError
-    from tracker.register.anchor import RegisterConfig, RegistrationError, register
-    from tracker.register.masks import MaskError
+    import numpy as np
     from tracker.model.shape import parse_shape
-    try:
-        frame = load_frame(args.anchor)
-        mask = resolve_mask(args, frame)
-        ref = _refiner(args)
-        cfg = RegisterConfig(use_refiner=ref is not None)
-        if args.min_confidence is not None:
-            cfg = replace(cfg, min_confidence=args.min_confidence)
-        reg = register(frame.rgb, frame.depth, frame.intrinsics.K, mask, parse_shape(args.shape, args.units), ref,
-                       cfg, name=args.name, stamp_ns=frame.stamp_ns)
-    except (RegistrationError, MaskError, SourceError, ValueError) as e:
-        print(f"any6d register: {type(e).__name__}: {e} (no model written)", file=sys.stderr)
-        return 2
+    from tracker.register.anchor import RegisterConfig, register
+    frame = load_frame(args.anchor)
+    mask = resolve_mask(args, frame)
+    ref = refiner(args.refiner)
+    cfg = RegisterConfig(use_refiner=ref is not None)
+    if args.min_confidence is not None:
+        cfg = replace(cfg, min_confidence=args.min_confidence)
+    reg = register(frame.rgb, frame.depth, frame.intrinsics.K, mask, parse_shape(args.shape, args.units), ref,
+                   cfg, name=args.name, stamp_ns=frame.stamp_ns)
     reg.model.save(args.out)
     if args.overlay:
         from tracker.sinks.overlay import write_overlay_png

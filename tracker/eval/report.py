@@ -1,4 +1,4 @@
-"""`any6d eval --run POSES --gt DATASET`: score a pose log against ground truth.
+"""Score a pose log against ground truth (`any6d eval --run POSES --gt DATASET`).
 
 Writes report.md (a table per object and the mean: ADD-S, ADD, AR, MSSD, MSPD, VSD), per_instance.csv,
 summary.json and PNG plots (recall vs threshold; per-frame error over time for tracking runs) into --out.
@@ -26,26 +26,6 @@ log = logging.getLogger(__name__)
 
 RenderDepth = Callable[[Any, np.ndarray, np.ndarray, int, int], np.ndarray]
 AUC_FUNCS = {"vocap": M.auc_vocap, "trapezoid": M.auc_trapezoid}
-
-
-def add_arguments(p) -> None:
-    p.add_argument("--run", required=True, metavar="POSES",
-                   help="pose log (.jsonl), BOP results (.csv) or YCB-Video txt (file or folder)")
-    p.add_argument("--gt", required=True, metavar="DATASET",
-                   help="native recording (gt.jsonl), BOP dataset/scene, YCBInEOAT sequence or YCB-Video keyframes")
-    p.add_argument("--models", default=None, help="object meshes when the ground truth has none (file or folder)")
-    p.add_argument("--out", default=None, help="output folder (default out/eval/<run name>)")
-    p.add_argument("--symmetric", nargs="*", default=None, metavar="OBJECT",
-                   help="objects scored with ADD-S in ADD(-S) (default: from the dataset's symmetries)")
-    p.add_argument("--auc", choices=sorted(AUC_FUNCS), default="vocap",
-                   help="AUC convention: YCB-Video toolbox VOCap (default) or FoundationPose 1 mm trapezoid")
-    p.add_argument("--lost-as-missing", action="store_true", help="poses whose state is not TRACKING count as failures")
-    p.add_argument("--vsd", choices=("auto", "off"), default="auto", 
-                   help="VSD with tracker.stage.render (auto) or skip it")
-    p.add_argument("--vsd-stride", type=int, default=1, help="VSD on every Nth instance (rendering is the slow part)")
-    p.add_argument("--min-visib", type=float, default=None,
-                   help="skip instances less visible than this (default 0.1 for BOP ground truth, as BOP19)")
-    p.add_argument("--title", default=None, help="title of the report")
 
 
 # ---------------------------------------------------------------------------------------- engine
@@ -396,7 +376,7 @@ def _fmt(t: float) -> str:
     return f"{t:.0f}" if abs(t - round(t)) < 1e-9 else f"{t:.2f}".rstrip("0")
 
 
-def _safe(s: str) -> str:
+def safe_name(s: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", str(s))
 
 
@@ -448,35 +428,5 @@ def plot_errors_over_time(res: EvalResult, out: Path) -> list[Path]:
             lost = [r.key[1] for r in rs if r.state and r.state.upper() == "LOST"]
             q.ticks_at(lost, (214, 39, 40), "LOST" if lost else None, 12)
             p.img = np.vstack([p.finish(), q.finish("br")])
-        files.append(p.save(out / f"errors_{_safe(seq) + '_' if seq is not None else ''}{_safe(obj)}.png"))
+        files.append(p.save(out / f"errors_{safe_name(seq) + '_' if seq is not None else ''}{safe_name(obj)}.png"))
     return files
-
-
-# --------------------------------------------------------------------------------------------- run
-def run(args) -> int:
-    try:
-        gt = D.load_ground_truth(args.gt, args.models)
-        est = D.load_estimates(args.run)
-    except ValueError as e:
-        print(f"any6d eval: {e}", flush=True)
-        return 2
-    render_depth = None
-    why = ""
-    if args.vsd == "auto":
-        render_depth, why = project_depth_renderer()
-    try:
-        res = evaluate(gt, est, render_depth, args.symmetric, args.auc, args.lost_as_missing, args.vsd_stride,
-                       args.min_visib)
-    except ValueError as e:
-        print(f"any6d eval: {e}", flush=True)
-        return 2
-    if why:
-        res.notes.insert(0, f"VSD skipped: {why}")
-    out = Path(args.out) if args.out else Path("out") / "eval" / _safe(Path(args.run).stem)
-    title = args.title or f"Evaluation of {Path(args.run).name}"
-    write_report(res, out, title, str(args.run), str(args.gt))
-    print(markdown_table(res))
-    for n in res.notes:
-        print(f"note: {n}")
-    print(f"report: {out / 'report.md'}")
-    return 0

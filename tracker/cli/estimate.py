@@ -1,31 +1,28 @@
 """`any6d estimate`: a registered model's pose in one query frame, and the relative pose anchor -> query."""
 from __future__ import annotations
 
-import json
+import argparse
+
+from tracker.cli.options import add_mask_arguments
+from tracker.cli.register import RECORDING, load_frame, pose_json, refiner, resolve_mask
 
 
-from tracker.register.cli import _refiner, add_mask_arguments, load_frame, pose_json, resolve_mask
-
-
-def add_arguments(p) -> None:
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", required=True, help="a directory written by `any6d register`")
-    p.add_argument("--query", required=True, help="RECORDING[:index]")
-    add_mask_arguments(p)
+    p.add_argument("--query", required=True, help=RECORDING)
+    add_mask_arguments(p, "for the recording's own mask of that frame")
     p.add_argument("--refiner", help="use this ONNX refiner (default: geometric and photometric alignment only)")
     p.add_argument("--overlay", help="write an overlay PNG (contour, axes, 3D box)")
 
 
 def run(args) -> int:
-    from tracker.register.anchor import RegistrationError, estimate, relative_anchor_to_query
-    from tracker.register.masks import MaskError
-    from tracker.model.object_model import MeshError, ObjectModel
-    try:
-        model = ObjectModel.load(args.model)
-        frame = load_frame(args.query)
-        mask = resolve_mask(args, frame)
-        T, conf = estimate(model, frame.rgb, frame.depth, frame.intrinsics.K, mask, _refiner(args))
-    except (RegistrationError, MaskError, MeshError, ValueError) as e:
-        raise SystemExit(f"any6d estimate: {e}")
+    import json
+    from tracker.model.object_model import ObjectModel
+    from tracker.register.anchor import estimate, relative_anchor_to_query
+    model = ObjectModel.load(args.model)
+    frame = load_frame(args.query)
+    mask = resolve_mask(args, frame)
+    T, conf = estimate(model, frame.rgb, frame.depth, frame.intrinsics.K, mask, refiner(args.refiner))
     out = {"object": model.name, "confidence": round(conf, 3), "T_cam_obj": pose_json(T)}
     if model.T_anchor is not None:
         out["T_anchor_to_query"] = pose_json(relative_anchor_to_query(model, T))

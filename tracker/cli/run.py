@@ -1,0 +1,110 @@
+"""`any6d run`: flags -> PipelineConfig -> Pipeline; prints the run summary as JSON."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from tracker.cli.options import add_zenoh_arguments, int_tuple
+
+SOURCES = "oak | oak:CONFIG | replay:PATH | rosbag:PATH[?rgb=&depth=&info=] | synthetic:SPEC"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", help="YAML config; command-line flags override it (default: the shipped "
+                   "config/default.yaml; a --config file that does not exist is an error)")
+    p.add_argument("--source", help=SOURCES)
+    p.add_argument("--object", help="object name used in poses and topics (default: the shape's file name, or "
+                   "the recording's name for --shape depth)")
+    p.add_argument("--model", help="a registered model directory (skips registration)")
+    p.add_argument("--shape", help="mesh:PATH | cad:PATH | depth (register on the first frame)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--mask", help="anchor mask PNG, or 'recording' to use the source's mask")
+    g.add_argument("--bbox", type=int_tuple(4), help="anchor box x0,y0,x1,y1 (pixels)")
+    g.add_argument("--click", type=int_tuple(2), help="anchor pixel x,y on the object")
+    p.add_argument("--realtime", action="store_true", default=None, help="pace replay by its stamps, dropping stale frames")
+    p.add_argument("--max-frames", "--frames", dest="max_frames", type=int, help="stop after this many frames")
+    p.add_argument("--out", help="directory for the pose log, overlay video and model (overrides the sinks' paths)")
+    p.add_argument("--no-zenoh", action="store_true")
+    p.add_argument("--no-video", action="store_true")
+    p.add_argument("--bop-csv", help="also write BOP results CSV here")
+    p.add_argument("--tum", help="also write a TUM trajectory here")
+    p.add_argument("--no-progress", action="store_true")
+    add_zenoh_arguments(p, short="mel")  # -c is not taken: --config is the pipeline's YAML
+
+
+def recording_name(source: str) -> str | None:
+    """The name a recording gives its object when the shape has none: the one object its meta.json names,
+    else its folder or file name."""
+    import json
+    kind, _, arg = source.partition(":")
+    if kind == "synthetic":
+        from tracker.sim.synthetic import resolve
+        path = resolve(arg)   # generated once and cached; the run replays the same folder
+    elif kind in ("replay", "rosbag") and arg:
+        text = arg.split("?", 1)[0]
+        head, sep, tail = text.rpartition(":")
+        while sep and (tail.isdigit() or not tail):   # replay:PATH[:start[:end]]
+            text = head
+            head, sep, tail = text.rpartition(":")
+        path = Path(text)
+    else:
+        return None
+    meta = path / "meta.json"
+    if meta.is_file():
+        objects = json.loads(meta.read_text()).get("objects") or {}
+        if len(objects) == 1:
+            return next(iter(objects))
+    return (path.stem if path.is_file() else path.name) or None
+
+
+def config_from_args(args):
+    """The PipelineConfig the flags and the --config file ask for."""
+    from dataclasses import replace
+    from tracker.config import DEFAULT_CONFIG
+    from tracker.pipeline import load_config
+    ov = {"source": args.source, "object": args.object, "model": args.model, "shape": args.shape,
+          "mask": args.mask, "realtime": args.realtime, "max_frames": args.max_frames}
+    if args.bbox:
+        ov["bbox"] = args.bbox
+    if args.click:
+        ov["click"] = args.click
+    cfg = load_config(args.config or DEFAULT_CONFIG, ov)
+    if args.bbox or args.click:
+        cfg = replace(cfg, mask=None)
+    if cfg.object is None and not cfg.model and (cfg.shape or "").partition(":")[0] == "depth":
+        cfg = replace(cfg, object=recording_name(cfg.source))
+    sinks = cfg.sinks
+    if args.out:
+        o = Path(args.out)
+        sinks = replace(sinks, pose_log=str(o / "poses.jsonl"), video=None if sinks.video is None else str(o / "overlay.mp4"))
+        cfg = replace(cfg, save_model=str(o / "model"))
+    if args.no_zenoh:
+        sinks = replace(sinks, zenoh=False)
+    if args.mode or args.connect or args.listen or args.zenoh_config or args.zenoh_port != 7447:
+        sinks = replace(sinks, zenoh_mode=args.mode or sinks.zenoh_mode,
+                        zenoh_connect=tuple(args.connect) or sinks.zenoh_connect,
+                        zenoh_listen=tuple(args.listen) or sinks.zenoh_listen,
+                        zenoh_config=args.zenoh_config or sinks.zenoh_config, zenoh_port=args.zenoh_port)
+    if args.no_video:
+        sinks = replace(sinks, video=None)
+    if args.bop_csv:
+        sinks = replace(sinks, bop_csv=args.bop_csv)
+    if args.tum:
+        sinks = replace(sinks, tum=args.tum)
+    return replace(cfg, sinks=sinks, progress=not args.no_progress)
+
+
+def run(args) -> int:
+    import json
+    import logging
+    from tracker.config import ConfigError
+    from tracker.pipeline import Pipeline, summary
+    cfg = config_from_args(args)
+    if not cfg.model and not cfg.shape:
+        raise ConfigError("give --model DIR, or --shape (with --mask/--bbox/--click) to register")
+    st = Pipeline(cfg).run()
+    print(json.dumps(summary(st), indent=2))
+    if st.ended_early:
+        logging.getLogger("tracker.pipeline").error("the stream ended early (%s)", st.ended_early)
+        return 1
+    return 0 if st.frames > 0 else 1

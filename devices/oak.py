@@ -571,7 +571,7 @@ class OakSource(SourceBase):
 
 
 # ---------------------------------------------------------------------------------------------------------
-# First-run measurements (docs/OAK.md): `python -m devices.oak [--config CONFIG.yaml] [--seconds S]`.
+# First-run measurements (docs/OAK.md): `any6d oak [--config CONFIG.yaml] [--seconds S]`.
 
 def _jumps(img: np.ndarray, valid: np.ndarray, threshold: np.ndarray | float, relative: bool) -> np.ndarray:
     """Pixels whose right or lower neighbour differs by more than `threshold` (both valid)."""
@@ -678,28 +678,3 @@ def measure(source: "OakSource", seconds: float = 10.0, overlay: str | Path | No
             raise SourceError(f"{overlay}: could not write the overlay image")
         report["overlay"] = str(overlay)
     return report
-
-
-def main(argv: list[str] | None = None) -> int:
-    import argparse
-    import json
-
-    parser = argparse.ArgumentParser(prog="python -m devices.oak",
-                                     description="Open the OAK and print first-run numbers (docs/OAK.md).")
-    parser.add_argument("--config", help="OAK config YAML (default: embedded defaults)")
-    parser.add_argument("--seconds", type=float, default=10.0)
-    parser.add_argument("--overlay", help="write colour blended with depth of the last frame to this PNG")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    try:
-        with OakSource.from_spec(args.config) as source:
-            report = measure(source, args.seconds, args.overlay)
-    except SourceError as e:
-        log.error("%s", e)
-        return 1
-    print(json.dumps(report, indent=2, default=str))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

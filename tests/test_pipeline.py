@@ -115,7 +115,7 @@ def test_sigterm_flushes_the_pose_log(short_sequence, tmp_path):
 def test_default_config_loads():
     cfg = load_config(ROOT / "config" / "default.yaml")
     assert cfg.sinks.zenoh and cfg.source.startswith("synthetic:")
-    with pytest.raises(ValueError, match="unknown keys"):
+    with pytest.raises(ValueError, match="unknown key .tracker.warp_speed."):
         load_config(None, {"tracker": {"warp_speed": 9}})
 
 

@@ -26,6 +26,7 @@ COMMANDS = {
     "train": ("train", "train and export the ONNX refiner"),
     "demo": ("demo", "run the embedded default demo end to end"),
     "synth": ("synth", "generate a synthetic recording"),
+    "oak": ("oak", "open the OAK camera and print first-run numbers (docs/OAK.md)"),
 }
 
 # The library's exception types for a user's mistake (a missing or bad file, key, spec or recording), by module:

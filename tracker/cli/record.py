@@ -35,13 +35,14 @@ def run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         log.error("interrupted while opening %s; nothing recorded", args.source)
         return 130
+    fresh = args.overwrite or not (args.out.is_dir() and any(args.out.iterdir()))  # else the recorder refuses
     try:
         with source:
             result = record_source(source, args.out, max_frames=args.frames, max_seconds=args.seconds,
                                    overwrite=args.overwrite,
                                    recorder=make_recorder(args.format, args.bag_storage, args.bag_compressed))
     except SourceError as e:
-        written = frames_on_disk(args.out)
+        written = frames_on_disk(args.out) if fresh else 0
         if not written:
             raise
         log.error("%s; the recording in %s is readable up to frame %d", e, args.out, written - 1)

@@ -102,6 +102,9 @@ def run(args) -> int:
     cfg = config_from_args(args)
     if not cfg.model and not cfg.shape:
         raise ConfigError("give --model DIR, or --shape (with --mask/--bbox/--click) to register")
+    if cfg.shape and not cfg.model:
+        from tracker.model.shape import parse_shape
+        parse_shape(cfg.shape)   # a bad spec is the user's, not a registration failure to retry on every frame
     st = Pipeline(cfg).run()
     print(json.dumps(summary(st), indent=2))
     if st.ended_early:

@@ -59,21 +59,17 @@ def int_tuple(n: int):
     return parse
 
 
-def positive_int(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if n <= 0:
-        raise argparse.ArgumentTypeError(f"must be positive, got {n}")
-    return n
+def _positive(kind: type, noun: str, need: str):
+    def parse(text: str):
+        try:
+            x = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {noun}") from None
+        if not x > 0 or x == float("inf"):
+            raise argparse.ArgumentTypeError(f"must be {need}, got {text}")
+        return x
+    return parse
 
 
-def positive_float(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not x > 0 or x == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text}")
-    return x
+positive_int = _positive(int, "an integer", "positive")
+positive_float = _positive(float, "a number", "a positive finite number")

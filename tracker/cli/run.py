@@ -21,7 +21,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--mask", help="anchor mask PNG, or 'recording' to use the source's mask")
     g.add_argument("--bbox", type=int_tuple(4), help="anchor box x0,y0,x1,y1 (pixels)")
     g.add_argument("--click", type=int_tuple(2), help="anchor pixel x,y on the object")
-    p.add_argument("--realtime", action="store_true", default=None, help="pace replay by its stamps, dropping stale frames")
+    p.add_argument("--realtime", action="store_true", default=None,
+                   help="pace replay by its stamps, dropping stale frames")
     p.add_argument("--max-frames", "--frames", dest="max_frames", type=int, help="stop after this many frames")
     p.add_argument("--out", help="directory for the pose log, overlay video and model (overrides the sinks' paths)")
     p.add_argument("--no-zenoh", action="store_true")
@@ -76,7 +77,8 @@ def config_from_args(args):
     sinks = cfg.sinks
     if args.out:
         o = Path(args.out)
-        sinks = replace(sinks, pose_log=str(o / "poses.jsonl"), video=None if sinks.video is None else str(o / "overlay.mp4"))
+        sinks = replace(sinks, pose_log=str(o / "poses.jsonl"),
+                        video=None if sinks.video is None else str(o / "overlay.mp4"))
         cfg = replace(cfg, save_model=str(o / "model"))
     if args.no_zenoh:
         sinks = replace(sinks, zenoh=False)

@@ -54,6 +54,23 @@ def test_an_unknown_key_names_the_key_and_the_file(tmp_path):
     assert "'sauce'" in line and str(cfg) in line
 
 
+@pytest.mark.parametrize("section", ["tracker", "register", "fusion", "sinks"])
+def test_every_section_rejects_unknown_keys(section, tmp_path):
+    from tracker.config import ConfigError
+    from tracker.pipeline import load_config
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(f"{section}:\n  bogus: 1\n")
+    with pytest.raises(ConfigError, match=f"{cfg}: unknown key '{section}.bogus'"):
+        load_config(cfg)
+
+
+def test_an_unknown_oak_key_is_one_line_before_any_device_is_touched(tmp_path):
+    oak = tmp_path / "oak.yaml"
+    oak.write_text("width: 640\nwarp: 9\n")
+    line = _one_error_line(any6d(*RUN, "--source", f"oak:{oak}", "--shape", "depth", "--out", str(tmp_path / "o")))
+    assert "warp" in line and str(oak) in line
+
+
 @pytest.mark.parametrize("args, words", [
     (["--source", "synthetic:frames=many", "--shape", "depth"], ["synthetic spec", "number"]),
     (["--source", "synthetic:demo", "--shape", "blob:x"], ["unknown shape source"]),

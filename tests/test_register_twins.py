@@ -7,7 +7,8 @@ import pytest
 import trimesh
 
 from devices.frame import Frame
-from tracker.register.anchor import (Aligner, LowConfidenceError, RegisterConfig, UnitError, register, resolve_twins)
+from tracker.register.anchor import (LowConfidenceError, RegisterConfig, UnitError, alignment_stage, polished, register,
+                                     resolve_twins)
 from tracker.bench._scenes import INTR, make_scene
 from tracker.cli import main
 from tracker.geometry import make_T, rotation_error_deg
@@ -17,6 +18,7 @@ from tracker.stage.render import Renderer
 from tracker.model.shape import CadShape, parse_shape
 from tracker.track.tracker import Tracker, TrackerConfig
 from tracker.stage.twins import appearance_crop, box_turns, twin_transforms, twins_of
+from tracker.types import Observation
 
 
 def _textured_box(seed: int, extents=(0.11, 0.08, 0.05)) -> trimesh.Trimesh:
@@ -70,11 +72,10 @@ def test_registration_picks_the_textured_twin(box_scene, renderer, tmp_path):
     assert rotation_error_deg(reg.T_cam_obj[:3, :3], sc.T_gt[:3, :3]) < 10
     assert not reg.ambiguous
     # started from each wrong twin, the twin stage turns it back, and the confidence separates them
-    model = ObjectModel("box", mesh)
-    al = Aligner(None, renderer)
+    stage = alignment_stage(ObjectModel("box", mesh), None, renderer)
+    obs = Observation.of(sc.rgb, sc.depth, sc.K, sc.visible)
     for S in box_turns(mesh):
-        P, scores, v = resolve_twins(al, model, sc.rgb, sc.depth, sc.K, sc.T_gt @ S, sc.visible,
-                                     [np.linalg.inv(S)])
+        P, scores, v = resolve_twins(stage, obs, sc.T_gt @ S, [np.linalg.inv(S)])
         assert v.best == 1 and scores[1] > scores[0] + 0.05 and v.margin > 0.15
 
 
@@ -177,10 +178,9 @@ def test_run_stops_on_a_cad_mesh_in_the_wrong_unit(short_sequence, tmp_path, cap
 def test_polish_holds_a_face_on_the_noisy_sensor(box_scene, renderer):
     # low-frequency depth noise let plain point-to-plane ICP slide the box 13 mm along its face from GT
     mesh, sc = box_scene
-    model = ObjectModel("box", mesh)
-    depth = np.where(np.isfinite(sc.depth), sc.depth, 0).astype(np.float32)
-    al = Aligner(None, renderer)
-    for kw in ({}, {"quick": True}, {"rgb": sc.rgb}):
-        T = al.polish(model, depth, sc.K, sc.T_gt[None], sc.visible, **kw)[0]
+    stage = alignment_stage(ObjectModel("box", mesh), None, renderer)
+    obs = Observation.of(sc.rgb, sc.depth, sc.K, sc.visible)
+    for kw in ({}, {"quick": True}, {"colour": True}):
+        T = polished(stage, obs, sc.T_gt[None], **kw)[0]
         assert np.linalg.norm(T[:3, 3] - sc.T_gt[:3, 3]) < 0.004, kw
         assert rotation_error_deg(T[:3, :3], sc.T_gt[:3, :3]) < 3, kw

@@ -177,7 +177,9 @@ def test_worker_results_never_land_on_another_loss():
         seen.append(job.index)
         return Result(job.generation, job.T_last, 0.9, job.stamp_ns, job.index, 1, 0.0)
     w = RecoveryWorker(search)
-    job = Job(1, np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.float32), np.eye(3), 0, 7, np.eye(4), None, 0.0, 1)
+    from tracker.types import Observation
+    obs = Observation(np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.float32), np.eye(3))
+    job = Job(1, obs, 0, 7, np.eye(4), None, 0.0, 1)
     w.submit(job)
     assert w.wait_idle(10) and seen == [7]
     assert w.poll(2) is None          # a newer loss: the result is stale...
@@ -188,7 +190,7 @@ def test_worker_results_never_land_on_another_loss():
     gate = threading.Event()
     w2 = RecoveryWorker(lambda j, s, newer=None: (gate.wait(10), seen.append(j.index), None)[-1])
     for i in (10, 11, 12, 13):
-        w2.submit(Job(1, job.rgb, job.depth, job.K, i, i, np.eye(4), None, 0.0, i))
+        w2.submit(Job(1, obs, i, i, np.eye(4), None, 0.0, i))
         if i == 10:
             time.sleep(0.2)           # let the first one start
     gate.set()

@@ -1,10 +1,37 @@
-"""Result types shared by the tracker and its sinks."""
+"""Types shared by the stage, registration, the tracker and its sinks: one Observation in, poses out."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from enum import Enum
 
 import numpy as np
+
+
+def clean_depth(depth: np.ndarray) -> np.ndarray:
+    """Depth with every non-finite value (NaN, inf) set to 0 = invalid, as float32 metres; the one place
+    that cleans it (the array itself when there is nothing to clean)."""
+    depth = np.asarray(depth)
+    if np.isfinite(depth).all():
+        return depth
+    return np.where(np.isfinite(depth), depth, 0).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One RGB-D view of the scene: rgb H x W x 3 uint8, depth H x W float32 metres (cleaned: 0 = invalid),
+    K 3 x 3, and optionally the object's mask H x W bool. `Observation.of` cleans the depth once."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    K: np.ndarray
+    mask: np.ndarray | None = None
+
+    @classmethod
+    def of(cls, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None = None) -> "Observation":
+        return cls(rgb, clean_depth(depth), K, mask)
+
+    def with_mask(self, mask: np.ndarray | None) -> "Observation":
+        return Observation(self.rgb, self.depth, self.K, mask)
 
 
 class TrackState(str, Enum):

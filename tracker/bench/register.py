@@ -114,7 +114,8 @@ def _synthetic_objects(args):
 
 
 def synthetic(args, rng, renderer, refiner) -> dict:
-    from tracker.register.anchor import RegisterConfig, estimate, register
+    from tracker.register.anchor import RegisterConfig, alignment_stage, estimate, register
+    from tracker.types import Observation
     from tracker.bench._scenes import make_scene
     from tracker.geometry import inv_T, make_T, rotvec_to_mat
     from tracker.model.object_model import ObjectModel
@@ -168,7 +169,8 @@ def synthetic(args, rng, renderer, refiner) -> dict:
             except RuntimeError:
                 continue
             t0 = time.perf_counter()
-            T_est, _ = estimate(full_reg.model, q.rgb, q.depth, q.K, q.visible, refiner)
+            q_obs = Observation.of(q.rgb, q.depth, q.K, q.visible)
+            T_est, _ = estimate(alignment_stage(full_reg.model, refiner), q_obs)
             est_times.append(time.perf_counter() - t0)
             T_rel = T_est @ inv_T(full_reg.T_cam_obj)
             T_pred = T_rel @ anchor.T_gt  # the GT object carried by the estimated relative pose
@@ -250,11 +252,11 @@ def camera_look(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 def twin_gap(model, sc, renderer) -> float:
     """Registration confidence at the right pose minus the best of its 180 deg twins (each polished
     the way registration polishes): how well the confidence separates the right twin from the wrong."""
-    from tracker.register.anchor import Aligner
+    from tracker.register.anchor import alignment_stage, polished
     from tracker.stage.twins import box_turns, twins_of
-    al = Aligner(None, renderer)
-    P = al.polish(model, sc.depth, sc.K, twins_of(sc.T_gt, box_turns(model.mesh)), sc.visible)
-    s = al.score(model, sc.rgb, sc.depth, sc.K, P, sc.visible)
+    from tracker.types import Observation
+    stage, obs = alignment_stage(model, None, renderer), Observation.of(sc.rgb, sc.depth, sc.K, sc.visible)
+    s = stage.score(obs, polished(stage, obs, twins_of(sc.T_gt, box_turns(model.mesh))))
     return float(s[0] - np.max(s[1:]))
 
 

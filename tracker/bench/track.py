@@ -124,7 +124,8 @@ def track_sequence(rec: Path, tracker_factory, init: str = "register", pace: boo
                 from tracker.stage.score import score_poses
                 from tracker.stage.sparse import sparse_score
                 K = f.intrinsics.K
-                depth = np.where(np.isfinite(f.depth), f.depth, 0).astype(np.float32)
+                from tracker.types import clean_depth
+                depth = clean_depth(f.depth)
                 row["conf_sparse"] = sparse_score(model, f.rgb, depth, K, est.T_cam_obj).confidence
                 row["conf_dense"] = score_poses(model, f.rgb, depth, K, est.T_cam_obj)[0].confidence
                 check_cpu += time.process_time() - c_chk   # the bench's own check is not the tracker's CPU
@@ -190,9 +191,9 @@ class IcpTracker:
 
     def step(self, frame):
         from tracker.stage.icp import icp
-        from tracker.types import PoseEstimate, TrackState
+        from tracker.types import PoseEstimate, TrackState, clean_depth
         t0 = time.perf_counter()
-        depth = np.where(np.isfinite(frame.depth), frame.depth, 0).astype(np.float32)
+        depth = clean_depth(frame.depth)
         res = icp(self.model, depth, frame.intrinsics.K, self.T, self.cfg)
         if np.isfinite(res.rmse_m):
             self.T = res.T

@@ -111,7 +111,9 @@ class ObjectModel:
         return out
 
     @cached_property
-    def radius(self) -> float:
+    def hull_radius(self) -> float:
+        """Half the diameter (the farthest pair of hull points); the refiner's unit is another radius,
+        half the axis-aligned box diagonal (tracker.stage.refiner.box_radius)."""
         return 0.5 * self.diameter
 
     def sample_points(self, n: int = 2000, seed: int = 0) -> np.ndarray:
@@ -120,9 +122,6 @@ class ObjectModel:
         if len(pts) < n // 2:
             pts, _ = trimesh.sample.sample_surface(self.mesh, n, seed=seed)
         return np.asarray(pts, dtype=np.float64)
-
-    def with_mesh(self, mesh: trimesh.Trimesh, **kw) -> "ObjectModel":
-        return replace(self, mesh=mesh, **kw)
 
     def save(self, directory: str | Path) -> Path:
         d = Path(directory)

@@ -23,6 +23,7 @@ from scipy.spatial import cKDTree
 
 from tracker.geometry import backproject
 from tracker.model.object_model import _UNIT_SCALE, MeshError, check_mesh, detect_unit_scale, load_mesh
+from tracker.types import clean_depth
 
 
 @dataclass(frozen=True)
@@ -115,10 +116,11 @@ class DepthShape:
     support_tol_m: float = 0.015  # the object's lowest points within this of a plane: it stands on it
 
     def build(self, rgb, depth, K, mask) -> Shape:
+        depth = clean_depth(depth)
         h, w = depth.shape
         m = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
-        m &= (depth > 0) & np.isfinite(depth)
-        xyz = backproject(np.nan_to_num(depth), K).astype(np.float64)
+        m &= depth > 0
+        xyz = backproject(depth, K).astype(np.float64)
         ys, xs = np.nonzero(m)
         if len(xs) < 50:
             raise MeshError("depth shape: fewer than 50 valid depth pixels inside the mask")
@@ -197,8 +199,9 @@ def _support_plane(front: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np
     from tracker.register.masks import fit_plane
     ring = cv2.dilate(mask.astype(np.uint8), np.ones((41, 41), np.uint8)) > 0
     ring &= ~(cv2.dilate(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0)
-    ring &= (depth > 0) & np.isfinite(depth)
-    pts = backproject(np.nan_to_num(depth), K)[ring].astype(np.float64)
+    depth = clean_depth(depth)
+    ring &= depth > 0
+    pts = backproject(depth, K)[ring].astype(np.float64)
     if len(pts) < 200:
         return None
     rng = np.random.default_rng(0)

@@ -23,22 +23,22 @@ from __future__ import annotations
 import itertools
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
 import trimesh
 
 from tracker.stage.crop import crop_image, crop_windows
-from tracker.geometry import backproject, make_T, relative_pose, rotvec_to_mat
-from tracker.stage.icp import IcpConfig, icp
+from tracker.geometry import backproject, make_T, relative_pose, rotvec_to_mat, viewpoint_rotations
 from tracker.model.object_model import MeshError, ObjectModel
 from tracker.stage.refiner import Refiner
-from tracker.stage.render import Renderer, default_renderer
-from tracker.stage.score import ScoreConfig, score_poses
+from tracker.stage.render import Renderer
+from tracker.stage.stage import Stage, StageConfig
 from tracker.model.shape import Shape, ShapeSource, remove_outliers
 from tracker.stage.twins import (TwinConfig, appearance, appearance_crop, choose, principal_frame, twin_transforms,
                                  twins_of)
+from tracker.types import Observation
 
 log = logging.getLogger(__name__)
 
@@ -98,7 +98,8 @@ class Registration:
 
 # ------------------------------------------------------------------------------------ helpers
 
-def check_anchor(depth: np.ndarray, mask: np.ndarray, min_valid: int) -> None:
+def check_anchor(obs: Observation, min_valid: int) -> None:
+    depth, mask = obs.depth, obs.mask
     if mask is None:
         raise RegistrationError("registration needs a mask (or a box or click to make one)")
     if mask.shape != depth.shape:
@@ -106,19 +107,21 @@ def check_anchor(depth: np.ndarray, mask: np.ndarray, min_valid: int) -> None:
                                 f"{depth.shape[1]}x{depth.shape[0]}")
     if not mask.any():
         raise RegistrationError("the mask is empty")
-    valid = int((mask & (depth > 0) & np.isfinite(depth)).sum())
+    valid = int((mask & (depth > 0)).sum())
     if valid == 0:
         raise RegistrationError("the anchor has no depth on the object (every masked depth pixel is 0 or NaN)")
     if valid < min_valid:
         raise RegistrationError(f"only {valid} valid depth pixels inside the mask; need at least {min_valid}")
 
 
-def anchor_cloud(depth: np.ndarray, K: np.ndarray, mask: np.ndarray) -> np.ndarray:
+def anchor_cloud(obs: Observation) -> np.ndarray:
+    """The observed points inside the mask (eroded unless that leaves too few), outliers removed."""
+    depth, mask = obs.depth, obs.mask
     m = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
-    m &= (depth > 0) & np.isfinite(depth)
+    m &= depth > 0
     if m.sum() < 30:
-        m = mask & (depth > 0) & np.isfinite(depth)
-    pts = backproject(np.nan_to_num(depth), K)[m].astype(np.float64)
+        m = mask & (depth > 0)
+    pts = backproject(depth, obs.K)[m].astype(np.float64)
     if len(pts) > 20000:
         pts = pts[np.random.default_rng(0).choice(len(pts), 20000, replace=False)]
     return pts[remove_outliers(pts)]
@@ -186,84 +189,52 @@ def coarse_alignment(cloud: np.ndarray, mesh: trimesh.Trimesh, metric: bool, use
     return cands
 
 
-def mask_iou(model: ObjectModel, T: np.ndarray, mask: np.ndarray, K: np.ndarray, renderer: Renderer,
-             S: int = 64) -> np.ndarray:
-    """Silhouette IoU of the model at each pose with the given mask, compared in each pose's crop."""
-    win = crop_windows(T, K, model.diameter, 1.5)
-    ren = renderer.render(model.mesh, T, K, window=win, size=(S, S), image_size=(mask.shape[1], mask.shape[0]))
-    out = np.zeros(len(T))
-    m8 = mask.astype(np.uint8)
-    for i in range(len(win)):
-        obs = crop_image(m8, win[i], S) > 0
-        r = ren.mask[i]
-        out[i] = (r & obs).sum() / max((r | obs).sum(), 1)
-    return out
+POINT_WEIGHT = 0.1   # point-to-point terms at the edges hold a face that a noisy depth would let slide along itself
 
 
-class Aligner:
-    """Refines and scores pose hypotheses for one frame: shared by register, estimate and recovery."""
+def alignment_stage(model: ObjectModel, refiner: Refiner | None = None, renderer: Renderer | None = None,
+                    use_refiner: bool = True, use_icp: bool = True) -> Stage:
+    """The stage registration and estimate run: the dense polish (inside the mask, with point-to-point
+    terms) and the dense score times the silhouette IoU with the mask (the Observation's)."""
+    cfg = StageConfig(use_refiner=use_refiner, use_polish=use_icp, polish="dense", use_colour=False,
+                      point_weight=POINT_WEIGHT)
+    return Stage(model, cfg, refiner, renderer)
 
-    def __init__(self, refiner: Refiner | None, renderer: Renderer | None = None, use_icp: bool = True):
-        self.refiner = refiner
-        self.renderer = renderer or (refiner.renderer if refiner is not None else default_renderer())
-        self.use_icp = use_icp
 
-    def refine(self, model, rgb, depth, K, T: np.ndarray, iters: int, mask=None) -> np.ndarray:
-        if self.refiner is not None and iters > 0:
-            T = self.refiner.refine(model, rgb, depth, K, T, iterations=iters)
-        return T
+def polished(stage: Stage, obs: Observation, T: np.ndarray, quick: bool = False, colour: bool = False) -> np.ndarray:
+    """The stage's polish alone (when on); colour: with the texture terms."""
+    return stage.run(obs, T, refine_iters=0, quick=quick, colour=colour, score=None).poses
 
-    def polish(self, model, depth, K, T: np.ndarray, mask=None, quick: bool = False, rgb=None) -> np.ndarray:
-        if not self.use_icp:
-            return T
-        # point-to-point terms at the edges hold a face that a noisy depth would let slide along itself
-        cfg = IcpConfig(iterations=5, max_points=300, S=48, point_weight=0.1) if quick else IcpConfig(point_weight=0.1)
-        return np.stack([icp(model, depth, K, t, cfg, self.renderer, obs_mask=mask, rgb=rgb).T for t in T])
 
-    def score(self, model, rgb, depth, K, T: np.ndarray, mask=None) -> np.ndarray:
-        sc = np.array([s.confidence for s in score_poses(model, rgb, depth, K, T, ScoreConfig(), self.renderer)])
-        if mask is not None:
-            sc = sc * mask_iou(model, T, mask, K, self.renderer)
-        return sc
+def best(stage: Stage, obs: Observation, T: np.ndarray, iters: int, top: int, triage: int = 16,
+         search_steps_deg=(20.0, 8.0, 3.0), photometric: bool = False):
+    """Triage by score, refine and polish the survivors, return (best pose, its score, their scores).
+    photometric: the polishes see the texture too (a noisy sensor's depth alone lets a box face slide)."""
+    if len(T) > triage:
+        # a quick ICP first: raw hypotheses a few degrees off all score alike
+        r = stage.run(obs, T, refine_iters=0, quick=True)
+        T = r.poses[np.argsort(-r.scores)[:triage]]
+    r = stage.run(obs, T, refine_iters=iters, colour=photometric)
+    r = stage.run(obs, r.poses[np.argsort(-r.scores)[:top]], refine_iters=1, colour=photometric)
+    k = int(np.argmax(r.scores))
+    T_best, s_best = local_search(stage, obs, r.poses[k], float(r.scores[k]), search_steps_deg)
+    return T_best, s_best, r.scores
 
-    def best(self, model, rgb, depth, K, T: np.ndarray, iters: int, top: int, mask=None, triage: int = 16,
-             search_steps_deg=(20.0, 8.0, 3.0), photometric: bool = False):
-        """Triage by score, refine and polish the survivors, return (best pose, its score, their scores).
-        photometric: the polishes see the texture too (a noisy sensor's depth alone lets a box face slide)."""
-        prgb = rgb if photometric else None
-        if len(T) > triage:
-            # a quick ICP first: raw hypotheses a few degrees off all score alike
-            T = self.polish(model, depth, K, T, mask, quick=True)
-            sc = self.score(model, rgb, depth, K, T, mask)
-            T = T[np.argsort(-sc)[:triage]]
-        T = self.refine(model, rgb, depth, K, T, iters, mask)
-        T = self.polish(model, depth, K, T, mask, rgb=prgb)
-        sc = self.score(model, rgb, depth, K, T, mask)
-        order = np.argsort(-sc)[:top]
-        Tp = T[order]
-        if self.refiner is not None:
-            Tp = self.refine(model, rgb, depth, K, Tp, 1, mask)
-        Tp = self.polish(model, depth, K, Tp, mask, rgb=prgb)
-        sp = self.score(model, rgb, depth, K, Tp, mask)
-        k = int(np.argmax(sp))
-        T_best, s_best = self.local_search(model, rgb, depth, K, Tp[k], float(sp[k]), mask, search_steps_deg)
-        return T_best, s_best, sp
 
-    def local_search(self, model, rgb, depth, K, T: np.ndarray, s: float, mask=None,
-                     steps_deg=(20.0, 8.0, 3.0), n: int = 12, seed: int = 0):
-        """Coarse-to-fine random rotations about the object centre, ICP-polished and kept when the
-        score (which sees colour, so resolves turns about a symmetry axis) improves."""
-        rng = np.random.default_rng(seed)
-        for step in steps_deg:
-            axes = rng.normal(size=(n, 3))
-            axes /= np.linalg.norm(axes, axis=1, keepdims=True)
-            H = np.stack([make_T(rotvec_to_mat(a * np.radians(step)) @ T[:3, :3], T[:3, 3]) for a in axes])
-            H = self.polish(model, depth, K, H, mask, rgb=rgb)
-            sc = self.score(model, rgb, depth, K, H, mask)
-            k = int(np.argmax(sc))
-            if sc[k] > s:
-                T, s = H[k], float(sc[k])
-        return T, s
+def local_search(stage: Stage, obs: Observation, T: np.ndarray, s: float, steps_deg=(20.0, 8.0, 3.0), n: int = 12,
+                 seed: int = 0):
+    """Coarse-to-fine random rotations about the object centre, ICP-polished and kept when the
+    score (which sees colour, so resolves turns about a symmetry axis) improves."""
+    rng = np.random.default_rng(seed)
+    for step in steps_deg:
+        axes = rng.normal(size=(n, 3))
+        axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+        H = np.stack([make_T(rotvec_to_mat(a * np.radians(step)) @ T[:3, :3], T[:3, 3]) for a in axes])
+        r = stage.run(obs, H, refine_iters=0, colour=True)
+        k = int(np.argmax(r.scores))
+        if r.scores[k] > s:
+            T, s = r.poses[k], float(r.scores[k])
+    return T, s
 
 
 def _inplane(R: np.ndarray, t: np.ndarray, angles_deg) -> list[np.ndarray]:
@@ -295,12 +266,13 @@ def check_units(shape: Shape, cloud: np.ndarray, ratio: tuple[float, float]) -> 
     raise UnitError(f"{msg}; no unit (mm, cm, m) makes it fit: check the mesh and the mask")
 
 
-def size_fit(model: ObjectModel, rgb, depth, K, T: np.ndarray, mask: np.ndarray, renderer: Renderer,
+def size_fit(model: ObjectModel, obs: Observation, T: np.ndarray, renderer: Renderer,
              S: int = 128, tau: float = 0.01) -> tuple[float, float, float, np.ndarray]:
     """(silhouette IoU, depth error, appearance, pose) of a model at a pose moved along its view ray
     to meet the observed depth. The IoU is soft: both masks are area-resampled from twice the crop
     resolution, so it moves with the sub-pixel contour. The depth error is the mean truncated
     |observed - rendered| / tau over the rendered pixels inside the mask."""
+    rgb, depth, K, mask = obs.rgb, obs.depth, obs.K, obs.mask
     win = crop_windows(T[None], K, model.diameter, 1.3)
     ren = renderer.render(model.mesh, T[None], K, window=win, size=(2 * S, 2 * S),
                           image_size=(mask.shape[1], mask.shape[0]), shade=False)
@@ -329,12 +301,12 @@ def scaled_along(model: ObjectModel, scale, R: np.ndarray) -> ObjectModel:
     A = R @ np.diag(np.broadcast_to(np.asarray(scale, float), (3,))) @ R.T
     m = model.mesh.copy()
     m.vertices = np.asarray(model.mesh.vertices) @ A.T
-    out = model.with_mesh(m)
+    out = replace(model, mesh=m)
     out.__dict__["hull_points"] = model.hull_points @ A.T
     return out
 
 
-def size_search(aligner: "Aligner", base: ObjectModel, s0: float, T: np.ndarray, rgb, depth, K, mask,
+def size_search(stage: Stage, base: ObjectModel, s0: float, T: np.ndarray, obs: Observation,
                 cfg: RegisterConfig) -> tuple[np.ndarray, np.ndarray]:
     """Per-axis size factors (of s0, along cfg.size_axes) and the pose: a coordinate search in log size
     maximising silhouette IoU - depth error + texture agreement, with a weak prior towards the mesh's
@@ -346,8 +318,8 @@ def size_search(aligner: "Aligner", base: ObjectModel, s0: float, T: np.ndarray,
 
     def evaluate(f):
         m = scaled_along(base, s0 * f, R)
-        Tf = aligner.polish(m, depth, K, T[None], mask, quick=True)[0]
-        iou, derr, app, Tf = size_fit(m, rgb, depth, K, Tf, mask, aligner.renderer)
+        Tf = polished(stage.with_model(m), obs, T[None], quick=True)[0]
+        iou, derr, app, Tf = size_fit(m, obs, Tf, stage.renderer)
         lf = np.log(f)
         prior = float(np.sum((lf - lf.mean()) ** 2)) / 0.15 ** 2
         return iou - 0.5 * derr + 0.3 * app - 0.02 * prior, Tf
@@ -371,33 +343,32 @@ def size_search(aligner: "Aligner", base: ObjectModel, s0: float, T: np.ndarray,
     return f, T
 
 
-def resolve_twins(aligner: "Aligner", model: ObjectModel, rgb, depth, K, T: np.ndarray, mask, turns,
-                  tw_cfg: TwinConfig = TwinConfig()):
+def resolve_twins(stage: Stage, obs: Observation, T: np.ndarray, turns, tw_cfg: TwinConfig = TwinConfig()):
     """Score the pose and its symmetric twins by the full score, decide by appearance: (poses, scores,
     verdict), poses[0] = T."""
     P = twins_of(T, turns)
     # every twin is polished with the texture: an exact twin fits the depth as T does, but T's slip along a
     # face (which a noisy depth allows) is the twin's too, and only the right texture pins it
-    P[1:] = aligner.polish(model, depth, K, P[1:], mask, rgb=rgb)
-    sc = aligner.score(model, rgb, depth, K, P, mask)
-    app = appearance(model, rgb, K, P, aligner.renderer, mask, tw_cfg)
+    P[1:] = polished(stage, obs, P[1:], colour=True)
+    sc = stage.score(obs, P)
+    app = appearance(stage.model, obs.rgb, obs.K, P, stage.renderer, obs.mask, tw_cfg)
     return P, sc, choose(sc, app, P, tw_cfg)
 
 
-def appearance_search(aligner: "Aligner", model, rgb, depth, K, T, mask, tw_cfg: TwinConfig = TwinConfig(),
+def appearance_search(stage: Stage, obs: Observation, T, tw_cfg: TwinConfig = TwinConfig(),
                       steps_deg=(6.0, 2.5), n: int = 8, seed: int = 1):
     """Local rotations about the object centre, kept when score + weight x appearance improves: the
     score's colour term saturates, so a turn about a symmetry axis needs the finer appearance term."""
     rng = np.random.default_rng(seed)
 
     def objective(P):
-        sc = aligner.score(model, rgb, depth, K, P, mask)
-        a = np.array([x.score for x in appearance(model, rgb, K, P, aligner.renderer, mask, tw_cfg)])
+        sc = stage.score(obs, P)
+        a = np.array([x.score for x in appearance(stage.model, obs.rgb, obs.K, P, stage.renderer, obs.mask, tw_cfg)])
         return sc, sc + tw_cfg.appearance_weight * np.clip(a, 0, 1)
 
     sc, ob = objective(T[None])
     s, o = float(sc[0]), float(ob[0])
-    c = model.mesh.bounds.mean(axis=0)
+    c = stage.model.mesh.bounds.mean(axis=0)
     for step in steps_deg:
         axes = rng.normal(size=(n, 3))
         axes /= np.linalg.norm(axes, axis=1, keepdims=True)
@@ -407,7 +378,7 @@ def appearance_search(aligner: "Aligner", model, rgb, depth, K, T, mask, tw_cfg:
             p = T[:3, :3] @ c + T[:3, 3]           # turn about the box centre, which stays put
             Rn = R @ T[:3, :3]
             H.append(make_T(Rn, p - Rn @ c))
-        H = aligner.polish(model, depth, K, np.stack(H), mask, quick=True, rgb=rgb)
+        H = polished(stage, obs, np.stack(H), quick=True, colour=True)
         sc, ob = objective(H)
         k = int(np.argmax(ob))
         if ob[k] > o:
@@ -422,25 +393,24 @@ def register(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.ndarray
     unit, LowConfidenceError below cfg.min_confidence) rather than return a pose it does not believe."""
     t_start = time.perf_counter()
     times = {}
-    check_anchor(depth, mask, cfg.min_valid_px)
-    depth = np.where(np.isfinite(depth), depth, 0).astype(np.float32)
-    cloud = anchor_cloud(depth, K, mask)
+    obs = Observation.of(rgb, depth, K, mask)
+    check_anchor(obs, cfg.min_valid_px)
+    cloud = anchor_cloud(obs)
     if len(cloud) < 30:
         raise RegistrationError("the anchor cloud has fewer than 30 points after outlier removal")
     try:
-        shape: Shape = shape_source.build(rgb, depth, K, mask)
+        shape: Shape = shape_source.build(obs.rgb, obs.depth, obs.K, obs.mask)
     except MeshError as e:
         raise RegistrationError(str(e)) from None
     if shape.kind == "cad":
         check_units(shape, cloud, cfg.unit_ratio)
     times["shape"] = time.perf_counter() - t_start
-    aligner = Aligner(refiner if cfg.use_refiner else None, use_icp=cfg.use_icp)
     obj_name = name or shape.name
     prov = {"shape_source": shape.kind, "anchor_stamp_ns": int(stamp_ns)}
     if shape.kind == "depth":
-        model = ObjectModel(obj_name, shape.mesh, provenance=prov)
-        T = aligner.polish(model, depth, K, shape.T_cam_obj[None], mask)[0]
-        conf = float(aligner.score(model, rgb, depth, K, T[None], mask)[0])
+        r = alignment_stage(ObjectModel(obj_name, shape.mesh, provenance=prov), refiner, None, cfg.use_refiner,
+                            cfg.use_icp).run(obs, shape.T_cam_obj[None], refine_iters=0)
+        T, conf = r.poses[0], float(r.scores[0])
         times["total"] = time.perf_counter() - t_start
         reg = Registration(ObjectModel(obj_name, shape.mesh, provenance=prov, T_anchor=T), T, conf, np.ones(3), times)
         _check_floor(reg, cfg)
@@ -452,6 +422,7 @@ def register(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.ndarray
     s0 = cands[0][3]
     base = ObjectModel(obj_name, shape.mesh, provenance=prov)
     model = base.scaled(s0)
+    stage = alignment_stage(model, refiner, None, cfg.use_refiner, cfg.use_icp)
     hyps = []
     for iou, R, t, s in cands[: cfg.coarse_keep]:
         hyps += _inplane(R, t, cfg.inplane_deg if cfg.use_axis_alignment else (0.0,))
@@ -461,31 +432,31 @@ def register(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.ndarray
         hyps += [make_T(R, t_c) for R in viewpoint_rotations(cfg.viewpoints, cfg.viewpoint_inplane)]
     t0 = time.perf_counter()
     # with the twin stage on, its appearance search does the fine steps
-    T, conf, _ = aligner.best(model, rgb, depth, K, np.stack(hyps), cfg.refine_iters, cfg.top_polish, mask,
-                              cfg.triage, (20.0, 8.0) if cfg.use_twins else (20.0, 8.0, 3.0), photometric=True)
+    T, conf, _ = best(stage, obs, np.stack(hyps), cfg.refine_iters, cfg.top_polish, cfg.triage,
+                      (20.0, 8.0) if cfg.use_twins else (20.0, 8.0, 3.0), photometric=True)
     times["fine"] = time.perf_counter() - t0
     scale = np.full(3, s0)
     if not shape.metric and cfg.use_size_refinement:
         t0 = time.perf_counter()
-        f, T = size_search(aligner, base, s0, T, rgb, depth, K, mask, cfg)
+        f, T = size_search(stage, base, s0, T, obs, cfg)
         R_size = principal_frame(base.mesh)[0] if cfg.size_axes == "principal" else np.eye(3)
         scale = s0 * f
         model = scaled_along(base, scale, R_size)
+        stage = stage.with_model(model)
         prov["scale_axes"] = np.round(R_size, 6).tolist()
         times["size"] = time.perf_counter() - t0
-    T = aligner.refine(model, rgb, depth, K, T[None], 2)
-    T = aligner.polish(model, depth, K, T, mask, rgb=rgb)[0]
-    conf = float(aligner.score(model, rgb, depth, K, T[None], mask)[0])
+    r = stage.run(obs, T[None], refine_iters=2, colour=True)
+    T, conf = r.poses[0], float(r.scores[0])
     ambiguous, twin_poses, twin_scores = False, None, None
     if cfg.use_twins:
         t0 = time.perf_counter()
         tw_cfg = TwinConfig()
         turns, _ = twin_transforms(model.mesh, tw_cfg)
-        P, sc, verdict = resolve_twins(aligner, model, rgb, depth, K, T, mask, turns, tw_cfg)
+        P, sc, verdict = resolve_twins(stage, obs, T, turns, tw_cfg)
         if verdict.best != 0:
             log.info("registration: twin %d scores %.3f against %.3f (appearance %.2f vs %.2f): turned to it",
                      verdict.best, sc[verdict.best], sc[0], verdict.appearance[verdict.best], verdict.appearance[0])
-        T, conf = appearance_search(aligner, model, rgb, depth, K, P[verdict.best], mask, tw_cfg)
+        T, conf = appearance_search(stage, obs, P[verdict.best], tw_cfg)
         ambiguous = verdict.ambiguous
         if ambiguous:
             idx = verdict.candidates
@@ -521,21 +492,6 @@ def _check_floor(reg: Registration, cfg: RegisterConfig) -> None:
 
 # ------------------------------------------------------------------------------------ estimate
 
-def viewpoint_rotations(n: int, inplane: int, rng_seed: int = 0) -> list[np.ndarray]:
-    """Rotations R_cam_obj covering the sphere: n Fibonacci viewpoints x `inplane` turns."""
-    from tracker.geometry import look_at
-    out = []
-    k = np.arange(n) + 0.5
-    phi = np.arccos(1 - 2 * k / n)
-    theta = np.pi * (1 + 5 ** 0.5) * k
-    dirs = np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], 1)
-    for d in dirs:
-        R_co = look_at(d, np.zeros(3))   # camera at d looking at the origin: rows are camera axes in obj frame
-        for a in np.linspace(0, 2 * np.pi, inplane, endpoint=False):
-            out.append(rotvec_to_mat([0, 0, a]) @ R_co)
-    return out
-
-
 @dataclass(frozen=True)
 class EstimateConfig:
     viewpoints: int = 24
@@ -544,20 +500,18 @@ class EstimateConfig:
     top_polish: int = 4
 
 
-def estimate(model: ObjectModel, rgb, depth, K, mask: np.ndarray, refiner: Refiner | None,
-             cfg: EstimateConfig = EstimateConfig(), use_icp: bool = True):
-    """(T_cam_obj, confidence) of a registered model in a frame, from the object's mask there."""
-    check_anchor(depth, mask, 30)
-    depth = np.where(np.isfinite(depth), depth, 0).astype(np.float32)
-    cloud = anchor_cloud(depth, K, mask)
+def estimate(stage: Stage, obs: Observation, cfg: EstimateConfig = EstimateConfig()):
+    """(T_cam_obj, confidence) of the stage's (registered) model in an observation with the object's mask
+    (the stage from `alignment_stage`)."""
+    check_anchor(obs, 30)
+    cloud = anchor_cloud(obs)
     if len(cloud) < 10:
         raise RegistrationError("the query has too little depth inside the mask")
     c = np.median(cloud, axis=0)
     ray = c / np.linalg.norm(c)
-    t = c + ray * model.radius * 0.5  # the centre sits behind the visible surface
+    t = c + ray * stage.model.hull_radius * 0.5  # the centre sits behind the visible surface
     hyps = np.stack([make_T(R, t) for R in viewpoint_rotations(cfg.viewpoints, cfg.inplane)])
-    aligner = Aligner(refiner, use_icp=use_icp)
-    T, conf, _ = aligner.best(model, rgb, depth, K, hyps, cfg.refine_iters, cfg.top_polish, mask)
+    T, conf, _ = best(stage, obs, hyps, cfg.refine_iters, cfg.top_polish)
     return T, conf
 
 

@@ -16,14 +16,16 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from tracker.register.anchor import RegistrationError, estimate, relative_anchor_to_query
+    from tracker.register.anchor import RegistrationError, alignment_stage, estimate, relative_anchor_to_query
     from tracker.register.masks import MaskError
     from tracker.model.object_model import MeshError, ObjectModel
+    from tracker.types import Observation
     try:
         model = ObjectModel.load(args.model)
         frame = load_frame(args.query)
         mask = resolve_mask(args, frame)
-        T, conf = estimate(model, frame.rgb, frame.depth, frame.intrinsics.K, mask, _refiner(args))
+        obs = Observation.of(frame.rgb, frame.depth, frame.intrinsics.K, mask)
+        T, conf = estimate(alignment_stage(model, _refiner(args)), obs)
     except (RegistrationError, MaskError, MeshError, ValueError) as e:
         raise SystemExit(f"any6d estimate: {e}")
     out = {"object": model.name, "confidence": round(conf, 3), "T_cam_obj": pose_json(T)}

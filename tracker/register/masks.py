@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 
 from tracker.geometry import backproject
+from tracker.types import clean_depth
 
 
 class MaskError(ValueError):
@@ -75,7 +76,7 @@ def mask_from_bbox(depth: np.ndarray, K: np.ndarray, bbox: tuple[int, int, int, 
     x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
     inside = np.zeros((h, w), bool)
     inside[y0:y1, x0:x1] = True
-    allowed = _surface_without_plane(depth, K, inside, seed)
+    allowed = surface_without_plane(depth, K, inside, seed)
     cx, cy = (x0 + x1) // 2, (y0 + y1) // 2
     start = _nearest_allowed(allowed, cx, cy)
     if start is None:
@@ -99,7 +100,7 @@ def mask_from_click(depth: np.ndarray, K: np.ndarray, click: tuple[int, int], ra
         raise MaskError(f"click {click} lies outside the {w}x{h} image")
     region = np.zeros((h, w), bool)
     region[max(y - radius_px, 0):y + radius_px, max(x - radius_px, 0):x + radius_px] = True
-    allowed = _surface_without_plane(depth, K, region, seed)
+    allowed = surface_without_plane(depth, K, region, seed)
     start = _nearest_allowed(allowed, x, y)
     if start is None or (start[0] - x) ** 2 + (start[1] - y) ** 2 > 20 ** 2:
         raise MaskError(f"no valid depth off the support plane near the click {click}")
@@ -119,11 +120,13 @@ def _tidy(m: np.ndarray, depth: np.ndarray, hole_px: int = 3) -> np.ndarray:
     return out
 
 
-def _surface_without_plane(depth: np.ndarray, K: np.ndarray, region: np.ndarray, seed: int) -> np.ndarray:
-    valid = region & (depth > 0) & np.isfinite(depth)
+def surface_without_plane(depth: np.ndarray, K: np.ndarray, region: np.ndarray, seed: int) -> np.ndarray:
+    """Pixels of `region` with valid depth off the RANSAC support plane, split at depth jumps."""
+    depth = clean_depth(depth)
+    valid = region & (depth > 0)
     if valid.sum() < 30:
         raise MaskError("no valid depth in the selected region")
-    xyz = backproject(np.nan_to_num(depth), K)
+    xyz = backproject(depth, K)
     # fit the support on a ring around the region, where the object is least likely to be
     ring = cv2.dilate(region.astype(np.uint8), np.ones((41, 41), np.uint8)) > 0
     pts = xyz[(ring | region) & (depth > 0)]

@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from tracker.geometry import make_T, rotvec_to_mat
+from tracker.types import Observation
 
 log = logging.getLogger(__name__)
 
@@ -32,9 +33,7 @@ class Job:
     """One search: a frame, what the tracker last believed, and the loss it serves."""
 
     generation: int
-    rgb: np.ndarray
-    depth: np.ndarray
-    K: np.ndarray
+    obs: Observation
     stamp_ns: int
     index: int
     T_last: np.ndarray
@@ -195,13 +194,13 @@ def colour_regions(rgb: np.ndarray, depth: np.ndarray, app: Appearance, obj_px: 
 
 def depth_segments(depth: np.ndarray, K: np.ndarray, diameter: float, seed: int, step: int = 2):
     """(u, v, z) of object-sized depth segments, on a subsampled image (support plane removed)."""
-    from tracker.register.masks import MaskError, _surface_without_plane
+    from tracker.register.masks import MaskError, surface_without_plane
     d = np.ascontiguousarray(depth[::step, ::step])
     Ks = K.copy()
     Ks[:2] /= step
     h, w = d.shape
     try:
-        allowed = _surface_without_plane(d, Ks, np.ones((h, w), bool), seed=seed)
+        allowed = surface_without_plane(d, Ks, np.ones((h, w), bool), seed=seed)
     except MaskError:
         return []
     n, lab, stats, cent = cv2.connectedComponentsWithStats(allowed.astype(np.uint8), connectivity=4)
@@ -224,11 +223,11 @@ def _ray_point(K: np.ndarray, u: float, v: float, z: float) -> np.ndarray:
     return (np.linalg.inv(K) @ np.array([u, v, 1.0])) * z
 
 
-def hypothesis_centres(job: Job, diameter: float, radius: float, app: Appearance | None,
+def hypothesis_centres(job: Job, diameter: float, hull_radius: float, app: Appearance | None,
                        max_centres: int = 5, wide: bool = True) -> list[np.ndarray]:
     """Object centres (camera frame) worth trying, most plausible first: the last position and where
     the velocity carries it, then colour regions, then depth segments ranked by distance to those."""
-    K = job.K
+    K, rgb, depth = job.obs.K, job.obs.rgb, job.obs.depth
     c_last = job.T_last[:3, 3]
     preds = [c_last]
     if job.velocity is not None:
@@ -244,14 +243,14 @@ def hypothesis_centres(job: Job, diameter: float, radius: float, app: Appearance
     if app is not None:
         z_ref = max(float(c_last[2]), 0.1)
         obj_px = diameter * K[0, 0] / z_ref
-        for u, v, _ in colour_regions(job.rgb, job.depth, app, obj_px):
+        for u, v, _ in colour_regions(rgb, depth, app, obj_px):
             ui, vi = int(round(u)), int(round(v))
-            win = job.depth[max(vi - 4, 0):vi + 5, max(ui - 4, 0):ui + 5]
+            win = depth[max(vi - 4, 0):vi + 5, max(ui - 4, 0):ui + 5]
             win = win[win > 0]
             if len(win):
-                coloured.append(_ray_point(K, u, v, float(np.median(win)) + radius * 0.5))
-    for u, v, z in depth_segments(job.depth, K, diameter, seed=job.round):
-        segments.append(_ray_point(K, u, v, z + radius * 0.5))
+                coloured.append(_ray_point(K, u, v, float(np.median(win)) + hull_radius * 0.5))
+    for u, v, z in depth_segments(depth, K, diameter, seed=job.round):
+        segments.append(_ray_point(K, u, v, z + hull_radius * 0.5))
     segments.sort(key=dist)
     found = coloured + segments
     out = list(preds)

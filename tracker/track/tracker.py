@@ -24,15 +24,14 @@ import numpy as np
 
 from devices.frame import Frame
 from tracker.stage.crop import crop_windows
-from tracker.geometry import inv_T, make_T, random_rotation, rotvec_to_mat, mat_to_rotvec
-from tracker.stage.icp import IcpConfig, icp
+from tracker.geometry import inv_T, make_T, random_rotation, rotvec_to_mat, mat_to_rotvec, viewpoint_rotations
 from tracker.model.object_model import ObjectModel
 from tracker.track.recovery import Appearance, Job, RecoveryWorker, Result, hypothesis_centres, rotations_at
 from tracker.stage.refiner import Refiner
-from tracker.stage.render import Renderer, default_renderer
-from tracker.stage.score import ScoreConfig, score_poses
-from tracker.stage.sparse import SparseConfig, sparse_polish, sparse_score, view_sphere
-from tracker.types import PoseEstimate, TrackState
+from tracker.stage.render import Renderer
+from tracker.stage.sparse import SparseConfig, view_sphere
+from tracker.stage.stage import Stage, StageConfig, StageResult
+from tracker.types import Observation, PoseEstimate, TrackState
 
 log = logging.getLogger(__name__)
 
@@ -74,6 +73,11 @@ class TrackerConfig:
     recovery_hypotheses: int = 64  # polished and scored per search, before the refiner sees the best few
     recovery_refine_top: int = 3
 
+    def stage(self) -> StageConfig:
+        """The stage this tracker runs (refiner on/off, polish kind, colour) from its YAML keys."""
+        return StageConfig(use_refiner=self.use_refiner, refine_iters=self.refine_iters, use_polish=self.use_icp,
+                           polish=self.polish, use_colour=self.use_colour, icp_iterations=self.icp_iterations)
+
 
 @dataclass
 class TrackerStats:
@@ -105,20 +109,19 @@ class Tracker:
     """Tracks one registered object through a stream of Frames."""
 
     def __init__(self, model: ObjectModel, refiner: Refiner | None, cfg: TrackerConfig = TrackerConfig(),
-                 renderer: Renderer | None = None, fusion=None):
-        self.model = model
+                 renderer: Renderer | None = None, fusion=None, stage: Stage | None = None):
+        """`stage` (optional) is a prepared Stage for this model (e.g. one sharing a renderer and refiner
+        session with other objects' trackers); else one is built from cfg.stage()."""
         self.fusion = fusion   # a tracker.model.fusion.ModelFusion that grows the model, or None
-        self.refiner = refiner if cfg.use_refiner else None
-        self.renderer = renderer or (refiner.renderer if refiner is not None else default_renderer())
         self.cfg = cfg
         self.state = TrackState.INIT
         for key, allowed in (("polish", ("sparse", "dense")), ("score", ("sparse", "dense")),
                              ("recovery", ("worker", "wait", "inline"))):
             if getattr(cfg, key) not in allowed:
                 raise ValueError(f"tracker.{key} must be one of {allowed}, not {getattr(cfg, key)!r}")
+        self.stage = stage or Stage(model, cfg.stage(), refiner, renderer)
         self.T: np.ndarray | None = None          # last believed pose
         self.T_prev: np.ndarray | None = None
-        self.last_good_stamp: int | None = None
         self.prev_stamp: int | None = None
         self.velocity: np.ndarray | None = None   # (rotation vector, translation) per second of stamp time
         self._low = 0
@@ -128,19 +131,24 @@ class Tracker:
         self._searches = 0
         self.stats = TrackerStats()
         self._rng = np.random.default_rng(cfg.seed)
-        self._icp_cfg = IcpConfig(iterations=cfg.icp_iterations)
-        self._quick_icp = IcpConfig(iterations=5, max_points=300, S=48)
-        self._sparse_cfg = SparseConfig()
-        self.views = view_sphere(model, self._sparse_cfg, self.renderer)   # built once per mesh (~1 s)
+        self.stage.views   # built once per mesh (~1 s), here rather than on the first frame
         self._twin_turns = twin_candidates(model) if cfg.twin_every else None   # ~0.1 s, not on the loop
         self._twin_ref: float | None = None     # running level of the confidence, for the twin check
         self._twin_last = -cfg.twin_min_gap     # frame of the last twin check
         self._appearance = Appearance.from_rgb(self.views.rgb)
         self._worker: RecoveryWorker | None = None
         self._closed = False
-        self._search_views = None
-        if self.refiner is not None:
-            self.refiner.warm_up()   # the first inference allocates: keep it off the first retry frame
+        self._search_views = viewpoint_rotations(cfg.global_viewpoints, 2)
+        if self.stage.refiner is not None:
+            self.stage.refiner.warm_up()   # the first inference allocates: keep it off the first retry frame
+
+    @property
+    def model(self) -> ObjectModel:
+        return self.stage.model
+
+    @property
+    def views(self):
+        return self.stage.views
 
     # ---------------------------------------------------------------- public
     def init(self, T_cam_obj: np.ndarray, stamp_ns: int = 0) -> None:
@@ -174,11 +182,9 @@ class Tracker:
         t0 = time.perf_counter()
         self.stats.frames += 1
         stages: dict[str, float] = {}
-        depth = frame.depth
-        has_nan = not np.isfinite(depth).all()
-        if has_nan:
-            depth = np.where(np.isfinite(depth), depth, 0).astype(np.float32)
-        empty = not (depth > 0).any()
+        obs = Observation.of(frame.rgb, frame.depth, frame.intrinsics.K)
+        has_nan = obs.depth is not frame.depth   # cleaning copies only a depth that has NaN or inf
+        empty = not (obs.depth > 0).any()
         if has_nan or empty:  # counted here once; the pipeline reports the count
             self.stats.bad_frames += 1
         if self.T is None:
@@ -188,13 +194,12 @@ class Tracker:
             log.debug("frame %d: no valid depth", frame.index)
             self._low_confidence(frame, "frame without valid depth")
             return self._estimate(frame, self.T, 0.0, t0, stages)
-        K = frame.intrinsics.K
         if self.state == TrackState.TRACKING:
-            T, conf = self._track(frame.rgb, depth, K, frame, stages)
+            T, conf = self._track(obs, frame, stages)
             if self.fusion is not None and self.state == TrackState.TRACKING:
-                self.fusion.offer(frame.rgb, depth, K, T, conf)
+                self.fusion.offer(obs.rgb, obs.depth, obs.K, T, conf)
         else:
-            T, conf = self._recover(frame.rgb, depth, K, frame, stages, hint_mask)
+            T, conf = self._recover(obs, frame, stages, hint_mask)
         return self._estimate(frame, T, conf, t0, stages)
 
     # ---------------------------------------------------------------- tracking
@@ -208,70 +213,32 @@ class Tracker:
         xi = self.velocity * dt * self.cfg.velocity_damping
         return make_T(rotvec_to_mat(xi[:3]), xi[3:]) @ self.T
 
-    def _refine(self, rgb, depth, K, T, stages, net: bool = True) -> np.ndarray:
-        if net and self.refiner is not None and self.cfg.refine_iters > 0:
-            t = time.perf_counter()
-            before = dict(self.refiner.timings)
-            T = self.refiner.refine(self.model, rgb, depth, K, T, iterations=self.cfg.refine_iters)
-            for k, v in self.refiner.timings.items():
-                stages[f"refiner_{k}"] = stages.get(f"refiner_{k}", 0.0) + (v - before[k]) * 1e3
-            stages["refine"] = stages.get("refine", 0.0) + (time.perf_counter() - t) * 1e3
-        if self.cfg.use_icp:
-            T = self._polish(rgb, depth, K, T, stages)
-        return T
-
-    def _polish(self, rgb, depth, K, T, stages, quick: bool = False) -> np.ndarray:
-        t = time.perf_counter()
-        colour = rgb if self.cfg.use_colour else None
-        if self.cfg.polish == "sparse":
-            T = sparse_polish(self.model, depth, K, T, self._sparse_cfg, rgb=colour, vs=self.views,
-                              iterations=3 if quick else None).T
-        else:
-            T = icp(self.model, depth, K, T, self._quick_icp if quick else self._icp_cfg, self.renderer, rgb=colour).T
-        stages["icp"] = stages.get("icp", 0.0) + (time.perf_counter() - t) * 1e3
-        return T
-
     def _thresholds(self) -> tuple[float, ...]:
         c = self.cfg
         return (c.hard_conf, c.soft_conf, c.retry_conf, c.reacquire_conf)
 
-    def _score(self, rgb, depth, K, T: np.ndarray, stages, dense: bool = False) -> np.ndarray:
-        """Confidence per pose N x 4 x 4: sparse, re-checked densely only where it sits near a threshold."""
-        T = np.asarray(T)
-        if T.ndim == 2:
-            T = T[None]
-        if self.cfg.score == "dense" or dense:
-            return self._dense_score(rgb, depth, K, T, stages)
-        t = time.perf_counter()
-        s = np.array([sparse_score(self.model, rgb, depth, K, x, self._sparse_cfg, self.views).confidence for x in T])
-        stages["score"] = stages.get("score", 0.0) + (time.perf_counter() - t) * 1e3
-        near = np.array([min(abs(v - th) for th in self._thresholds()) < self.cfg.score_margin for v in s])
-        if near.any():
-            s[near] = self._dense_score(rgb, depth, K, T[near], stages)
-        return s
-
-    def _dense_score(self, rgb, depth, K, T, stages) -> np.ndarray:
-        t = time.perf_counter()
-        s = np.array([x.confidence for x in score_poses(self.model, rgb, depth, K, T, ScoreConfig(), self.renderer)])
-        self.stats.dense_scores += len(T)
-        stages["score_dense"] = stages.get("score_dense", 0.0) + (time.perf_counter() - t) * 1e3
-        return s
+    def _run(self, obs: Observation, T: np.ndarray, stages, net: bool = True, dense: bool = False) -> StageResult:
+        """The stage on poses: the refiner when `net`, the polish, and the score (sparse, re-checked densely
+        near a decision threshold, unless `dense` or the config says dense)."""
+        return self.stage.run(obs, T, refine_iters=None if net else 0,
+                              score="dense" if dense or self.cfg.score == "dense" else "sparse",
+                              near=self._thresholds(), margin=self.cfg.score_margin, ms=stages)
 
     def _in_image(self, T: np.ndarray, frame: Frame) -> float:
         """Fraction of the object's projected box that lies inside the image."""
         return self._in_image_K(T, frame.intrinsics.K, (frame.height, frame.width))
 
-    def _track(self, rgb, depth, K, frame, stages):
+    def _track(self, obs: Observation, frame, stages):
         T_pred = self._predict(frame.stamp_ns)
         if self._in_image(T_pred, frame) < self.cfg.min_visible_in_image:
             self._go_lost(frame, "object left the image")
             return T_pred, 0.0
-        T = self._refine(rgb, depth, K, T_pred, stages, net=self.cfg.refiner_every_frame)
-        conf = float(self._score(rgb, depth, K, T[None], stages)[0])
-        if self.refiner is not None and not self.cfg.refiner_every_frame and conf < self.cfg.retry_conf:
+        res = self._run(obs, T_pred, stages, net=self.cfg.refiner_every_frame)
+        T, conf = res.poses[0], float(res.scores[0])
+        if self.stage.refiner is not None and not self.cfg.refiner_every_frame and conf < self.cfg.retry_conf:
             self.stats.refiner_retries += 1
-            T2 = self._refine(rgb, depth, K, T_pred, stages)
-            conf2 = float(self._score(rgb, depth, K, T2[None], stages)[0])
+            res = self._run(obs, T_pred, stages)
+            T2, conf2 = res.poses[0], float(res.scores[0])
             if conf2 > conf:
                 T, conf = T2, conf2
         if conf < self.cfg.hard_conf:
@@ -285,11 +252,11 @@ class Tracker:
         else:
             self._low = 0
         if self.cfg.twin_every:
-            T, conf = self._check_twins(rgb, depth, K, frame, T, conf, stages)
+            T, conf = self._check_twins(obs, frame, T, conf, stages)
         self._accept(T, frame.stamp_ns)
         return T, conf
 
-    def _check_twins(self, rgb, depth, K, frame, T: np.ndarray, conf: float, stages):
+    def _check_twins(self, obs: Observation, frame, T: np.ndarray, conf: float, stages):
         """Every twin_every frames, or when the confidence drops below twin_drop x its running level,
         score the pose's symmetric twins with the appearance term registration uses (tracker/stage/twins.py)
         and switch to one that is clearly better in both score and appearance; log the switch."""
@@ -310,11 +277,11 @@ class Tracker:
         t = time.perf_counter()
         P = twins_of(T, turns)
         # on the frame loop: the sparse polish and score (nothing rendered), not the dense ones
-        for i in np.nonzero(~exact)[0] + 1:
-            P[i] = sparse_polish(self.model, depth, K, P[i], self._sparse_cfg, vs=self.views, iterations=3).T
-        sc = np.array([sparse_score(self.model, rgb, depth, K, p, self._sparse_cfg, self.views).confidence
-                       for p in P])
-        app = np.array([a.score for a in appearance(self.model, rgb, K, P, self.renderer, cfg=tw)])
+        moved = np.nonzero(~exact)[0] + 1
+        if len(moved):
+            P[moved] = self.stage.polish(obs, P[moved], kind="sparse", colour=False, quick=True)
+        sc = self.stage.score(obs, P, dense=False)
+        app = np.array([a.score for a in appearance(self.model, obs.rgb, obs.K, P, self.stage.renderer, cfg=tw)])
         self.stats.twin_checks += 1
         b = int(np.argmax(sc + tw.appearance_weight * np.clip(app, 0, 1)))
         if b != 0 and sc[b] >= sc[0] + 0.05 and app[b] >= app[0] + tw.decide_margin:
@@ -335,7 +302,6 @@ class Tracker:
             self.velocity = None
         self.T_prev, self.T = self.T, T
         self.prev_stamp = stamp_ns
-        self.last_good_stamp = stamp_ns
 
     # ---------------------------------------------------------------- loss and recovery
     def _low_confidence(self, frame: Frame, why: str) -> None:
@@ -360,28 +326,28 @@ class Tracker:
         if self._worker is not None:
             self._worker.cancel()
 
-    def _job(self, rgb, depth, K, frame) -> Job:
+    def _job(self, obs: Observation, frame) -> Job:
         lost_s = (frame.stamp_ns - self._lost_since) * 1e-9 if self._lost_since is not None else 0.0
-        return Job(self._generation, rgb, depth, K, frame.stamp_ns, frame.index, self.T.copy(),
+        return Job(self._generation, obs, frame.stamp_ns, frame.index, self.T.copy(),
                    getattr(self, "_lost_velocity", None), max(lost_s, 0.0), self._lost_for)
 
-    def _recover(self, rgb, depth, K, frame, stages, hint_mask):
+    def _recover(self, obs: Observation, frame, stages, hint_mask):
         self._lost_for += 1
         cfg = self.cfg
         if hint_mask is not None or cfg.recovery == "inline" or self._closed:
             t = time.perf_counter()
-            res = self._search(self._job(rgb, depth, K, frame), None, hint_mask=hint_mask)
+            res = self._search(self._job(obs, frame), None, hint_mask=hint_mask)
             stages["search"] = (time.perf_counter() - t) * 1e3
         else:
             if self._worker is None:
                 self._worker = RecoveryWorker(self._search, name=f"any6d-recovery-{self.model.name}")
             if cfg.recovery == "wait":   # offline evaluation: search this very frame, then go on
-                self._worker.submit(self._job(rgb, depth, K, frame))
+                self._worker.submit(self._job(obs, frame))
                 self._worker.wait_idle()
             res = self._worker.poll(self._generation)
             if cfg.recovery == "worker" and (res is None or res.confidence < cfg.reacquire_conf):
                 # the worker always takes the newest frame; the loop never waits for it
-                self._worker.submit(self._job(rgb, depth, K, frame))
+                self._worker.submit(self._job(obs, frame))
         if res is None:
             return self.T, 0.0
         log.debug("frame %d: search on frame %d: %d hypotheses, best %.2f, %.0f ms", frame.index, res.index,
@@ -394,15 +360,15 @@ class Tracker:
         # re-verify on this frame: the object may have moved since the worker's frame (no velocity is
         # known after a loss, so the prediction is the found pose), polish, then the dense score decides
         t = time.perf_counter()
-        T = self._polish(rgb, depth, K, res.T, stages) if cfg.use_icp else res.T
-        conf = float(self._score(rgb, depth, K, T, stages, dense=True)[0])
+        v = self._run(obs, res.T, stages, net=False, dense=True)
+        T, conf = v.poses[0], float(v.scores[0])
         stages["verify"] = (time.perf_counter() - t) * 1e3
         if conf < cfg.reacquire_conf:
             self.stats.rejected_recoveries += 1
             log.info("frame %d: recovery pose from frame %d rejected on re-verification (%.2f)", frame.index,
                      res.index, conf)
             if self._worker is not None:
-                self._worker.submit(self._job(rgb, depth, K, frame))
+                self._worker.submit(self._job(obs, frame))
             return self.T, conf
         self.stats.recoveries += 1
         self._low = 0
@@ -420,23 +386,20 @@ class Tracker:
         dense score for the survivors, and a colour-aware local search when the best is plausible only."""
         t0 = time.perf_counter()
         cfg = self.cfg
-        rgb, depth, K = job.rgb, job.depth, job.K
+        obs, stage = job.obs, self.stage
         d = self.model.diameter
         st: dict[str, float] = {}
-        if self._search_views is None:
-            from tracker.register.anchor import viewpoint_rotations
-            self._search_views = viewpoint_rotations(cfg.global_viewpoints, 2)
         R = job.T_last[:3, :3]
         hyps = []
         if hint_mask is not None:
-            hyps += self._mask_hypotheses(depth, K, hint_mask)
+            hyps += self._mask_hypotheses(obs.depth, obs.K, hint_mask)
         # every search: the last pose and small perturbations of it; every global_every-th (the first
         # included): the wide search over depth segments, colour regions and viewpoints
         self._searches += 1
         wide = cfg.global_every <= 1 or self._searches % cfg.global_every == 1
         if wide:
             self.stats.global_searches += 1
-        centres = hypothesis_centres(job, d, self.model.radius, self._appearance, wide=wide)
+        centres = hypothesis_centres(job, d, self.model.hull_radius, self._appearance, wide=wide)
         st["centres"] = (time.perf_counter() - t0) * 1e3
         rng = np.random.default_rng(job.round + cfg.seed)
         for c in centres[:2]:
@@ -459,7 +422,7 @@ class Tracker:
         if stop is not None and stop.is_set():
             return None
         H = np.stack(hyps)
-        vis = np.array([self._in_image_K(h, K, depth.shape) >= cfg.min_visible_in_image for h in H])
+        vis = np.array([self._in_image_K(h, obs.K, obs.depth.shape) >= cfg.min_visible_in_image for h in H])
         H = H[vis]
         if len(H) == 0:
             return Result(job.generation, job.T_last, 0.0, job.stamp_ns, job.index, 0, 0.0)
@@ -469,10 +432,9 @@ class Tracker:
         for h in H:
             if stop is not None and stop.is_set():
                 return None
-            h = sparse_polish(self.model, depth, K, h, self._sparse_cfg, rgb=rgb, vs=self.views, iterations=3,
-                              points=100).T
-            polished.append(h)
-            sc.append(sparse_score(self.model, rgb, depth, K, h, self._sparse_cfg, self.views).confidence)
+            h = stage.polish(obs, h[None], kind="sparse", colour=True, quick=True, points=100)
+            polished.append(h[0])
+            sc.append(stage.score(obs, h, dense=False)[0])
             if stop is not None:
                 time.sleep(0)   # on the worker: hand the GIL to the frame loop between hypotheses
         H, sc = np.stack(polished), np.array(sc)
@@ -481,11 +443,8 @@ class Tracker:
         if float(sc.max()) < cfg.hard_conf * 0.5 or (stop is not None and stop.is_set()):
             return Result(job.generation, job.T_last, float(sc.max()), job.stamp_ns, job.index, len(H),
                           (time.perf_counter() - t0) * 1e3)
-        if self.refiner is not None:
-            top = self.refiner.refine(self.model, rgb, depth, K, top, iterations=cfg.refine_iters)
-        if cfg.use_icp:
-            top = np.stack([self._polish(rgb, depth, K, h, st) for h in top])
-        sc = self._score(rgb, depth, K, top, st, dense=True)
+        res = stage.run(obs, top, score="dense", ms=st)
+        top, sc = res.poses, res.scores
         st["refined"] = (time.perf_counter() - t0) * 1e3
         k = int(np.argmax(sc))
         T, conf = top[k], float(sc[k])
@@ -493,7 +452,7 @@ class Tracker:
             # plausible but not convincing (e.g. a can turned about its axis): let colour decide among
             # turns about the object centre, coarse to fine, on the sparse points; dense score at the end
             T0 = T
-            s_best = sparse_score(self.model, rgb, depth, K, T, self._sparse_cfg, self.views).confidence
+            s_best = stage.score(obs, T, dense=False)[0]
             for step in (20.0, 8.0, 3.0):
                 axes = rng.normal(size=(8, 3))
                 for a in axes / np.linalg.norm(axes, axis=1, keepdims=True):
@@ -502,24 +461,22 @@ class Tracker:
                     c = T[:3, :3] @ self.views.centre + T[:3, 3]
                     dR = rotvec_to_mat(a * np.radians(step))
                     h = make_T(dR @ T[:3, :3], dR @ (T[:3, 3] - c) + c)
-                    h = sparse_polish(self.model, depth, K, h, self._sparse_cfg, rgb=rgb, vs=self.views,
-                                      iterations=3).T
-                    sh = sparse_score(self.model, rgb, depth, K, h, self._sparse_cfg, self.views).confidence
+                    h = stage.polish(obs, h[None], kind="sparse", colour=True, quick=True)[0]
+                    sh = stage.score(obs, h, dense=False)[0]
                     if sh > s_best:
                         T, s_best = h, sh
                     if stop is not None:
                         time.sleep(0)
             if T is not T0:
-                conf2 = float(self._score(rgb, depth, K, T, st, dense=True)[0])
+                conf2 = float(stage.score(obs, T, ms=st)[0])
                 T, conf = (T, conf2) if conf2 > conf else (T0, conf)
         st["found"] = (time.perf_counter() - t0) * 1e3
         if conf >= cfg.reacquire_conf and newer is not None:
             # catch up: the search took frames; follow the pose over the newest frame handed over since,
             # so the frame loop verifies a pose for (nearly) its own frame
             while (nj := newer()) is not None and nj.generation == job.generation:
-                T = sparse_polish(self.model, nj.depth, K, T, self._sparse_cfg, rgb=nj.rgb, vs=self.views,
-                                  iterations=8).T
-                conf = sparse_score(self.model, nj.rgb, nj.depth, K, T, self._sparse_cfg, self.views).confidence
+                T = stage.polish(nj.obs, T[None], kind="sparse", colour=True, iterations=8)[0]
+                conf = stage.score(nj.obs, T, dense=False)[0]
                 job = nj
                 if conf < cfg.soft_conf:
                     break
@@ -534,13 +491,12 @@ class Tracker:
         return float(ix * iy / max(w * h, 1e-9)) if T[2, 3] > 0 else 0.0
 
     def _mask_hypotheses(self, depth, K, mask) -> list[np.ndarray]:
-        from tracker.register.anchor import viewpoint_rotations
         m = mask & (depth > 0)
         if m.sum() < 20:
             return []
         ys, xs = np.nonzero(m)
         z = np.median(depth[m])
-        c = (np.linalg.inv(K) @ np.array([xs.mean(), ys.mean(), 1.0])) * (z + self.model.radius * 0.5)
+        c = (np.linalg.inv(K) @ np.array([xs.mean(), ys.mean(), 1.0])) * (z + self.model.hull_radius * 0.5)
         return [make_T(R, c) for R in viewpoint_rotations(12, 2)] + [make_T(self.T[:3, :3], c)]
 
     def _take_fused_model(self) -> None:
@@ -552,8 +508,7 @@ class Tracker:
         if ready is None:
             return
         model, (views, twins) = ready
-        self.model = model
-        self.views = views
+        self.stage = self.stage.with_model(model, views)
         self._appearance = Appearance.from_rgb(self.views.rgb)
         self._twin_turns = twins
         self.stats.model_updates += 1
@@ -575,6 +530,7 @@ class Tracker:
         if self.state == TrackState.LOST and self.T is not None:
             T = self.T  # while lost, report the last believed pose rather than a rejected hypothesis
         T_out = np.asarray(T if T is not None else np.eye(4), dtype=np.float64)
+        self.stats.dense_scores = self.stage.counts["dense"]
         return PoseEstimate(object_name=self.model.name, T_cam_obj=T_out, confidence=float(conf), state=self.state,
                             stamp_ns=frame.stamp_ns, frame_index=frame.index,
                             latency_ms=(time.perf_counter() - t0) * 1e3,

@@ -1,0 +1,171 @@
+"""One stage - refine (ONNX refiner) -> polish (sparse or dense) -> score - for every caller.
+
+Registration, estimate, tracking and recovery all build a `Stage` for one object model (the renderer
+and the refiner session are injected, so several objects share them) and call `Stage.run` on one
+`Observation`. The refiner on/off, the polish kind and its quick (triage) settings live here once.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from tracker.stage.crop import crop_image, crop_windows
+from tracker.stage.icp import IcpConfig, icp
+from tracker.stage.refiner import Refiner
+from tracker.stage.render import Renderer, default_renderer
+from tracker.stage.score import ScoreConfig, score_poses
+from tracker.stage.sparse import SparseConfig, ViewSphere, sparse_polish, sparse_score, view_sphere
+from tracker.types import Observation
+
+# a quick (triage) polish: many hypotheses a few degrees off each need only a few steps to rank alike
+QUICK_ICP = IcpConfig(iterations=5, max_points=300, S=48)
+QUICK_SPARSE_ITERATIONS = 3
+
+
+@dataclass(frozen=True)
+class StageConfig:
+    use_refiner: bool = True       # the one switch: a Stage given a refiner session uses it only when on
+    refine_iters: int = 2
+    use_polish: bool = True
+    polish: str = "sparse"         # "sparse" (view-sphere points) | "dense" (rendered crops, ICP)
+    use_colour: bool = True        # texture terms inside the polish
+    icp_iterations: int = IcpConfig.iterations
+    point_weight: float = 0.0      # dense polish: point-to-point share (holds a face from sliding along itself)
+
+    def __post_init__(self):
+        if self.polish not in ("sparse", "dense"):
+            raise ValueError(f"polish must be one of ('sparse', 'dense'), not {self.polish!r}")
+
+
+@dataclass(frozen=True)
+class StageResult:
+    poses: np.ndarray                      # N x 4 x 4
+    scores: np.ndarray | None              # N, or None when not scored
+    ms: dict = field(default_factory=dict)  # per step: refine, refiner_*, icp, score, score_dense
+
+
+def mask_iou(model, T: np.ndarray, mask: np.ndarray, K: np.ndarray, renderer: Renderer, S: int = 64) -> np.ndarray:
+    """Silhouette IoU of the model at each pose with the given mask, compared in each pose's crop."""
+    win = crop_windows(T, K, model.diameter, 1.5)
+    ren = renderer.render(model.mesh, T, K, window=win, size=(S, S), image_size=(mask.shape[1], mask.shape[0]))
+    out = np.zeros(len(T))
+    m8 = mask.astype(np.uint8)
+    for i in range(len(win)):
+        obs = crop_image(m8, win[i], S) > 0
+        r = ren.mask[i]
+        out[i] = (r & obs).sum() / max((r | obs).sum(), 1)
+    return out
+
+
+def _add(ms: dict, key: str, t0: float) -> None:
+    ms[key] = ms.get(key, 0.0) + (time.perf_counter() - t0) * 1e3
+
+
+class Stage:
+    """Refine, polish and score pose hypotheses of one object model against one Observation."""
+
+    def __init__(self, model, cfg: StageConfig = StageConfig(), refiner: Refiner | None = None,
+                 renderer: Renderer | None = None, views: ViewSphere | None = None,
+                 sparse_cfg: SparseConfig = SparseConfig(), counts: dict | None = None):
+        self.model = model
+        self.cfg = cfg
+        self.session = refiner   # kept for with_config; used only while cfg.use_refiner is on
+        self.refiner = refiner if cfg.use_refiner else None
+        self.renderer = renderer or (refiner.renderer if refiner is not None else default_renderer())
+        self.sparse_cfg = sparse_cfg
+        self._views = views
+        self.counts = {"dense": 0} if counts is None else counts   # poses scored densely (shared by copies)
+
+    @property
+    def views(self) -> ViewSphere:
+        """The sparse view sphere, built on first use (~1 s per mesh)."""
+        if self._views is None:
+            self._views = view_sphere(self.model, self.sparse_cfg, self.renderer)
+        return self._views
+
+    def with_model(self, model, views: ViewSphere | None = None) -> "Stage":
+        """The same stage (config, refiner, renderer) for another model, e.g. a rescaled or grown one."""
+        return Stage(model, self.cfg, self.session, self.renderer, views, self.sparse_cfg, self.counts)
+
+    def with_config(self, **changes) -> "Stage":
+        return Stage(self.model, replace(self.cfg, **changes), self.session, self.renderer, self._views,
+                     self.sparse_cfg, self.counts)
+
+    # ------------------------------------------------------------------ the verb
+    def run(self, obs: Observation, poses: np.ndarray, refine_iters: int | None = None, polish: bool = True,
+            quick: bool = False, score: str | None = "dense", near: tuple[float, ...] = (),
+            margin: float = 0.1, ms: dict | None = None, colour: bool | None = None) -> StageResult:
+        """Refine (refine_iters, default the config's; 0 skips), polish (when on in the config and
+        `polish`; `colour` as in `polish`), then score ("dense", "sparse", or None): poses N x 4 x 4 or one."""
+        ms = {} if ms is None else ms
+        T = np.asarray(poses, dtype=np.float64)
+        T = T[None] if T.ndim == 2 else T
+        T = self.refine(obs, T, self.cfg.refine_iters if refine_iters is None else refine_iters, ms)
+        if polish and self.cfg.use_polish:
+            T = self.polish(obs, T, quick=quick, ms=ms, colour=colour)
+        sc = None if score is None else self.score(obs, T, dense=score == "dense", near=near, margin=margin, ms=ms)
+        return StageResult(T, sc, ms)
+
+    # ------------------------------------------------------------------ its steps
+    def refine(self, obs: Observation, T: np.ndarray, iters: int, ms: dict | None = None) -> np.ndarray:
+        if self.refiner is None or iters <= 0:
+            return T
+        ms = {} if ms is None else ms
+        t = time.perf_counter()
+        before = dict(self.refiner.timings)
+        T = self.refiner.refine(self.model, obs.rgb, obs.depth, obs.K, T, iterations=iters)
+        for k, v in self.refiner.timings.items():
+            ms[f"refiner_{k}"] = ms.get(f"refiner_{k}", 0.0) + (v - before[k]) * 1e3
+        _add(ms, "refine", t)
+        return T
+
+    def polish(self, obs: Observation, T: np.ndarray, quick: bool = False, ms: dict | None = None,
+               kind: str | None = None, colour: bool | None = None, iterations: int | None = None,
+               points: int | None = None) -> np.ndarray:
+        """Polish poses N x 4 x 4 (ungated: `run` checks use_polish). kind overrides the config's polish;
+        colour (default: the config's use_colour) lets the texture in; iterations/points: sparse only."""
+        ms = {} if ms is None else ms
+        t = time.perf_counter()
+        rgb = obs.rgb if (self.cfg.use_colour if colour is None else colour) else None
+        if (kind or self.cfg.polish) == "sparse":
+            its = QUICK_SPARSE_ITERATIONS if quick and iterations is None else iterations
+            out = np.stack([sparse_polish(self.model, obs.depth, obs.K, h, self.sparse_cfg, rgb=rgb, vs=self.views,
+                                          iterations=its, points=points).T for h in T])
+        else:
+            icp_cfg = QUICK_ICP if quick else IcpConfig(iterations=self.cfg.icp_iterations)
+            icp_cfg = replace(icp_cfg, point_weight=self.cfg.point_weight)
+            out = np.stack([icp(self.model, obs.depth, obs.K, h, icp_cfg, self.renderer, obs_mask=obs.mask,
+                                rgb=rgb).T for h in T])
+        _add(ms, "icp", t)
+        return out
+
+    def score(self, obs: Observation, T: np.ndarray, dense: bool = True, near: tuple[float, ...] = (),
+              margin: float = 0.1, ms: dict | None = None) -> np.ndarray:
+        """Confidence per pose. Dense: render and compare (times the silhouette IoU with obs.mask when
+        there is one). Sparse: on the view sphere's points, re-checked densely where it sits within
+        `margin` of one of the `near` thresholds."""
+        ms = {} if ms is None else ms
+        T = np.asarray(T)
+        T = T[None] if T.ndim == 2 else T
+        if dense:
+            return self._dense(obs, T, ms)
+        t = time.perf_counter()
+        s = np.array([sparse_score(self.model, obs.rgb, obs.depth, obs.K, x, self.sparse_cfg, self.views).confidence
+                      for x in T])
+        _add(ms, "score", t)
+        close = np.array([bool(near) and min(abs(v - th) for th in near) < margin for v in s])
+        if close.any():
+            s[close] = self._dense(obs, T[close], ms)
+        return s
+
+    def _dense(self, obs: Observation, T: np.ndarray, ms: dict) -> np.ndarray:
+        t = time.perf_counter()
+        s = np.array([x.confidence for x in score_poses(self.model, obs.rgb, obs.depth, obs.K, T, ScoreConfig(),
+                                                        self.renderer)])
+        if obs.mask is not None:
+            s = s * mask_iou(self.model, T, obs.mask, obs.K, self.renderer)
+        self.counts["dense"] += len(T)
+        _add(ms, "score_dense", t)
+        return s

@@ -9,9 +9,10 @@ Inside the crop the rendered object is compared with the observation pixel by pi
   of the blurred colour channels (robust to exposure, white balance, shading and blur), the same term
   that decides between symmetric twins.
 - separation: just outside the silhouette, the observed surface does not continue at the same depth.
-confidence = depth_ratio * visibility * (0.2 + 0.15 normal + 0.65 colour') * (0.3 + 0.7 separation'),
-with separation' = clip((separation - 0.5) / 0.4, 0, 1), colour' = clip((lncc - 0.05) / 0.45, 0, 1) on the rendered albedo, blended towards a neutral 0.6
-as the model's texture (local grey-level contrast) vanishes.
+`confidence()` combines them (the sparse score, tracker/stage/sparse.py, uses the same formula):
+depth_ratio * visibility * (0.2 + 0.15 normal + 0.65 colour') * (0.3 + 0.7 separation'), with
+separation' = clip((separation - 0.5) / 0.4, 0, 1) and colour' = clip((lncc - 0.1) / 0.5, 0, 1) on the
+rendered albedo, blended towards a neutral 0.6 as the model's texture (local grey-level contrast) vanishes.
 """
 from __future__ import annotations
 
@@ -25,6 +26,42 @@ from tracker.stage.render import Renderer, default_renderer
 from tracker.stage.twins import TwinConfig, appearance_crop
 
 _TWIN_CFG = TwinConfig()
+
+# Counts below which a term has nothing to judge: the pose scores 0 (too few rendered pixels: not in
+# view; too few consistent ones: no surface to compare normals and colour on).
+MIN_RENDERED_PX = 10
+MIN_CONSISTENT_PX = 10
+MIN_RING_PX = 10              # ring pixels needed to judge separation (else it counts as full)
+NORMAL_AGREE_COS = 0.8        # observed and rendered normals within ~37 deg agree (depth-gradient noise)
+RING_PX = 5                   # the separation ring: this kernel's dilation of the silhouette, minus it
+CONTINUE_TAU = 0.5            # a ring pixel within this x tau of the contour's depth continues the surface
+# colour' ramps from chance agreement (COLOUR_FLOOR of the blurred LNCC) to full credit COLOUR_SPAN above it;
+# a plain model, whose colour says nothing either way, gets the neutral UNTEXTURED_COLOUR
+COLOUR_FLOOR = 0.1
+COLOUR_SPAN = 0.5
+UNTEXTURED_COLOUR = 0.6
+# separation' ramps from half the ring continuing the surface (no credit) to 90% stepping away (full)
+SEPARATION_FLOOR = 0.5
+SEPARATION_SPAN = 0.4
+# The appearance factor: a base share that normals and colour (which tells twins apart) add to; sums to 1
+BASE_W, NORMAL_W, COLOUR_W = 0.2, 0.15, 0.65
+# The separation factor: a model sitting inside a bigger surface keeps SEP_BASE; sums to 1
+SEP_BASE, SEP_W = 0.3, 0.7
+
+
+def depth_terms(n_con: int, n_contra: int, n_ren: int, full_visibility: float) -> tuple[float, float]:
+    """(depth_ratio, visibility): consistent against contradicting pixels, and the consistent share of
+    the silhouette (full at `full_visibility`)."""
+    return n_con / (n_con + n_contra + 1.0), min(1.0, n_con / (full_visibility * n_ren))
+
+
+def confidence(depth_ratio: float, visibility: float, normal: float, colour: float, texture: float,
+               separation: float, colour_floor: float = COLOUR_FLOOR) -> float:
+    """The score formula, shared by the dense and the sparse score (whose colour measure has its own floor)."""
+    colour_f = texture * float(np.clip((colour - colour_floor) / COLOUR_SPAN, 0.0, 1.0)) + \
+        (1.0 - texture) * UNTEXTURED_COLOUR
+    sep_f = float(np.clip((separation - SEPARATION_FLOOR) / SEPARATION_SPAN, 0.0, 1.0))
+    return depth_ratio * visibility * (BASE_W + NORMAL_W * normal + COLOUR_W * colour_f) * (SEP_BASE + SEP_W * sep_f)
 
 
 @dataclass(frozen=True)
@@ -75,7 +112,7 @@ def _obs_normals(xyz: np.ndarray) -> np.ndarray:
 
 def _score_one(r_depth, r_nrm, r_rgb, r_mask, o_xyz, o_rgb, o_valid, tau, cfg: ScoreConfig) -> Score:
     n_ren = int(r_mask.sum())
-    if n_ren < 10:
+    if n_ren < MIN_RENDERED_PX:
         return Score(0.0, 0.0, 0.0, 0.0, 0.0, n_ren, 0)
     d_obs = o_xyz[..., 2]
     both = r_mask & o_valid
@@ -83,27 +120,25 @@ def _score_one(r_depth, r_nrm, r_rgb, r_mask, o_xyz, o_rgb, o_valid, tau, cfg: S
     consistent = both & (np.abs(diff) < tau)
     contra = both & (diff >= tau)
     n_con, n_contra = int(consistent.sum()), int(contra.sum())
-    depth_ratio = n_con / (n_con + n_contra + 1.0)
-    visibility = min(1.0, n_con / (cfg.full_visibility * n_ren))
-    if n_con < 10:
+    depth_ratio, visibility = depth_terms(n_con, n_contra, n_ren, cfg.full_visibility)
+    if n_con < MIN_CONSISTENT_PX:
         return Score(0.0, depth_ratio, visibility, 0.0, 0.0, n_ren, n_con)
     on = _obs_normals(o_xyz)
     cosang = np.abs(np.sum(on[consistent] * r_nrm[consistent], axis=1))
-    normal = float(np.mean(cosang > 0.8))
+    normal = float(np.mean(cosang > NORMAL_AGREE_COS))
     # colour: the same exposure / white-balance / shading-robust comparison that decides symmetric twins
     app = appearance_crop(r_rgb, r_mask, o_rgb, consistent, _TWIN_CFG)
     colour, texture = app.score, app.texture
     # just outside the silhouette the observation should step away (background) or towards us
     # (occluder); a surface that continues at the same depth means the model sits inside a bigger one
-    ring = cv2.dilate(r_mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    kernel = np.ones((RING_PX, RING_PX), np.uint8)
+    ring = cv2.dilate(r_mask.astype(np.uint8), kernel) > 0
     ring &= ~r_mask & o_valid
-    if ring.sum() >= 10:
-        near_d = cv2.dilate(np.where(r_mask, r_depth, 0).astype(np.float32), np.ones((5, 5), np.uint8))
-        cont = np.abs(d_obs[ring] - near_d[ring]) < tau * 0.5
+    if ring.sum() >= MIN_RING_PX:
+        near_d = cv2.dilate(np.where(r_mask, r_depth, 0).astype(np.float32), kernel)
+        cont = np.abs(d_obs[ring] - near_d[ring]) < tau * CONTINUE_TAU
         separation = 1.0 - float(cont.mean())
     else:
         separation = 1.0
-    colour_f = texture * float(np.clip((colour - 0.1) / 0.5, 0.0, 1.0)) + (1.0 - texture) * 0.6
-    sep_f = float(np.clip((separation - 0.5) / 0.4, 0.0, 1.0))
-    conf = depth_ratio * visibility * (0.2 + 0.15 * normal + 0.65 * colour_f) * (0.3 + 0.7 * sep_f)
+    conf = confidence(depth_ratio, visibility, normal, colour, texture, separation)
     return Score(float(conf), float(depth_ratio), float(visibility), normal, colour, n_ren, n_con, separation)

@@ -20,8 +20,16 @@ import cv2
 import numpy as np
 
 from tracker.stage.render import Renderer, default_renderer
+from tracker.stage.score import (CONTINUE_TAU, MIN_RENDERED_PX, NORMAL_AGREE_COS, confidence,
+                                 depth_terms)
 
 _GREY = np.array([0.299, 0.587, 0.114])
+# the score on points: grey-level NCC on points runs higher than the dense score's blurred LNCC, so its
+# chance level is higher; the albedo's grey-level spread (std) ramps texture from none to full over 4..20
+SPARSE_COLOUR_FLOOR = 0.3
+TEXTURE_STD_MIN = 4.0
+TEXTURE_STD_SPAN = 16.0
+MIN_CONSISTENT_POINTS = 5
 
 
 @dataclass(frozen=True)
@@ -421,7 +429,7 @@ def sparse_score(model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np
     inside = (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1) & (p[:, 2] > 0)
     n_ren = int(inside.sum())
     zero = SparseScore(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, n_ren, 0)
-    if n_ren < 10 or t[2] <= 0:
+    if n_ren < MIN_RENDERED_PX or t[2] <= 0:
         return zero
     d, ok = _lookup(depth, u, v)
     d = d.astype(np.float64)
@@ -430,9 +438,8 @@ def sparse_score(model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np
     con = both & (np.abs(diff) < tau)
     contra = both & (diff >= tau)
     n_con, n_contra = int(con.sum()), int(contra.sum())
-    depth_ratio = n_con / (n_con + n_contra + 1.0)
-    visibility = min(1.0, n_con / (cfg.full_visibility * n_ren))
-    if n_con < 5:
+    depth_ratio, visibility = depth_terms(n_con, n_contra, n_ren, cfg.full_visibility)
+    if n_con < MIN_CONSISTENT_POINTS:
         return SparseScore(0.0, depth_ratio, visibility, 0.0, 0.0, 0.0, n_ren, n_con)
     # the dense score works at score_S pixels over its crop: use its pixel pitch for normals and the ring
     side = cfg.score_crop_scale * diam * K[0, 0] / max(t[2], 1e-3)
@@ -451,7 +458,7 @@ def sparse_score(model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np
         on = np.cross(ex, ey)
         on /= np.maximum(np.linalg.norm(on, axis=1, keepdims=True), 1e-12)
         rn = vs.nrm[view][con] @ R.T
-        normal = float(np.mean(np.abs(np.sum(on[okn] * rn[okn], axis=1)) > 0.8))
+        normal = float(np.mean(np.abs(np.sum(on[okn] * rn[okn], axis=1)) > NORMAL_AGREE_COS))
     else:
         normal = 0.0
     # colour: grey-level NCC of the observed image against the albedo on consistent points
@@ -461,7 +468,7 @@ def sparse_score(model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np
     a, b = g_obs - g_obs.mean(), g_ren - g_ren.mean()
     den = np.sqrt((a * a).sum() * (b * b).sum())
     colour = float(np.clip((a * b).sum() / den, 0.0, 1.0)) if den > 1e-6 else 0.5
-    texture = float(np.clip((b.std() - 4.0) / 16.0, 0.0, 1.0))
+    texture = float(np.clip((b.std() - TEXTURE_STD_MIN) / TEXTURE_STD_SPAN, 0.0, 1.0))
     # separation: just outside the contour the observed surface must not continue at the contour's depth
     cp, cu, cv_, cz, n2 = _contour_image(vs, view, R, t, K, diam)
     seps = []
@@ -469,9 +476,7 @@ def sparse_score(model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np
         dring, okr = _lookup(depth, cu + n2[:, 0] * k * pitch, cv_ + n2[:, 1] * k * pitch)
         okr &= dring > 0
         if okr.sum() >= 5:
-            seps.append(np.abs(dring[okr] - cz[okr]) < tau * 0.5)
+            seps.append(np.abs(dring[okr] - cz[okr]) < tau * CONTINUE_TAU)
     separation = 1.0 - float(np.concatenate(seps).mean()) if seps else 1.0
-    colour_f = texture * float(np.clip((colour - 0.3) / 0.5, 0.0, 1.0)) + (1.0 - texture) * 0.6
-    sep_f = float(np.clip((separation - 0.5) / 0.4, 0.0, 1.0))
-    conf = depth_ratio * visibility * (0.2 + 0.15 * normal + 0.65 * colour_f) * (0.3 + 0.7 * sep_f)
+    conf = confidence(depth_ratio, visibility, normal, colour, texture, separation, SPARSE_COLOUR_FLOOR)
     return SparseScore(float(conf), float(depth_ratio), float(visibility), normal, colour, separation, n_ren, n_con)

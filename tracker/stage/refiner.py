@@ -172,17 +172,18 @@ def box_radius(model) -> float:
     return 0.5 * float(np.linalg.norm(model.extents))
 
 
-def apply_update(T: np.ndarray, rot: np.ndarray, trans: np.ndarray, radius: float) -> np.ndarray:
+def apply_update(T: np.ndarray, rot: np.ndarray, trans: np.ndarray, box_r: float) -> np.ndarray:
+    """T moved by the refiner's output: rotation vectors, and translations in units of box_r (box_radius)."""
     out = T.copy()
     for i in range(len(T)):
         out[i, :3, :3] = rotvec_to_mat(rot[i]) @ T[i, :3, :3]
-        out[i, :3, 3] = T[i, :3, 3] + trans[i] * radius
+        out[i, :3, 3] = T[i, :3, 3] + trans[i] * box_r
     return out
 
 
-def target_update(T_hyp: np.ndarray, T_gt: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
-    """The update that takes T_hyp to T_gt: (rotvec of R_gt R_hyp^T, (t_gt - t_hyp) / radius)."""
+def target_update(T_hyp: np.ndarray, T_gt: np.ndarray, box_r: float) -> tuple[np.ndarray, np.ndarray]:
+    """The update that takes T_hyp to T_gt: (rotvec of R_gt R_hyp^T, (t_gt - t_hyp) / box_r)."""
     from scipy.spatial.transform import Rotation
     dR = T_gt[..., :3, :3] @ np.swapaxes(T_hyp[..., :3, :3], -1, -2)
     return Rotation.from_matrix(dR.reshape(-1, 3, 3)).as_rotvec().reshape(T_hyp.shape[:-2] + (3,)), \
-        (T_gt[..., :3, 3] - T_hyp[..., :3, 3]) / radius
+        (T_gt[..., :3, 3] - T_hyp[..., :3, 3]) / box_r

@@ -49,10 +49,14 @@ BASE_W, NORMAL_W, COLOUR_W = 0.2, 0.15, 0.65
 SEP_BASE, SEP_W = 0.3, 0.7
 
 
-def depth_terms(n_con: int, n_contra: int, n_ren: int, full_visibility: float) -> tuple[float, float]:
-    """(depth_ratio, visibility): consistent against contradicting pixels, and the consistent share of
-    the silhouette (full at `full_visibility`)."""
-    return n_con / (n_con + n_contra + 1.0), min(1.0, n_con / (full_visibility * n_ren))
+def depth_agreement(d_obs, d_ren, both, tau: float, n_ren: int, full_visibility: float):
+    """(consistent mask, its count, depth_ratio, visibility) of observed against rendered depth where
+    `both` has them: consistent within tau against contradicting (seen behind the surface), and the
+    consistent share of the silhouette's n_ren (full at `full_visibility`). Dense and sparse alike."""
+    diff = d_obs - d_ren
+    consistent = both & (np.abs(diff) < tau)
+    n_con, n_contra = int(consistent.sum()), int((both & (diff >= tau)).sum())
+    return consistent, n_con, n_con / (n_con + n_contra + 1.0), min(1.0, n_con / (full_visibility * n_ren))
 
 
 def confidence(depth_ratio: float, visibility: float, normal: float, colour: float, texture: float,
@@ -115,12 +119,8 @@ def _score_one(r_depth, r_nrm, r_rgb, r_mask, o_xyz, o_rgb, o_valid, tau, cfg: S
     if n_ren < MIN_RENDERED_PX:
         return Score(0.0, 0.0, 0.0, 0.0, 0.0, n_ren, 0)
     d_obs = o_xyz[..., 2]
-    both = r_mask & o_valid
-    diff = d_obs - r_depth
-    consistent = both & (np.abs(diff) < tau)
-    contra = both & (diff >= tau)
-    n_con, n_contra = int(consistent.sum()), int(contra.sum())
-    depth_ratio, visibility = depth_terms(n_con, n_contra, n_ren, cfg.full_visibility)
+    consistent, n_con, depth_ratio, visibility = depth_agreement(d_obs, r_depth, r_mask & o_valid, tau, n_ren,
+                                                                 cfg.full_visibility)
     if n_con < MIN_CONSISTENT_PX:
         return Score(0.0, depth_ratio, visibility, 0.0, 0.0, n_ren, n_con)
     on = _obs_normals(o_xyz)

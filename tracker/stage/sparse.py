@@ -20,8 +20,7 @@ import cv2
 import numpy as np
 
 from tracker.stage.render import Renderer, default_renderer
-from tracker.stage.score import (CONTINUE_TAU, MIN_RENDERED_PX, NORMAL_AGREE_COS, confidence,
-                                 depth_terms)
+from tracker.stage.score import CONTINUE_TAU, MIN_RENDERED_PX, NORMAL_AGREE_COS, confidence, depth_agreement
 
 _GREY = np.array([0.299, 0.587, 0.114])
 # the score on points: grey-level NCC on points runs higher than the dense score's blurred LNCC, so its
@@ -433,12 +432,8 @@ def sparse_score(model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np
         return zero
     d, ok = _lookup(depth, u, v)
     d = d.astype(np.float64)
-    both = inside & ok & (d > 0)
-    diff = d - z
-    con = both & (np.abs(diff) < tau)
-    contra = both & (diff >= tau)
-    n_con, n_contra = int(con.sum()), int(contra.sum())
-    depth_ratio, visibility = depth_terms(n_con, n_contra, n_ren, cfg.full_visibility)
+    con, n_con, depth_ratio, visibility = depth_agreement(d, z, inside & ok & (d > 0), tau, n_ren,
+                                                          cfg.full_visibility)
     if n_con < MIN_CONSISTENT_POINTS:
         return SparseScore(0.0, depth_ratio, visibility, 0.0, 0.0, 0.0, n_ren, n_con)
     # the dense score works at score_S pixels over its crop: use its pixel pitch for normals and the ring

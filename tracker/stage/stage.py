@@ -71,7 +71,6 @@ class Stage:
                  sparse_cfg: SparseConfig = SparseConfig(), counts: dict | None = None):
         self.model = model
         self.cfg = cfg
-        self.session = refiner   # kept for with_config; used only while cfg.use_refiner is on
         self.refiner = refiner if cfg.use_refiner else None
         self.renderer = renderer or (refiner.renderer if refiner is not None else default_renderer())
         self.sparse_cfg = sparse_cfg
@@ -87,23 +86,19 @@ class Stage:
 
     def with_model(self, model, views: ViewSphere | None = None) -> "Stage":
         """The same stage (config, refiner, renderer) for another model, e.g. a rescaled or grown one."""
-        return Stage(model, self.cfg, self.session, self.renderer, views, self.sparse_cfg, self.counts)
-
-    def with_config(self, **changes) -> "Stage":
-        return Stage(self.model, replace(self.cfg, **changes), self.session, self.renderer, self._views,
-                     self.sparse_cfg, self.counts)
+        return Stage(model, self.cfg, self.refiner, self.renderer, views, self.sparse_cfg, self.counts)
 
     # ------------------------------------------------------------------ the verb
-    def run(self, obs: Observation, poses: np.ndarray, refine_iters: int | None = None, polish: bool = True,
-            quick: bool = False, score: str | None = "dense", near: tuple[float, ...] = (),
+    def run(self, obs: Observation, poses: np.ndarray, refine_iters: int | None = None, quick: bool = False, score: str | None = "dense", near: tuple[float, ...] = (),
             margin: float = 0.1, ms: dict | None = None, colour: bool | None = None) -> StageResult:
-        """Refine (refine_iters, default the config's; 0 skips), polish (when on in the config and
-        `polish`; `colour` as in `polish`), then score ("dense", "sparse", or None): poses N x 4 x 4 or one."""
+        """Refine (refine_iters, default the config's; 0 skips), polish (when the config has it on; quick and
+        colour as in `polish`), then score ("dense", "sparse", or None) poses N x 4 x 4 (or one 4 x 4).
+        `ms` (optional) is a dict the steps' milliseconds are added to; the result carries it."""
         ms = {} if ms is None else ms
         T = np.asarray(poses, dtype=np.float64)
         T = T[None] if T.ndim == 2 else T
         T = self.refine(obs, T, self.cfg.refine_iters if refine_iters is None else refine_iters, ms)
-        if polish and self.cfg.use_polish:
+        if self.cfg.use_polish:
             T = self.polish(obs, T, quick=quick, ms=ms, colour=colour)
         sc = None if score is None else self.score(obs, T, dense=score == "dense", near=near, margin=margin, ms=ms)
         return StageResult(T, sc, ms)

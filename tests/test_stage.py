@@ -1,0 +1,70 @@
+"""The one stage (refine -> polish -> score) on one Observation: what registration, estimate, tracking and
+recovery all call."""
+import numpy as np
+import pytest
+
+from tracker.bench._scenes import make_scene
+from tracker.geometry import make_T, rotation_error_deg, rotvec_to_mat
+from tracker.model.meshes import HELDOUT_SEED0, textured_shape
+from tracker.model.object_model import ObjectModel
+from tracker.stage.render import Renderer
+from tracker.stage.stage import Stage, StageConfig
+from tracker.types import Observation, clean_depth
+
+
+@pytest.fixture(scope="module")
+def scene():
+    renderer = Renderer()
+    mesh = textured_shape("box", HELDOUT_SEED0)
+    sc = make_scene(mesh, np.random.default_rng(3), renderer, occlusion=(0.1, 0.2))
+    return ObjectModel("box", mesh), sc, renderer
+
+
+def test_observation_cleans_depth_once():
+    d = np.array([[0.5, np.nan], [np.inf, -np.inf]], np.float32)
+    obs = Observation.of(np.zeros((2, 2, 3), np.uint8), d, np.eye(3))
+    assert obs.depth.dtype == np.float32 and obs.depth.tolist() == [[0.5, 0.0], [0.0, 0.0]]
+    good = np.ones((2, 2), np.float32)
+    assert clean_depth(good) is good      # nothing to clean: no copy
+
+
+@pytest.mark.parametrize("polish", ["sparse", "dense"])
+def test_stage_polishes_a_perturbed_pose_and_scores_it_higher(scene, polish):
+    model, sc, renderer = scene
+    obs = Observation.of(sc.rgb, sc.depth, sc.K)
+    stage = Stage(model, StageConfig(use_refiner=False, polish=polish), None, renderer)
+    off = make_T(rotvec_to_mat([0.06, -0.04, 0.03]) @ sc.T_gt[:3, :3], sc.T_gt[:3, 3] + [0.004, -0.003, 0.005])
+    raw = stage.run(obs, off, refine_iters=0, score="dense")
+    assert stage.cfg.use_polish and raw.poses.shape == (1, 4, 4) and raw.scores.shape == (1,)
+    assert "icp" in raw.ms and "score_dense" in raw.ms
+    unpolished = Stage(model, StageConfig(use_refiner=False, use_polish=False), None, renderer).run(obs, off)
+    assert np.allclose(unpolished.poses[0], off)             # polish off: the pose goes through untouched
+    assert raw.scores[0] > unpolished.scores[0]
+    assert rotation_error_deg(raw.poses[0][:3, :3], sc.T_gt[:3, :3]) < rotation_error_deg(off[:3, :3],
+                                                                                          sc.T_gt[:3, :3])
+
+
+def test_refiner_switch_lives_in_the_config(scene):
+    from tracker.stage.refiner import Refiner
+    model, sc, renderer = scene
+    refiner = Refiner(renderer=renderer)
+    off = Stage(model, StageConfig(use_refiner=False, use_polish=False), refiner, renderer)
+    on = Stage(model, StageConfig(use_refiner=True, use_polish=False), refiner, renderer)
+    obs = Observation.of(sc.rgb, sc.depth, sc.K)
+    T0 = make_T(rotvec_to_mat([0.1, 0.0, 0.05]) @ sc.T_gt[:3, :3], sc.T_gt[:3, 3])
+    assert np.allclose(off.run(obs, T0, refine_iters=2, score=None).poses[0], T0)   # given, but switched off
+    res = on.run(obs, T0, refine_iters=2, score=None)
+    assert not np.allclose(res.poses[0], T0) and "refine" in res.ms
+
+
+def test_sparse_score_is_rechecked_densely_near_a_threshold(scene):
+    model, sc, renderer = scene
+    stage = Stage(model, StageConfig(use_refiner=False), None, renderer)
+    obs = Observation.of(sc.rgb, sc.depth, sc.K)
+    s = float(stage.score(obs, sc.T_gt, dense=False)[0])
+    n = stage.counts["dense"]
+    assert float(stage.score(obs, sc.T_gt, dense=False, near=(s + 0.5,), margin=0.1)[0]) == s   # far: sparse
+    assert stage.counts["dense"] == n
+    dense = float(stage.score(obs, sc.T_gt)[0])
+    assert float(stage.score(obs, sc.T_gt, dense=False, near=(s,), margin=0.1)[0]) == dense    # near: dense
+    assert stage.counts["dense"] == n + 2

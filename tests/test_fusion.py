@@ -12,6 +12,7 @@ from tracker.geometry import make_T, rotvec_to_mat
 from tracker.model.object_model import ObjectModel
 from tracker.stage.render import Renderer
 from tracker.model.shape import DepthShape
+from tracker.types import Observation
 
 INTR = Intrinsics(300.0, 300.0, 159.5, 119.5, 320, 240)
 
@@ -87,8 +88,8 @@ def test_model_fusion_publishes_versions_and_stops_its_thread():
     for T in _views(16):
         depth, rgb = _observe(renderer, true, T)
         fusion._queue.join()                  # a camera's pace: the worker keeps up
-        offered += fusion.offer(rgb, depth, INTR.K, T, confidence=0.9)
-    assert not fusion.offer(rgb, depth, INTR.K, T, confidence=0.2)   # not believed: never fused
+        offered += fusion.offer(Observation(rgb, depth, INTR.K), T, confidence=0.9)
+    assert not fusion.offer(Observation(rgb, depth, INTR.K), T, confidence=0.2)   # not believed: never fused
     fused = fusion.flush()
     fusion.close()
     assert offered >= 10 and fused.version >= 1 and fused.name == "obj"

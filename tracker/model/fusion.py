@@ -25,6 +25,7 @@ from scipy.spatial import cKDTree
 
 from tracker.stage.crop import crop_windows
 from tracker.model.object_model import ObjectModel
+from tracker.types import Observation
 
 log = logging.getLogger(__name__)
 
@@ -258,8 +259,7 @@ class ModelFusion:
         self._thread.start()
 
     # ------------------------------------------------------------------ frame loop side
-    def offer(self, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T_cam_obj: np.ndarray,
-              confidence: float) -> bool:
+    def offer(self, obs: Observation, T_cam_obj: np.ndarray, confidence: float) -> bool:
         """Queue the frame for fusion when it is confident and shows a new side; True if queued."""
         self._offered += 1
         if confidence < self.cfg.min_confidence or self._keyframes >= self.cfg.max_keyframes:
@@ -270,7 +270,7 @@ class ModelFusion:
         if self.cfg.wait:
             self._queue.join()
         try:
-            self._queue.put_nowait(("frame", (rgb, depth, np.asarray(K, float).copy(),
+            self._queue.put_nowait(("frame", (obs.rgb, obs.depth, np.asarray(obs.K, float).copy(),
                                               np.asarray(T_cam_obj, float).copy())))
         except queue.Full:
             self._dropped += 1

@@ -197,7 +197,7 @@ class Tracker:
         if self.state == TrackState.TRACKING:
             T, conf = self._track(obs, frame, stages)
             if self.fusion is not None and self.state == TrackState.TRACKING:
-                self.fusion.offer(obs.rgb, obs.depth, obs.K, T, conf)
+                self.fusion.offer(obs, T, conf)
         else:
             T, conf = self._recover(obs, frame, stages, hint_mask)
         return self._estimate(frame, T, conf, t0, stages)

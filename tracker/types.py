@@ -30,9 +30,6 @@ class Observation:
     def of(cls, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None = None) -> "Observation":
         return cls(rgb, clean_depth(depth), K, mask)
 
-    def with_mask(self, mask: np.ndarray | None) -> "Observation":
-        return Observation(self.rgb, self.depth, self.K, mask)
-
 
 class TrackState(str, Enum):
     INIT = "INIT"

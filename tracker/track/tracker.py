@@ -224,13 +224,9 @@ class Tracker:
                               score="dense" if dense or self.cfg.score == "dense" else "sparse",
                               near=self._thresholds(), margin=self.cfg.score_margin, ms=stages)
 
-    def _in_image(self, T: np.ndarray, frame: Frame) -> float:
-        """Fraction of the object's projected box that lies inside the image."""
-        return self._in_image_K(T, frame.intrinsics.K, (frame.height, frame.width))
-
     def _track(self, obs: Observation, frame, stages):
         T_pred = self._predict(frame.stamp_ns)
-        if self._in_image(T_pred, frame) < self.cfg.min_visible_in_image:
+        if self._in_image(T_pred, obs.K, obs.depth.shape) < self.cfg.min_visible_in_image:
             self._go_lost(frame, "object left the image")
             return T_pred, 0.0
         res = self._run(obs, T_pred, stages, net=self.cfg.refiner_every_frame)
@@ -422,7 +418,7 @@ class Tracker:
         if stop is not None and stop.is_set():
             return None
         H = np.stack(hyps)
-        vis = np.array([self._in_image_K(h, obs.K, obs.depth.shape) >= cfg.min_visible_in_image for h in H])
+        vis = np.array([self._in_image(h, obs.K, obs.depth.shape) >= cfg.min_visible_in_image for h in H])
         H = H[vis]
         if len(H) == 0:
             return Result(job.generation, job.T_last, 0.0, job.stamp_ns, job.index, 0, 0.0)
@@ -483,7 +479,8 @@ class Tracker:
         log.debug("search: %s", {k: round(v, 1) for k, v in st.items()})
         return Result(job.generation, T, conf, job.stamp_ns, job.index, len(H), (time.perf_counter() - t0) * 1e3)
 
-    def _in_image_K(self, T: np.ndarray, K: np.ndarray, shape) -> float:
+    def _in_image(self, T: np.ndarray, K: np.ndarray, shape) -> float:
+        """Fraction of the object's projected box that lies inside the image (of this shape)."""
         win = crop_windows(T[None], K, self.model.diameter, 0.8)[0]
         x0, y0, w, h = win
         ix = max(0.0, min(x0 + w, shape[1]) - max(x0, 0.0))

@@ -10,6 +10,11 @@ from tracker.register.anchor import RegistrationError, proper_rotations, registe
 from tracker.geometry import relative_pose
 from tracker.register.masks import MaskError, mask_from_bbox, mask_from_click
 from tracker.model.shape import CadShape, DepthShape, MeshShape
+from tracker.types import Observation
+
+
+def _obs(frame) -> Observation:
+    return Observation.of(frame.rgb, frame.depth, frame.intrinsics.K, frame.mask)
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +34,7 @@ def test_24_proper_rotations():
 
 def test_cad_registration_recovers_the_pose(anchor):
     frame, name, mesh_path = anchor
-    reg = register(frame.rgb, frame.depth, frame.intrinsics.K, frame.mask, CadShape(str(mesh_path), "m"), None)
+    reg = register(_obs(frame), CadShape(str(mesh_path), "m"), None)
     T_gt = frame.gt[name]
     pts = reg.model.sample_points(500)
     add = np.linalg.norm((pts @ reg.T_cam_obj[:3, :3].T + reg.T_cam_obj[:3, 3]) - (pts @ T_gt[:3, :3].T + T_gt[:3, 3]),
@@ -44,7 +49,7 @@ def test_mesh_registration_recovers_scale(anchor, tmp_path):
     damaged = gt.copy()
     damaged.vertices = damaged.vertices * 6.0 + [1.0, -2.0, 0.5]  # unknown scale and offset
     damaged.export(tmp_path / "o_n.glb")
-    reg = register(frame.rgb, frame.depth, frame.intrinsics.K, frame.mask, MeshShape(str(tmp_path / "o_n.glb")), None)
+    reg = register(_obs(frame), MeshShape(str(tmp_path / "o_n.glb")), None)
     diam_gt = np.linalg.norm(gt.extents)
     assert abs(np.linalg.norm(reg.model.extents) / diam_gt - 1) < 0.15
     saved = reg.model.save(tmp_path / "model")
@@ -59,7 +64,7 @@ def test_mesh_registration_recovers_scale(anchor, tmp_path):
 
 def test_depth_shape_is_closed_and_metric(anchor):
     frame, name, _ = anchor
-    reg = register(frame.rgb, frame.depth, frame.intrinsics.K, frame.mask, DepthShape(), None)
+    reg = register(_obs(frame), DepthShape(), None)
     ext = np.sort(reg.model.extents)
     assert 0.01 < ext[-1] < 0.3
     assert reg.model.mesh.visual.kind == "vertex"
@@ -70,16 +75,17 @@ def test_bad_masks_raise(anchor):
     K = frame.intrinsics.K
     shape = CadShape(str(mesh_path), "m")
     with pytest.raises(RegistrationError, match="empty"):
-        register(frame.rgb, frame.depth, K, np.zeros_like(frame.mask), shape, None)
+        register(Observation.of(frame.rgb, frame.depth, K, np.zeros_like(frame.mask)), shape, None)
     few = np.zeros_like(frame.mask)
     ys, xs = np.nonzero(frame.mask & (frame.depth > 0))
     few[ys[:5], xs[:5]] = True
     with pytest.raises(RegistrationError, match="only 5 valid depth pixels"):
-        register(frame.rgb, frame.depth, K, few, shape, None)
+        register(Observation.of(frame.rgb, frame.depth, K, few), shape, None)
     with pytest.raises(RegistrationError, match="no depth on the object"):
-        register(frame.rgb, np.where(frame.mask, 0, frame.depth).astype(np.float32), K, frame.mask, shape, None)
+        no_depth = np.where(frame.mask, 0, frame.depth).astype(np.float32)
+        register(Observation.of(frame.rgb, no_depth, K, frame.mask), shape, None)
     with pytest.raises(RegistrationError, match="mask is 10x10"):
-        register(frame.rgb, frame.depth, K, np.ones((10, 10), bool), shape, None)
+        register(Observation.of(frame.rgb, frame.depth, K, np.ones((10, 10), bool)), shape, None)
     with pytest.raises(MaskError, match="outside"):
         mask_from_bbox(frame.depth, K, (1000, 1000, 1100, 1100))
     with pytest.raises(MaskError, match="outside"):
@@ -91,7 +97,7 @@ def test_flat_mesh_is_rejected(anchor, tmp_path):
     flat = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], [[0, 1, 2], [1, 3, 2]])
     flat.export(tmp_path / "flat.ply")
     with pytest.raises(RegistrationError, match="flat"):
-        register(frame.rgb, frame.depth, frame.intrinsics.K, frame.mask, MeshShape(str(tmp_path / "flat.ply")), None)
+        register(_obs(frame), MeshShape(str(tmp_path / "flat.ply")), None)
     assert not (tmp_path / "model").exists()
 
 

@@ -21,6 +21,10 @@ from tracker.stage.twins import appearance_crop, box_turns, twin_transforms, twi
 from tracker.types import Observation
 
 
+def _obs(frame) -> Observation:
+    return Observation.of(frame.rgb, frame.depth, frame.intrinsics.K, frame.mask)
+
+
 def _textured_box(seed: int, extents=(0.11, 0.08, 0.05)) -> trimesh.Trimesh:
     rng = np.random.default_rng(seed)
     box = trimesh.creation.box(extents=extents).subdivide().subdivide()
@@ -68,7 +72,7 @@ def test_registration_picks_the_textured_twin(box_scene, renderer, tmp_path):
     mesh, sc = box_scene
     path = tmp_path / "box.glb"
     mesh.export(str(path))
-    reg = register(sc.rgb, sc.depth, sc.K, sc.visible, CadShape(str(path), "m"), None)
+    reg = register(Observation.of(sc.rgb, sc.depth, sc.K, sc.visible), CadShape(str(path), "m"), None)
     assert rotation_error_deg(reg.T_cam_obj[:3, :3], sc.T_gt[:3, :3]) < 10
     assert not reg.ambiguous
     # started from each wrong twin, the twin stage turns it back, and the confidence separates them
@@ -84,7 +88,7 @@ def test_untextured_symmetric_box_is_reported_ambiguous(renderer, tmp_path):
     sc = make_scene(mesh, np.random.default_rng(2), renderer, occlusion=(0.0, 0.05))
     path = tmp_path / "plain.glb"
     mesh.export(str(path))
-    reg = register(sc.rgb, sc.depth, sc.K, sc.visible, CadShape(str(path), "m"), None)
+    reg = register(Observation.of(sc.rgb, sc.depth, sc.K, sc.visible), CadShape(str(path), "m"), None)
     assert reg.ambiguous and reg.twin_poses is not None and len(reg.twin_poses) >= 2
     assert np.allclose(reg.twin_poses[0], reg.T_cam_obj)
     # every listed twin is a pose the shape fits: one of them is the ground truth up to the symmetry
@@ -101,7 +105,7 @@ def test_off_centre_cad_mesh_keeps_its_frame(box_scene, tmp_path):
     T_gt_file = sc.T_gt @ make_T(np.eye(3), -off)   # the same physical pose, in the file's frame
     path = tmp_path / "offcentre.glb"
     moved.export(str(path))
-    reg = register(sc.rgb, sc.depth, sc.K, sc.visible, CadShape(str(path), "m"), None)
+    reg = register(Observation.of(sc.rgb, sc.depth, sc.K, sc.visible), CadShape(str(path), "m"), None)
     assert np.linalg.norm(reg.T_cam_obj[:3, 3] - T_gt_file[:3, 3]) < 0.01
     assert rotation_error_deg(reg.T_cam_obj[:3, :3], T_gt_file[:3, :3]) < 10
     assert np.allclose(reg.model.mesh.bounds, moved.bounds, atol=1e-6)
@@ -118,8 +122,8 @@ def test_cm_mesh_without_unit_is_a_named_error(box_scene, tmp_path):
     path = tmp_path / "box_cm.glb"
     cm.export(str(path))
     with pytest.raises(UnitError, match=r"most likely in cm.*@cm"):
-        register(sc.rgb, sc.depth, sc.K, sc.visible, parse_shape(f"cad:{path}"), None)
-    reg = register(sc.rgb, sc.depth, sc.K, sc.visible, parse_shape(f"cad:{path}@cm"), None)
+        register(Observation.of(sc.rgb, sc.depth, sc.K, sc.visible), parse_shape(f"cad:{path}"), None)
+    reg = register(Observation.of(sc.rgb, sc.depth, sc.K, sc.visible), parse_shape(f"cad:{path}@cm"), None)
     assert np.allclose(np.sort(reg.model.extents), np.sort(mesh.extents), rtol=1e-6)
     assert isinstance(parse_shape(f"cad:{path}", "cm"), CadShape) and parse_shape(f"cad:{path}", "cm").units == "cm"
 
@@ -130,7 +134,7 @@ def test_below_the_floor_raises_and_the_cli_writes_nothing(short_sequence, tmp_p
         frame = next(iter(src))
     mesh_path = short_sequence / "object.glb"
     with pytest.raises(LowConfidenceError) as e:
-        register(frame.rgb, frame.depth, frame.intrinsics.K, frame.mask, CadShape(str(mesh_path), "m"), None,
+        register(_obs(frame), CadShape(str(mesh_path), "m"), None,
                  RegisterConfig(min_confidence=1.01))
     assert e.value.registration is not None and e.value.registration.confidence < 1.01
     out = tmp_path / "model"

@@ -26,7 +26,7 @@ from tracker.register.anchor import RegisterConfig, RegistrationError, UnitError
 from tracker.model.fusion import FusionConfig, ModelFusion
 from tracker.model.object_model import ObjectModel
 from tracker.track.tracker import Tracker, TrackerConfig
-from tracker.types import PoseEstimate, TrackState
+from tracker.types import Observation, PoseEstimate, TrackState
 
 log = logging.getLogger(__name__)
 
@@ -221,7 +221,7 @@ class Pipeline:
             mask = anchor_mask(cfg, frame)
             if mask is None:
                 raise RegistrationError("no anchor mask: pass --mask, --bbox or --click (or a model)")
-            reg = register(frame.rgb, frame.depth, frame.intrinsics.K, mask, parse_shape(cfg.shape),
+            reg = register(Observation.of(frame.rgb, frame.depth, frame.intrinsics.K, mask), parse_shape(cfg.shape),
                            self._refiner_or_none(), cfg.register, name=cfg.object, stamp_ns=frame.stamp_ns)
         except UnitError:
             raise  # the user's mesh is in the wrong unit: no later frame will fix that

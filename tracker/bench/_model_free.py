@@ -16,6 +16,7 @@ def _anchor_relative_run(rec: Path, shape_source, refiner, tcfg, fusion_cfg, min
     """Register on frame 0, track the rest; per-frame anchor-relative ADD/ADD-S (m) and the final model."""
     from devices import open_source
     from tracker.register.anchor import register
+    from tracker.types import Observation
     from tracker.eval.metrics import add, adds
     from tracker.model.fusion import ModelFusion
     from tracker.model.object_model import load_mesh
@@ -31,7 +32,7 @@ def _anchor_relative_run(rec: Path, shape_source, refiner, tcfg, fusion_cfg, min
             gt = f.gt[name]
             if tracker is None:
                 t = time.perf_counter()
-                reg = register(f.rgb, f.depth, f.intrinsics.K, f.mask, shape_source, refiner, name=name)
+                reg = register(Observation.of(f.rgb, f.depth, f.intrinsics.K, f.mask), shape_source, refiner, name=name)
                 t_reg = time.perf_counter() - t
                 M = np.linalg.inv(reg.T_cam_obj) @ gt          # GT object frame -> model frame
                 fusion = ModelFusion(reg.model, fusion_cfg, prepare=Tracker.prepare_model) if fusion_cfg else None

@@ -143,7 +143,7 @@ def synthetic(args, rng, renderer, refiner) -> dict:
             o_n.export(str(path))
             for v, cfg in variants.items():
                 t0 = time.perf_counter()
-                reg, refused = _register(sc.rgb, sc.depth, sc.K, sc.visible, MeshShape(str(path)),
+                reg, refused = _register(Observation.of(sc.rgb, sc.depth, sc.K, sc.visible), MeshShape(str(path)),
                                          refiner if cfg.use_refiner else None, cfg)
                 dt = time.perf_counter() - t0
                 est_pts = _posed(reg.model.sample_points(1500), reg.T_cam_obj)
@@ -195,6 +195,7 @@ def dexycb(root: Path, refiner) -> dict:
     import cv2
     from devices.formats import read_xyz
     from tracker.register.anchor import register
+    from tracker.types import Observation
     from tracker.model.shape import DepthShape, MeshShape
     rgb = cv2.cvtColor(cv2.imread(str(root / "color.png")), cv2.COLOR_BGR2RGB)
     depth = cv2.imread(str(root / "depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000.0
@@ -210,7 +211,7 @@ def dexycb(root: Path, refiner) -> dict:
     out = {}
     for kind, shape in (("mesh", MeshShape(str(root / "mustard_image_to_3d.obj"))), ("depth", DepthShape())):
         t0 = time.perf_counter()
-        reg, refused = _register(rgb, depth, K, seg == 5, shape, refiner)
+        reg, refused = _register(Observation.of(rgb, depth, K, seg == 5), shape, refiner)
         est = _posed(reg.model.sample_points(3000), reg.T_cam_obj)
         ext = np.sort(trimesh.bounds.oriented_bounds(reg.model.mesh.vertices)[1])
         out[kind] = {"size_err_per_axis": (ext / gt_ext - 1).round(3).tolist(),
@@ -262,6 +263,7 @@ def twin_gap(model, sc, renderer) -> float:
 
 def twins_case(n: int, rng: np.random.Generator, renderer) -> dict:
     from tracker.register.anchor import register
+    from tracker.types import Observation
     from tracker.bench._scenes import make_scene
     from tracker.geometry import rotation_error_deg
     from tracker.model.object_model import ObjectModel
@@ -279,7 +281,7 @@ def twins_case(n: int, rng: np.random.Generator, renderer) -> dict:
         sc = make_scene(mesh, rng, renderer, occlusion=(0.0, 0.15))
         sc = replace(sc, rgb=camera_look(sc.rgb, rng))
         t0 = time.perf_counter()
-        reg, refused = _register(sc.rgb, sc.depth, sc.K, sc.visible, CadShape(str(path)), None)
+        reg, refused = _register(Observation.of(sc.rgb, sc.depth, sc.K, sc.visible), CadShape(str(path)), None)
         n_refused += refused
         times.append(time.perf_counter() - t0)
         rot.append(rotation_error_deg(reg.T_cam_obj[:3, :3], sc.T_gt[:3, :3]))
@@ -319,7 +321,8 @@ def _mask(root: Path, oid: int) -> np.ndarray:
 
 def _register_real(rgb, depth, K, mask, shape):
     t0 = time.perf_counter()
-    reg, refused = _register(rgb, depth, K, mask, shape, None)
+    from tracker.types import Observation
+    reg, refused = _register(Observation.of(rgb, depth, K, mask), shape, None)
     return reg, time.perf_counter() - t0, refused
 
 

@@ -70,6 +70,7 @@ def track_sequence(rec: Path, tracker_factory, init: str = "register", pace: boo
     latency; with check_scores (a TrackerConfig) the sparse and dense confidence of each tracked pose."""
     from devices import open_source
     from tracker.register.anchor import register
+    from tracker.types import Observation
     from tracker.eval.metrics import add, adds
     from tracker.model.object_model import ObjectModel, load_mesh
     from tracker.stage.render import default_renderer
@@ -94,7 +95,8 @@ def track_sequence(rec: Path, tracker_factory, init: str = "register", pace: boo
                     tr.init(gt, f.stamp_ns)
                 else:
                     t = time.perf_counter()
-                    reg = register(f.rgb, f.depth, f.intrinsics.K, f.mask, parse_shape(f"cad:{rec / 'object.glb'}"),
+                    reg = register(Observation.of(f.rgb, f.depth, f.intrinsics.K, f.mask),
+                                   parse_shape(f"cad:{rec / 'object.glb'}"),
                                    refiner, name=name, stamp_ns=f.stamp_ns)
                     info["register_s"] = time.perf_counter() - t
                     info["register_add_mm"] = add(reg.T_cam_obj, gt, pts) * 1e3

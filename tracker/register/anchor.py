@@ -386,14 +386,13 @@ def appearance_search(stage: Stage, obs: Observation, T, tw_cfg: TwinConfig = Tw
     return T, s
 
 
-def register(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.ndarray, shape_source: ShapeSource,
-             refiner: Refiner | None, cfg: RegisterConfig = RegisterConfig(), name: str | None = None,
-             stamp_ns: int = 0) -> Registration:
-    """Register the shape to the anchor. Raises RegistrationError (UnitError for a cad: mesh in the wrong
-    unit, LowConfidenceError below cfg.min_confidence) rather than return a pose it does not believe."""
+def register(obs: Observation, shape_source: ShapeSource, refiner: Refiner | None,
+             cfg: RegisterConfig = RegisterConfig(), name: str | None = None, stamp_ns: int = 0) -> Registration:
+    """Register the shape to the anchor observation (its mask: the object's). Raises RegistrationError
+    (UnitError for a cad: mesh in the wrong unit, LowConfidenceError below cfg.min_confidence) rather
+    than return a pose it does not believe."""
     t_start = time.perf_counter()
     times = {}
-    obs = Observation.of(rgb, depth, K, mask)
     check_anchor(obs, cfg.min_valid_px)
     cloud = anchor_cloud(obs)
     if len(cloud) < 30:

@@ -77,6 +77,7 @@ def run(args) -> int:
     from tracker.register.anchor import RegisterConfig, RegistrationError, register
     from tracker.register.masks import MaskError
     from tracker.model.shape import parse_shape
+    from tracker.types import Observation
     try:
         frame = load_frame(args.anchor)
         mask = resolve_mask(args, frame)
@@ -84,8 +85,8 @@ def run(args) -> int:
         cfg = RegisterConfig(use_refiner=ref is not None)
         if args.min_confidence is not None:
             cfg = replace(cfg, min_confidence=args.min_confidence)
-        reg = register(frame.rgb, frame.depth, frame.intrinsics.K, mask, parse_shape(args.shape, args.units), ref,
-                       cfg, name=args.name, stamp_ns=frame.stamp_ns)
+        obs = Observation.of(frame.rgb, frame.depth, frame.intrinsics.K, mask)
+        reg = register(obs, parse_shape(args.shape, args.units), ref, cfg, name=args.name, stamp_ns=frame.stamp_ns)
     except (RegistrationError, MaskError, SourceError, ValueError) as e:
         print(f"any6d register: {type(e).__name__}: {e} (no model written)", file=sys.stderr)
         return 2

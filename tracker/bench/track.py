@@ -55,6 +55,7 @@ def track_sequence(rec: Path, tracker_factory, init: str = "register", pace: boo
     latency; with check_scores (a TrackerConfig) the sparse and dense confidence of each tracked pose."""
     from devices import open_source
     from tracker.register.anchor import register
+    from tracker.types import Observation
     from tracker.eval.metrics import add, adds
     from tracker.model.object_model import ObjectModel, load_mesh
     from tracker.stage.render import default_renderer
@@ -79,7 +80,8 @@ def track_sequence(rec: Path, tracker_factory, init: str = "register", pace: boo
                     tr.init(gt, f.stamp_ns)
                 else:
                     t = time.perf_counter()
-                    reg = register(f.rgb, f.depth, f.intrinsics.K, f.mask, parse_shape(f"cad:{rec / 'object.glb'}"),
+                    reg = register(Observation.of(f.rgb, f.depth, f.intrinsics.K, f.mask),
+                                   parse_shape(f"cad:{rec / 'object.glb'}"),
                                    refiner, name=name, stamp_ns=f.stamp_ns)
                     info["register_s"] = time.perf_counter() - t
                     info["register_add_mm"] = add(reg.T_cam_obj, gt, pts) * 1e3
@@ -109,7 +111,8 @@ def track_sequence(rec: Path, tracker_factory, init: str = "register", pace: boo
                 from tracker.stage.score import score_poses
                 from tracker.stage.sparse import sparse_score
                 K = f.intrinsics.K
-                depth = np.where(np.isfinite(f.depth), f.depth, 0).astype(np.float32)
+                from tracker.types import clean_depth
+                depth = clean_depth(f.depth)
                 row["conf_sparse"] = sparse_score(model, f.rgb, depth, K, est.T_cam_obj).confidence
                 row["conf_dense"] = score_poses(model, f.rgb, depth, K, est.T_cam_obj)[0].confidence
                 check_cpu += time.process_time() - c_chk   # the bench's own check is not the tracker's CPU
@@ -175,9 +178,9 @@ class IcpTracker:
 
     def step(self, frame):
         from tracker.stage.icp import icp
-        from tracker.types import PoseEstimate, TrackState
+        from tracker.types import PoseEstimate, TrackState, clean_depth
         t0 = time.perf_counter()
-        depth = np.where(np.isfinite(frame.depth), frame.depth, 0).astype(np.float32)
+        depth = clean_depth(frame.depth)
         res = icp(self.model, depth, frame.intrinsics.K, self.T, self.cfg)
         if np.isfinite(res.rmse_m):
             self.T = res.T

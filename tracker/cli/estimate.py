@@ -18,11 +18,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     import json
     from tracker.model.object_model import ObjectModel
-    from tracker.register.anchor import estimate, relative_anchor_to_query
+    from tracker.register.anchor import alignment_stage, estimate, relative_anchor_to_query
+    from tracker.types import Observation
     model = ObjectModel.load(args.model)
     frame = load_frame(args.query)
     mask = resolve_mask(args, frame)
-    T, conf = estimate(model, frame.rgb, frame.depth, frame.intrinsics.K, mask, refiner(args.refiner))
+    obs = Observation.of(frame.rgb, frame.depth, frame.intrinsics.K, mask)
+    T, conf = estimate(alignment_stage(model, refiner(args.refiner)), obs)
     out = {"object": model.name, "confidence": round(conf, 3), "T_cam_obj": pose_json(T)}
     if model.T_anchor is not None:
         out["T_anchor_to_query"] = pose_json(relative_anchor_to_query(model, T))

@@ -69,14 +69,15 @@ def run(args) -> int:
     import numpy as np
     from tracker.model.shape import parse_shape
     from tracker.register.anchor import RegisterConfig, register
+    from tracker.types import Observation
     frame = load_frame(args.anchor)
     mask = resolve_mask(args, frame)
     ref = refiner(args.refiner)
     cfg = RegisterConfig(use_refiner=ref is not None)
     if args.min_confidence is not None:
         cfg = replace(cfg, min_confidence=args.min_confidence)
-    reg = register(frame.rgb, frame.depth, frame.intrinsics.K, mask, parse_shape(args.shape, args.units), ref,
-                   cfg, name=args.name, stamp_ns=frame.stamp_ns)
+    obs = Observation.of(frame.rgb, frame.depth, frame.intrinsics.K, mask)
+    reg = register(obs, parse_shape(args.shape, args.units), ref, cfg, name=args.name, stamp_ns=frame.stamp_ns)
     reg.model.save(args.out)
     if args.overlay:
         from tracker.sinks.overlay import write_overlay_png

@@ -22,7 +22,7 @@ import numpy as np
 
 from devices.base import SourceError
 from devices.frame import Frame, Intrinsics
-from devices.recorder import check_next_frame, depth_to_mm
+from devices.recorder import Recorder, check_next_frame, depth_to_mm
 
 NS = "/camera"
 RGB_TOPIC = f"{NS}/color/image_raw"
@@ -157,3 +157,15 @@ class BagRecorder:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def recorder_for(fmt: str = "native", storage: str = "mcap", compressed: bool = False):
+    """The recorder factory (out_dir, intrinsics, device, overwrite=) of an output format: "native" or "bag"."""
+    if fmt == "native":
+        return Recorder
+    if fmt != "bag":
+        raise SourceError(f"recording format must be 'native' or 'bag', got {fmt!r}")
+
+    def bag(out_dir, intrinsics, device=None, overwrite=False):
+        return BagRecorder(out_dir, intrinsics, device, overwrite=overwrite, storage=storage, compressed=compressed)
+    return bag

@@ -15,6 +15,8 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from devices.rotation import mat_to_quat_wxyz
+
 MM = 1e-3  # metres per millimetre
 
 
@@ -414,27 +416,9 @@ def write_ycbv_pose_txt(path: str | Path, poses: Iterable[np.ndarray | None]) ->
         if T is None:
             lines.append(" ".join(["0.000000"] * 7))
             continue
-        q = _mat_to_quat_wxyz(np.asarray(T, float)[:3, :3])
+        q = mat_to_quat_wxyz(np.asarray(T, float)[:3, :3])
         lines.append(" ".join(f"{x:.6f}" for x in [*q, *np.asarray(T, float)[:3, 3]]))
     path.write_text("\n".join(lines) + "\n")
-
-
-def _mat_to_quat_wxyz(R: np.ndarray) -> np.ndarray:
-    tr = np.trace(R)
-    if tr > 0:
-        s = math.sqrt(tr + 1.0) * 2
-        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
-    else:
-        i = int(np.argmax(np.diag(R)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = math.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k]) * 2
-        q = [0.0] * 4
-        q[0] = (R[k, j] - R[j, k]) / s
-        q[1 + i] = 0.25 * s
-        q[1 + j] = (R[j, i] + R[i, j]) / s
-        q[1 + k] = (R[k, i] + R[i, k]) / s
-    q = np.asarray(q)
-    return q if q[0] >= 0 else -q
 
 
 def read_xyz(path: str | Path) -> np.ndarray:

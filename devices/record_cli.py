@@ -8,19 +8,14 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
-import threading
-import time
-from dataclasses import dataclass
 from pathlib import Path
 
+from devices.bag_recorder import recorder_for
 from devices.base import SourceError
+from devices.recorder import frames_on_disk, record
 from devices.sources import open_source
-from devices.recorder import Recorder
 
 log = logging.getLogger(__name__)
-
-PROGRESS_EVERY_S = 5.0
 
 
 def _positive_int(text: str) -> int:
@@ -60,88 +55,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--realtime", action="store_true", help="pace a replay source at its recorded rate")
 
 
-@dataclass
-class RecordResult:
-    frames: int
-    seconds: float
-    stopped_by: str  # "end", "frames", "seconds", a signal name, or "error"
-
-
-class _StopRequest:
-    """Turns the first SIGINT/SIGTERM into a flag; a second SIGINT raises KeyboardInterrupt."""
-
-    def __init__(self) -> None:
-        self.signal_name: str | None = None
-        self._previous: dict[int, object] = {}
-
-    def __enter__(self) -> "_StopRequest":
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._previous[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def _handle(self, signum, _frame) -> None:
-        name = signal.Signals(signum).name
-        if self.signal_name is not None and signum == signal.SIGINT:
-            raise KeyboardInterrupt
-        self.signal_name = name
-        log.warning("%s: stopping after the current frame (SIGINT again aborts)", name)
-
-    def __exit__(self, *exc) -> None:
-        for sig, handler in self._previous.items():
-            signal.signal(sig, handler)
-
-
-def make_recorder(fmt: str = "native", storage: str = "mcap", compressed: bool = False):
-    """A function (out_dir, intrinsics, device, overwrite) -> recorder for the chosen output format."""
-    if fmt == "native":
-        return Recorder
-    from devices.bag_recorder import BagRecorder
-
-    def bag(out_dir, intrinsics, device=None, overwrite=False):
-        return BagRecorder(out_dir, intrinsics, device, overwrite=overwrite, storage=storage, compressed=compressed)
-    return bag
-
-
-def record_source(source, out_dir: Path, *, max_frames: int | None = None, max_seconds: float | None = None,
-                  overwrite: bool = False, recorder=Recorder) -> RecordResult:
-    """Write `source`'s frames to `out_dir` until it ends, a limit is hit or a stop signal arrives."""
-    t0 = time.monotonic()
-    last_report = t0
-    rec: Recorder | None = None
-    stopped_by = "end"
-    try:
-        with _StopRequest() as stop:
-            for frame in source:
-                if rec is None:
-                    info = source.describe() if hasattr(source, "describe") else {}
-                    rec = recorder(out_dir, frame.intrinsics, info, overwrite=overwrite)
-                rec.write(frame)
-                now = time.monotonic()
-                if stop.signal_name:
-                    stopped_by = stop.signal_name
-                    break
-                if max_frames is not None and rec.frames_written >= max_frames:
-                    stopped_by = "frames"
-                    break
-                if max_seconds is not None and now - t0 >= max_seconds:
-                    stopped_by = "seconds"
-                    break
-                if now - last_report >= PROGRESS_EVERY_S:
-                    last_report = now
-                    log.info("recorded %d frames (%.1f fps, %d dropped by the source)", rec.frames_written,
-                             rec.frames_written / (now - t0), getattr(source, "dropped", 0))
-            else:
-                if stop.signal_name:
-                    stopped_by = stop.signal_name
-    finally:
-        if rec is not None:
-            rec.close()
-    if rec is None:
-        raise SourceError(f"the source produced no frames; nothing recorded to {out_dir}")
-    return RecordResult(rec.frames_written, time.monotonic() - t0, stopped_by)
-
-
 def run(args: argparse.Namespace) -> int:
     try:
         source = open_source(args.source, realtime=args.realtime)
@@ -153,11 +66,11 @@ def run(args: argparse.Namespace) -> int:
         return 130
     try:
         with source:
-            result = record_source(source, args.out, max_frames=args.frames, max_seconds=args.seconds,
-                                   overwrite=args.overwrite,
-                                   recorder=make_recorder(args.format, args.bag_storage, args.bag_compressed))
+            result = record(source, args.out, max_frames=args.frames, max_seconds=args.seconds,
+                            overwrite=args.overwrite,
+                            recorder=recorder_for(args.format, args.bag_storage, args.bag_compressed))
     except SourceError as e:
-        written = _frames_on_disk(args.out)
+        written = frames_on_disk(args.out)
         if written:
             log.error("%s; the recording in %s is readable up to frame %d", e, args.out, written - 1)
         else:
@@ -165,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
         return 1
     except KeyboardInterrupt:
         log.error("aborted; %s is readable up to its last complete frame (%d frames)", args.out,
-                  _frames_on_disk(args.out))
+                  frames_on_disk(args.out))
         return 130
     dropped = getattr(source, "dropped", 0)
     log.info("recorded %d frames in %.1f s (%.1f fps) to %s; stopped by %s; %d frames dropped by the source",
@@ -176,10 +89,3 @@ def run(args: argparse.Namespace) -> int:
                     ", ".join(source.bad_frame_paths))
     return 0
 
-
-def _frames_on_disk(out_dir: Path) -> int:
-    csv = Path(out_dir) / "frames.csv"
-    if not csv.is_file():
-        return 0
-    lines = [ln for ln in csv.read_text().splitlines()[1:] if ln.strip()]
-    return len(lines)

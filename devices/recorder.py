@@ -12,6 +12,7 @@ import logging
 import os
 import shutil
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -19,6 +20,7 @@ import numpy as np
 
 from devices.base import SourceError
 from devices.frame import Frame, Intrinsics
+from devices.stop import StopOnSignal
 
 log = logging.getLogger(__name__)
 
@@ -119,24 +121,57 @@ class Recorder:
         self.close()
 
 
-def record(source, out_dir: str | Path, max_frames: int | None = None, max_seconds: float | None = None,
-           device: dict | None = None, overwrite: bool = False) -> int:
-    """Copy frames from `source` into a new recording; returns the number of frames written."""
+PROGRESS_EVERY_S = 5.0
+
+
+@dataclass(frozen=True)
+class RecordResult:
+    frames: int
+    seconds: float
+    stopped_by: str  # "end", "frames", "seconds" or a signal name
+
+
+def record(source, out_dir: str | Path, *, max_frames: int | None = None, max_seconds: float | None = None,
+           overwrite: bool = False, device: dict | None = None, recorder=Recorder) -> RecordResult:
+    """Copy `source`'s frames into a new recording made by `recorder` (out_dir, intrinsics, device,
+    overwrite=) until the source ends, a limit is hit or SIGINT/SIGTERM arrives (a second SIGINT aborts
+    with KeyboardInterrupt; the recording still reads up to its last complete frame)."""
     t0 = time.monotonic()
+    last_report = t0
     rec = None
+    stopped_by = "end"
     try:
-        for frame in source:
-            if rec is None:
-                info = device if device is not None else getattr(source, "describe", lambda: {})()
-                rec = Recorder(out_dir, frame.intrinsics, info, overwrite=overwrite)
-            rec.write(frame)
-            if max_frames is not None and rec.frames_written >= max_frames:
-                break
-            if max_seconds is not None and time.monotonic() - t0 >= max_seconds:
-                break
+        with StopOnSignal("stopping after the current frame (SIGINT again aborts)", abort_on_second=True) as stop:
+            for frame in source:
+                if rec is None:
+                    info = device if device is not None else getattr(source, "describe", dict)()
+                    rec = recorder(out_dir, frame.intrinsics, info, overwrite=overwrite)
+                rec.write(frame)
+                now = time.monotonic()
+                if stop.signal_name:
+                    break
+                if max_frames is not None and rec.frames_written >= max_frames:
+                    stopped_by = "frames"
+                    break
+                if max_seconds is not None and now - t0 >= max_seconds:
+                    stopped_by = "seconds"
+                    break
+                if now - last_report >= PROGRESS_EVERY_S:
+                    last_report = now
+                    log.info("recorded %d frames (%.1f fps, %d dropped by the source)", rec.frames_written,
+                             rec.frames_written / (now - t0), getattr(source, "dropped", 0))
+            stopped_by = stop.signal_name or stopped_by
     finally:
         if rec is not None:
             rec.close()
     if rec is None:
         raise SourceError(f"the source produced no frames; nothing recorded to {out_dir}")
-    return rec.frames_written
+    return RecordResult(rec.frames_written, time.monotonic() - t0, stopped_by)
+
+
+def frames_on_disk(out_dir: str | Path) -> int:
+    """Complete frames in a native recording (its frames.csv rows), 0 when there is none."""
+    csv = Path(out_dir) / "frames.csv"
+    if not csv.is_file():
+        return 0
+    return len([ln for ln in csv.read_text().splitlines()[1:] if ln.strip()])

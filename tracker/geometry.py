@@ -8,6 +8,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from devices.rotation import mat_to_quat_xyzw as _quat_xyzw
+
 
 def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     T = np.eye(4)
@@ -47,7 +49,8 @@ def mat_to_rotvec(R: np.ndarray) -> np.ndarray:
 
 
 def mat_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
-    return Rotation.from_matrix(R).as_quat()  # scipy is xyzw
+    """Unit quaternion (x, y, z, w) with w >= 0 (devices/rotation.py, the one conversion)."""
+    return np.asarray(_quat_xyzw(R))
 
 
 def quat_xyzw_to_mat(q: np.ndarray) -> np.ndarray:

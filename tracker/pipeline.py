@@ -10,9 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import sys
-import threading
 import time
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -22,6 +20,7 @@ import numpy as np
 import yaml
 
 from devices import SourceError
+from devices.stop import StopOnSignal
 from tracker.register.anchor import RegisterConfig, RegistrationError, UnitError, register
 from tracker.model.fusion import FusionConfig, ModelFusion
 from tracker.model.object_model import ObjectModel
@@ -126,28 +125,6 @@ class RunStats:
         """Poses published (LOST included) over frames that arrived after registration."""
         arrived = self.frames + self.dropped - self.dropped_at_register
         return self.frames / arrived if arrived else 1.0
-
-
-class _Stop:
-    """Flag set by SIGINT/SIGTERM so the loop ends between frames and the sinks get flushed."""
-
-    def __init__(self):
-        self.event = threading.Event()
-        self._old = {}
-
-    def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._old[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def _handle(self, signum, _frame):
-        log.warning("signal %d: stopping after this frame", signum)
-        self.event.set()
-
-    def __exit__(self, *exc):
-        for sig, h in self._old.items():
-            signal.signal(sig, h)
 
 
 def make_sinks(cfg: SinkConfig, out_objects: list[str]):
@@ -277,14 +254,14 @@ class Pipeline:
             self.model = ObjectModel.load(cfg.model)
             if cfg.object:
                 self.model = replace(self.model, name=cfg.object)
-        with _Stop() as stop:
+        with StopOnSignal("stopping after this frame") as stop:
             try:
                 return self._run(stop)
             finally:
                 if self.tracker is not None:
                     self.tracker.close()   # the recovery worker stops with the loop
 
-    def _run(self, stop: "_Stop") -> RunStats:
+    def _run(self, stop: StopOnSignal) -> RunStats:
         cfg = self.cfg
         st = self.stats
         sinks = self._sinks

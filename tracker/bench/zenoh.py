@@ -386,7 +386,7 @@ def run(args) -> int:
     results["publish_block_ms_max_not_preempted"] = max(b["write_ms_max_not_preempted"] for b in block)
     config = {"objects": len(names), "seconds": args.seconds, "block_seconds": args.block_seconds,
               "transport": "tcp/127.0.0.1 peer-to-peer, multicast scouting off", "express": True,
-              "congestion_control": "DROP", "payload": "any6d.pose/1 JSON"}
+              "congestion_control": "DROP", "payload": "any6d.pose_msg/1 JSON"}
     common.emit("zenoh", config, results, args.json_path)
     return 0
 

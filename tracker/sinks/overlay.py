@@ -5,7 +5,6 @@ Images are RGB uint8; colours below are RGB. BGR appears only at the OpenCV writ
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,6 +16,7 @@ import trimesh
 
 from devices.frame import Intrinsics
 from tracker.geometry import project, transform_points
+from tracker.sinks.writer import BackgroundWriter
 from tracker.stage.render import Renderer, default_renderer
 from tracker.types import PoseEstimate, TrackState
 
@@ -235,7 +235,6 @@ class OverlayVideoSink:
         self.seen = 0
         self.queued = 0
         self.written = 0
-        self.dropped = 0
         self.errors = 0
         self._models: dict[str, Any] = {}
         self._axis_len: dict[str, float] = {}
@@ -255,9 +254,7 @@ class OverlayVideoSink:
         self._warned: set[str] = set()
         self._closed = False
         self._lock = threading.Lock()
-        self._queue: queue.Queue = queue.Queue(maxsize=max(1, queue_size))
-        self._thread = threading.Thread(target=self._run, name="overlay-video", daemon=True)
-        self._thread.start()
+        self._worker = BackgroundWriter(self._draw_and_encode, "overlay-video", queue_size, keep="oldest")
 
     def set_model(self, model, name: str | None = None) -> None:
         """Register (or replace) the ObjectModel drawn for estimates of `name` (default model.name)."""
@@ -298,8 +295,7 @@ class OverlayVideoSink:
                 return
             self._flush_pending(block=True)
             self._closed = True
-        self._queue.put(None)  # blocking: the worker drains everything queued before the sentinel
-        self._thread.join()
+        self._worker.close()  # drains everything queued so far
         if self._writer is not None:
             self._writer.release()
             self._writer = None
@@ -315,6 +311,11 @@ class OverlayVideoSink:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+    @property
+    def dropped(self) -> int:
+        """Frames dropped because the encoder was behind."""
+        return self._worker.dropped
 
     def stats(self) -> dict[str, Any]:
         return {"seen": self.seen, "queued": self.queued, "written": self.written, "dropped": self.dropped,
@@ -332,28 +333,21 @@ class OverlayVideoSink:
         p, self._pending = self._pending, None
         if p is None:
             return
-        try:
-            self._queue.put(p, block=block)
+        if self._worker.put(p, block=block):
             self.queued += 1
-        except queue.Full:
-            self.dropped += 1
-            if self.dropped == 1 or self.dropped % 100 == 0:
-                log.warning("overlay video %s: encoder behind, %d frames dropped so far", self.path, self.dropped)
+        elif self.dropped == 1 or self.dropped % 100 == 0:
+            log.warning("overlay video %s: encoder behind, %d frames dropped so far", self.path, self.dropped)
 
     # -- worker side ---------------------------------------------------------------------------
-    def _run(self) -> None:
-        while True:
-            p = self._queue.get()
-            if p is None:
-                return
-            try:
-                self._encode(self._draw(p))
-                self.written += 1
-            except Exception as e:  # one bad frame must not stop the video
-                self.errors += 1
-                if self.errors == 1 or self.errors % 100 == 0:
-                    log.error("overlay video %s: frame %d failed (%d so far): %s: %s", self.path, p.index,
-                              self.errors, type(e).__name__, e)
+    def _draw_and_encode(self, p: _Pending) -> None:
+        try:
+            self._encode(self._draw(p))
+            self.written += 1
+        except Exception as e:  # one bad frame must not stop the video
+            self.errors += 1
+            if self.errors == 1 or self.errors % 100 == 0:
+                log.error("overlay video %s: frame %d failed (%d so far): %s: %s", self.path, p.index,
+                          self.errors, type(e).__name__, e)
 
     def _draw(self, p: _Pending) -> np.ndarray:
         if self._renderer is None:

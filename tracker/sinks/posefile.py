@@ -1,4 +1,4 @@
-"""Pose-log sink: JSON lines (schema any6d.pose/1), optional BOP results CSV and TUM trajectory.
+"""Pose-log sink: JSON lines (schema any6d.pose_log/1), optional BOP results CSV and TUM trajectory.
 
 Every line goes to the OS in one unbuffered write as soon as its estimate arrives, so an interrupted run
 keeps every pose written before it stopped; failed writes are counted and logged, never dropped quietly.
@@ -26,7 +26,8 @@ from tracker.types import PoseEstimate, TrackState
 
 log = logging.getLogger(__name__)
 
-SCHEMA = "any6d.pose/1"
+SCHEMA = "any6d.pose_log/1"
+_READABLE = ("any6d.pose_log/", "any6d.pose/")  # any6d.pose/1: the pose log's name up to 0.x
 TUM_HEADER = "# stamp_s tx ty tz qx qy qz qw"
 DEFAULT_TRAJECTORY_STATES = (TrackState.TRACKING,)
 ERROR_LOG_EVERY = 100  # after the first failure of a file, log every Nth one so a full disk cannot flood the log
@@ -43,7 +44,7 @@ def _num(x: Any) -> float | None:
 
 
 def pose_to_record(est: PoseEstimate) -> dict[str, Any]:
-    """The any6d.pose/1 JSON object of one estimate; a non-finite pose is written as nulls."""
+    """The any6d.pose_log/1 JSON object of one estimate; a non-finite pose is written as nulls."""
     T = np.asarray(est.T_cam_obj, dtype=np.float64)
     finite = T.shape == (4, 4) and bool(np.all(np.isfinite(T)))
     return {
@@ -66,7 +67,7 @@ def pose_to_record(est: PoseEstimate) -> dict[str, Any]:
 def pose_from_record(rec: Mapping[str, Any]) -> PoseEstimate:
     """Inverse of pose_to_record; the 4x4 wins over position/orientation, a null pose becomes NaN."""
     schema = rec.get("schema", SCHEMA)
-    if not str(schema).startswith("any6d.pose/"):
+    if not str(schema).startswith(_READABLE):
         raise PoseLogError(f"unknown schema {schema!r}")
     try:
         if rec.get("T_cam_obj") is not None:

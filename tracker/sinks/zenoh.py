@@ -1,5 +1,5 @@
-"""Zenoh output: publishes PoseEstimates (JSON `any6d.pose/1`), answers status queries, announces the
-tracker with a liveliness token and, optionally, speaks ROS 2 (rmw_zenoh) PoseStamped.
+"""Zenoh output: publishes PoseEstimates (JSON `any6d.pose_msg/1`, tracker/wire/messages.py), answers
+status queries, announces the tracker with a liveliness token and, optionally, speaks ROS 2 (rmw_zenoh) PoseStamped.
 
 Keys, under a prefix (default `any6d/<tracker_id>`):
   <prefix>/<object>/pose   pose samples: express, CongestionControl.DROP (a slow reader never stalls us)
@@ -15,11 +15,7 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
-import queue
-import re
-import socket
 import threading
 import time
 from dataclasses import dataclass, field
@@ -27,196 +23,15 @@ from typing import Any, Mapping
 
 import zenoh
 
-from tracker.wire import ros2_cdr
+from tracker.sinks.writer import BackgroundWriter
 from tracker.types import PoseEstimate
-from tracker.wire.zenoh_config import ZenohSettings, close_session, open_session
+from tracker.wire import ros2_cdr
+from tracker.wire.messages import (EVENT_ENCODING, EVENT_SCHEMA, POSE_ENCODING, STATUS_ENCODING, STATUS_SCHEMA,
+                                   alive_key, default_prefix, default_tracker_id, encode_pose, events_key,
+                                   pose_key, status_key)
+from tracker.wire.zenoh_config import ZenohSettings, close_session, open_session, undeclare
 
 log = logging.getLogger(__name__)
-
-POSE_SCHEMA = "any6d.pose/1"
-STATUS_SCHEMA = "any6d.status/1"
-EVENT_SCHEMA = "any6d.event/1"
-POSE_ENCODING = zenoh.Encoding.APPLICATION_JSON.with_schema(POSE_SCHEMA)
-STATUS_ENCODING = zenoh.Encoding.APPLICATION_JSON.with_schema(STATUS_SCHEMA)
-EVENT_ENCODING = zenoh.Encoding.APPLICATION_JSON.with_schema(EVENT_SCHEMA)
-
-
-class SchemaError(ValueError):
-    """A payload that is not a valid any6d.pose/1 (or status/event) document."""
-
-
-# --- keys ----------------------------------------------------------------------------------------
-
-_CHUNK_BAD = re.compile(r"[/*$?#\s]")
-
-
-def key_chunk(name: str) -> str:
-    """`name` as one key-expression chunk (no '/', wildcards or blanks)."""
-    chunk = _CHUNK_BAD.sub("_", str(name))
-    if not chunk:
-        raise ValueError("empty name cannot be a key chunk")
-    return chunk
-
-
-def default_tracker_id() -> str:
-    """This machine's short hostname as a key chunk, so trackers on different robots never collide."""
-    return key_chunk(socket.gethostname().split(".")[0] or "tracker")
-
-
-def default_prefix(tracker_id: str) -> str:
-    return f"any6d/{key_chunk(tracker_id)}"
-
-
-def pose_key(prefix: str, object_name: str) -> str:
-    return f"{prefix}/{key_chunk(object_name)}/pose"
-
-
-def status_key(prefix: str) -> str:
-    return f"{prefix}/status"
-
-
-def events_key(prefix: str) -> str:
-    return f"{prefix}/events"
-
-
-def alive_key(prefix: str) -> str:
-    return f"{prefix}/alive"
-
-
-def watch_key(prefix_expr: str, suffix: str) -> str:
-    """Key expression for `suffix` under a prefix that may hold wildcards (`any6d/*`, `**`)."""
-    return str(zenoh.KeyExpr.autocanonize(f"{prefix_expr.strip('/')}/{suffix}"))
-
-
-def prefix_of(key: str, suffix_chunks: int) -> str:
-    """The tracker prefix of a received key, dropping its last `suffix_chunks` chunks."""
-    return "/".join(str(key).split("/")[:-suffix_chunks])
-
-
-# --- pose schema ---------------------------------------------------------------------------------
-
-def _finite_list(values, n: int, what: str) -> list[float]:
-    out = [float(v) for v in values]
-    if len(out) != n or not all(math.isfinite(v) for v in out):
-        raise SchemaError(f"{what} must be {n} finite numbers, got {values!r}")
-    return out
-
-
-def _quat_xyzw(R) -> list[float]:
-    """Unit quaternion (x, y, z, w), w >= 0, of a rotation matrix given as nested lists. Plain floats
-    because scipy's Rotation costs ~90 us a call, most of a 200 Hz frame's publish budget."""
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R
-    tr = m00 + m11 + m22
-    # Shepperd: divide by the largest of 4w^2, 4x^2, 4y^2, 4z^2 for numerical stability.
-    if tr >= m00 and tr >= m11 and tr >= m22:
-        s = 2.0 * math.sqrt(max(1.0 + tr, 1e-300))
-        q = [(m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s, 0.25 * s]
-    elif m00 >= m11 and m00 >= m22:
-        s = 2.0 * math.sqrt(max(1.0 + m00 - m11 - m22, 1e-300))
-        q = [0.25 * s, (m01 + m10) / s, (m02 + m20) / s, (m21 - m12) / s]
-    elif m11 >= m22:
-        s = 2.0 * math.sqrt(max(1.0 + m11 - m00 - m22, 1e-300))
-        q = [(m01 + m10) / s, 0.25 * s, (m12 + m21) / s, (m02 - m20) / s]
-    else:
-        s = 2.0 * math.sqrt(max(1.0 + m22 - m00 - m11, 1e-300))
-        q = [(m02 + m20) / s, (m12 + m21) / s, 0.25 * s, (m10 - m01) / s]
-    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    if q[3] < 0:
-        n = -n
-    return [q[0] / n, q[1] / n, q[2] / n, q[3] / n]
-
-
-def pose_document(est: PoseEstimate, seq: int, tracker_id: str, sent_ns: int | None = None) -> dict:
-    """The any6d.pose/1 document for one estimate."""
-    T = est.T_cam_obj.tolist()
-    return {
-        "schema": POSE_SCHEMA,
-        "tracker": tracker_id,
-        "object": est.object_name,
-        "seq": int(seq),
-        "stamp_ns": int(est.stamp_ns),
-        "frame_index": int(est.frame_index),
-        "frame_id": est.frame_id,
-        "position": [T[0][3], T[1][3], T[2][3]],
-        "orientation": _quat_xyzw([row[:3] for row in T[:3]]),
-        "size": [float(v) for v in est.size_m],
-        "confidence": float(est.confidence),
-        "state": getattr(est.state, "value", str(est.state)),
-        "latency_ms": float(est.latency_ms),
-        "sent_ns": int(time.time_ns() if sent_ns is None else sent_ns),
-    }
-
-
-def encode_pose(est: PoseEstimate, seq: int, tracker_id: str, sent_ns: int | None = None) -> bytes:
-    return json.dumps(pose_document(est, seq, tracker_id, sent_ns), separators=(",", ":")).encode()
-
-
-@dataclass(frozen=True)
-class PoseMessage:
-    """A received any6d.pose/1 sample. `position` in metres, `orientation` quaternion xyzw,
-    `T_cam_obj` the 4x4 object->camera transform; `sent_ns`/`received_ns` are wall-clock ns."""
-
-    tracker: str
-    object: str
-    seq: int
-    stamp_ns: int
-    frame_index: int
-    frame_id: str
-    position: tuple[float, float, float]
-    orientation: tuple[float, float, float, float]
-    size: tuple[float, float, float]
-    confidence: float
-    state: str
-    latency_ms: float
-    sent_ns: int
-    key: str = ""
-    received_ns: int = 0
-
-    @property
-    def T_cam_obj(self):
-        import numpy as np
-        from tracker.geometry import quat_xyzw_to_mat
-        T = np.eye(4)
-        T[:3, :3] = quat_xyzw_to_mat(np.asarray(self.orientation))
-        T[:3, 3] = self.position
-        return T
-
-    @property
-    def transport_ms(self) -> float:
-        """Publish-to-receive time (meaningful on one machine or with synchronised clocks)."""
-        return (self.received_ns - self.sent_ns) / 1e6 if self.received_ns and self.sent_ns else float("nan")
-
-
-_REQUIRED = ("object", "stamp_ns", "frame_index", "frame_id", "position", "orientation", "size",
-             "confidence", "state", "latency_ms")
-
-
-def decode_pose(payload: bytes | str, key: str = "", received_ns: int | None = None) -> PoseMessage:
-    """Parse and validate an any6d.pose/1 payload; raises SchemaError naming what is wrong."""
-    try:
-        doc = json.loads(payload)
-    except (ValueError, TypeError) as e:
-        raise SchemaError(f"pose payload on {key or '?'} is not JSON: {e}") from None
-    if not isinstance(doc, dict) or doc.get("schema") != POSE_SCHEMA:
-        got = doc.get("schema") if isinstance(doc, dict) else type(doc).__name__
-        raise SchemaError(f"payload on {key or '?'} is not {POSE_SCHEMA} (schema {got!r})")
-    missing = [k for k in _REQUIRED if k not in doc]
-    if missing:
-        raise SchemaError(f"{POSE_SCHEMA} on {key or '?'} lacks {', '.join(missing)}")
-    try:
-        return PoseMessage(
-            tracker=str(doc.get("tracker", "")), object=str(doc["object"]), seq=int(doc.get("seq", -1)),
-            stamp_ns=int(doc["stamp_ns"]), frame_index=int(doc["frame_index"]), frame_id=str(doc["frame_id"]),
-            position=tuple(_finite_list(doc["position"], 3, "position")),
-            orientation=tuple(_finite_list(doc["orientation"], 4, "orientation")),
-            size=tuple(_finite_list(doc["size"], 3, "size")), confidence=float(doc["confidence"]),
-            state=str(doc["state"]), latency_ms=float(doc["latency_ms"]), sent_ns=int(doc.get("sent_ns", 0)),
-            key=str(key), received_ns=int(time.time_ns() if received_ns is None else received_ns))
-    except SchemaError:
-        raise
-    except (TypeError, ValueError) as e:
-        raise SchemaError(f"{POSE_SCHEMA} on {key or '?'}: bad field value: {e}") from None
-
 
 # --- configuration -------------------------------------------------------------------------------
 
@@ -309,23 +124,11 @@ class _Ros2Output:
         t.publisher.put(payload, attachment=ros2_cdr.pack_attachment(t.seq, time.time_ns(), t.gid))
 
     def close(self) -> None:
-        for t in self.topics.values():
-            for obj in (t.token, t.publisher):
-                try:
-                    obj.undeclare()
-                except Exception:
-                    pass
-        try:
-            self.node_token.undeclare()
-        except Exception:
-            pass
+        undeclare(*(obj for t in self.topics.values() for obj in (t.token, t.publisher)), self.node_token)
         self.topics.clear()
 
 
 # --- the sink ------------------------------------------------------------------------------------
-
-_STOP = object()
-
 
 class ZenohSink:
     """Sink publishing poses, status and liveliness over Zenoh (see the module docstring).
@@ -352,7 +155,6 @@ class ZenohSink:
         self._seq: dict[str, int] = {}
         self.published = 0
         self.publish_errors = 0
-        self.events_dropped = 0
         self.write_ms_max = 0.0
         self._last_error_log = 0.0
         try:
@@ -370,9 +172,8 @@ class ZenohSink:
             if self._own_session:
                 close_session(self.session)
             raise
-        self._queue: queue.Queue = queue.Queue(maxsize=max(1, self.config.event_queue))
-        self._worker = threading.Thread(target=self._run_worker, name="zenoh-sink", daemon=True)
-        self._worker.start()
+        self._worker = BackgroundWriter(self._publish, "zenoh-sink", self.config.event_queue, keep="newest",
+                                        idle_s=self.config.status_period_s, on_idle=self._publish_status)
         self._event("start")
         log.info("zenoh sink: publishing under %s/ (zid %s)", self.prefix, self.session.zid())
 
@@ -424,14 +225,9 @@ class ZenohSink:
             self._status["state"] = "STOPPED"
         self._event("stop")
         self._closed = True
-        self._enqueue(None, _STOP)
         # The goodbye is best effort: a BLOCK put to a frozen peer may hold the worker for seconds.
-        self._worker.join(timeout=0.5)
-        for obj in [self._token, self._queryable, self._events_pub, self._status_pub, *self._pubs.values()]:
-            try:
-                obj.undeclare()
-            except Exception:
-                pass
+        self._worker.close(timeout=0.5)
+        undeclare(self._token, self._queryable, self._events_pub, self._status_pub, *self._pubs.values())
         if self._ros2 is not None:
             self._ros2.close()
         self._pubs.clear()
@@ -443,6 +239,11 @@ class ZenohSink:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+    @property
+    def events_dropped(self) -> int:
+        """Reliable samples (events, status) dropped because the network fell behind."""
+        return self._worker.dropped
 
     # -- status --
 
@@ -487,38 +288,19 @@ class ZenohSink:
         self._enqueue(self._events_pub, json.dumps(doc, separators=(",", ":"), default=str).encode())
 
     def _enqueue(self, publisher, payload) -> None:
-        item = (publisher, payload)
-        try:
-            self._queue.put_nowait(item)
-        except queue.Full:
-            # Keep the newest: drop the oldest pending reliable sample rather than wait.
-            try:
-                self._queue.get_nowait()
-                self.events_dropped += 1
-            except queue.Empty:
-                pass
-            try:
-                self._queue.put_nowait(item)
-            except queue.Full:
-                self.events_dropped += 1
+        self._worker.put((publisher, payload))
 
-    def _run_worker(self) -> None:
-        period = self.config.status_period_s
-        next_status = time.monotonic() + period if period > 0 else math.inf
-        while True:
-            timeout = max(0.0, next_status - time.monotonic()) if period > 0 else None
-            try:
-                publisher, payload = self._queue.get(timeout=timeout)
-            except queue.Empty:
-                publisher, payload = self._status_pub, self._status_bytes
-            if payload is _STOP:
-                return
-            if publisher is self._status_pub and period > 0:
-                next_status = time.monotonic() + period
-            try:
-                publisher.put(payload() if callable(payload) else payload)
-            except Exception as e:
-                self._error(f"reliable sample not published: {e}")
+    def _publish(self, item) -> bool:
+        """Worker side: one reliable put; True when it was the status sample (restarts its clock)."""
+        publisher, payload = item
+        try:
+            publisher.put(payload() if callable(payload) else payload)
+        except Exception as e:
+            self._error(f"reliable sample not published: {e}")
+        return publisher is self._status_pub
+
+    def _publish_status(self) -> None:
+        self._publish((self._status_pub, self._status_bytes))
 
     def _error(self, msg: str) -> None:
         self.publish_errors += 1

@@ -19,8 +19,8 @@ import threading
 import time
 from typing import Callable, Iterator
 
-from tracker.sinks.zenoh import PoseMessage, SchemaError, decode_pose, prefix_of, watch_key
-from tracker.wire.zenoh_config import ZenohSettings, close_session, open_session
+from tracker.wire.messages import PoseMessage, SchemaError, decode_pose, prefix_of, watch_key
+from tracker.wire.zenoh_config import ZenohSettings, close_session, open_session, undeclare
 
 log = logging.getLogger(__name__)
 
@@ -163,11 +163,7 @@ class PoseClient:
         with self._cond:
             self._closed = True
             self._cond.notify_all()
-        for obj in (self._sub, self._live):
-            try:
-                obj.undeclare()
-            except Exception:
-                pass
+        undeclare(self._sub, self._live)
         if self._own_session:
             close_session(self.session)
 

@@ -102,7 +102,7 @@ def _table(stats: dict, alive: set, status: dict, events: collections.deque, now
 
 def run(args) -> int:
     from tracker.wire.client import PoseClient
-    from tracker.sinks.zenoh import watch_key
+    from tracker.wire.messages import watch_key
 
     try:
         session = open_session(settings_from_args(args))

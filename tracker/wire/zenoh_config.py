@@ -238,6 +238,16 @@ def _join_pending_closes() -> None:
         t.join(CLOSE_TIMEOUT_S + 1.0)
 
 
+def undeclare(*entities) -> None:
+    """Undeclare publishers, subscribers, queryables and tokens, best effort: a closed session or an
+    entity already gone must not stop the rest from being released."""
+    for e in entities:
+        try:
+            e.undeclare()
+        except Exception:
+            pass
+
+
 def close_session(session, timeout: float = 1.0) -> bool:
     """Close a session without letting an unresponsive peer hold the caller: zenoh waits up to 10 s
     for a frozen peer before giving up, so the close runs on its own thread and we wait at most

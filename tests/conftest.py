@@ -32,3 +32,21 @@ def short_sequence(tmp_path_factory):
 
 def box_mesh(extents=(0.1, 0.08, 0.06)) -> trimesh.Trimesh:
     return trimesh.creation.box(extents=extents)
+
+
+@pytest.fixture
+def slow_realtime_read():
+    """Reads a source spec with realtime pacing on a fake clock, as a consumer taking 100 ms a frame
+    would; returns (frame indices, the exhausted source)."""
+    from devices import open_source
+
+    def read(spec: str):
+        clock = {"t": 0.0}
+        src = open_source(spec, realtime=True, clock=lambda: clock["t"],
+                          sleep=lambda s: clock.__setitem__("t", clock["t"] + s))
+        got = []
+        for f in src:
+            got.append(f.index)
+            clock["t"] += 0.1
+        return got, src
+    return read

@@ -7,7 +7,7 @@ import pytest
 
 from devices import Frame, FrameError, Intrinsics, SourceError, open_source
 from devices import formats
-from devices.recorder import Recorder, record
+from devices.recorder import Recorder, frames_on_disk, record
 
 
 def _frames(n, intr, gt=True, start_stamp=0):
@@ -55,13 +55,14 @@ def test_record_from_a_source_and_interrupted_recording(tmp_path, intr):
         for f in _frames(6, intr):
             rec.write(f)
     with open_source(f"replay:{src_dir}") as src:
-        assert record(src, tmp_path / "b", max_frames=4) == 4
+        result = record(src, tmp_path / "b", max_frames=4)
+    assert (result.frames, result.stopped_by) == (4, "frames") and frames_on_disk(tmp_path / "b") == 4
     # an interrupted recording: a half-written csv row and no final meta
     rec = Recorder(tmp_path / "c", intr)
     for f in _frames(3, intr):
         rec.write(f)
-    rec._csv.write("3,99")  # the crash happened mid-row
-    rec._csv.flush()
+    with open(tmp_path / "c" / "frames.csv", "a") as csv:
+        csv.write("3,99")  # the crash happened mid-row
     with open_source(f"replay:{tmp_path / 'c'}") as src:
         assert [f.index for f in src] == [0, 1, 2]
 
@@ -174,15 +175,8 @@ def test_unknown_and_missing_sources(tmp_path):
         open_source("webcam:0")
 
 
-def test_realtime_replay_drops_stale_frames(tmp_path, intr):
-    root = _native(tmp_path, intr, n=10)
-    clock = {"t": 0.0}
-    src = open_source(f"replay:{root}", realtime=True, clock=lambda: clock["t"],
-                      sleep=lambda s: clock.__setitem__("t", clock["t"] + s))
-    got = []
-    for f in src:
-        got.append(f.index)
-        clock["t"] += 0.1  # a consumer that takes 100 ms per frame at 30 Hz
+def test_realtime_replay_drops_stale_frames(tmp_path, intr, slow_realtime_read):
+    got, src = slow_realtime_read(f"replay:{_native(tmp_path, intr, n=10)}")  # 100 ms per frame at 30 Hz
     assert got[0] == 0 and len(got) < 10 and src.dropped == 10 - len(got)
     assert got == sorted(got)
 

@@ -246,15 +246,9 @@ def test_bad_specs_and_broken_bags(tmp_path):
     assert len(read(str(bag))[0]) == 2 and len(read(f"rosbag:{next(bag.glob('*.mcap'))}")[0]) == 2
 
 
-def test_realtime_bag_replay_paces_and_drops(tmp_path):
+def test_realtime_bag_replay_paces_and_drops(tmp_path, slow_realtime_read):
     bag = write_bag(tmp_path / "b", rs_items(frames(10)))
-    clock = {"t": 0.0}
-    src = open_source(f"rosbag:{bag}", realtime=True, clock=lambda: clock["t"],
-                      sleep=lambda s: clock.__setitem__("t", clock["t"] + s))
-    got = []
-    for f in src:
-        got.append(f.index)
-        clock["t"] += 0.1  # 100 ms per frame at 30 Hz
+    got, src = slow_realtime_read(f"rosbag:{bag}")  # 100 ms per frame at 30 Hz
     assert 1 < len(got) < 10 and src.dropped == 10 - len(got)
     src.close()
     with open_source(f"rosbag:{bag}", realtime=True) as src:  # the real clock: about 0.3 s for 10 frames at 30 Hz

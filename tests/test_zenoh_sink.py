@@ -1,4 +1,4 @@
-"""ZenohSink with a tracker in another process: any6d.pose/1 round trip, the status queryable for a late
+"""ZenohSink with a tracker in another process: pose message round trip, the status queryable for a late
 joiner, liveliness put/delete on clean stop and on a kill, reliable events, never raising/blocking."""
 import json
 import signal
@@ -8,12 +8,15 @@ import numpy as np
 import pytest
 import zenoh
 
-from tracker.bench.zenoh import _Child, free_port, matched, start_child, stop_child, synthetic_estimate
-from tracker.geometry import mat_to_quat_xyzw, quat_xyzw_to_mat, random_rotation
+from scipy.spatial.transform import Rotation
+
+from devices.rotation import mat_to_quat_wxyz, mat_to_quat_xyzw
+from tracker.bench.zenoh import _Child, free_port, start_child, stop_child, synthetic_estimate
+from tracker.geometry import quat_xyzw_to_mat, random_rotation
 from tracker.sinks import Sink
-from tracker.sinks.zenoh import (POSE_SCHEMA, SchemaError, ZenohSink, ZenohSinkConfig, _quat_xyzw, decode_pose,
-                                 encode_pose)
+from tracker.sinks.zenoh import ZenohSink, ZenohSinkConfig
 from tracker.types import PoseEstimate, TrackState
+from tracker.wire.messages import LEGACY_POSE_SCHEMA, POSE_SCHEMA, SchemaError, decode_pose, encode_pose
 from tracker.wire.zenoh_config import ZenohSettings, close_session, open_session
 
 
@@ -155,7 +158,7 @@ def test_publishing_with_a_frozen_subscriber_does_not_stall(port):
     sink = ZenohSink(ZenohSinkConfig(tracker_id="bench", objects=("obj0",)), settings=ZenohSettings.loopback(port))
     child = _Child(["sub", "--port", str(port)])
     try:
-        assert _wait(lambda: matched(sink._pubs["obj0"]))
+        assert _wait(lambda: sink.has_subscribers("obj0"))
         child.proc.send_signal(signal.SIGSTOP)
         worst = 0.0
         for n in range(2000):
@@ -176,6 +179,10 @@ def test_decode_pose_rejects_bad_payloads():
     est = synthetic_estimate(1, "mug", 3)
     good = json.loads(encode_pose(est, 4, "cam"))
     assert decode_pose(json.dumps(good)).seq == 4
+    assert good["schema"] == POSE_SCHEMA != LEGACY_POSE_SCHEMA
+    assert decode_pose(json.dumps({**good, "schema": LEGACY_POSE_SCHEMA})).seq == 4  # an older tracker
+    with pytest.raises(SchemaError, match="schema"):
+        decode_pose(json.dumps({**good, "schema": "any6d.pose_log/1"}))  # a pose-log line is not a message
     with pytest.raises(SchemaError, match="not JSON"):
         decode_pose(b"\xff")
     with pytest.raises(SchemaError, match="schema"):
@@ -186,16 +193,17 @@ def test_decode_pose_rejects_bad_payloads():
         decode_pose(json.dumps({**good, "orientation": [0, 0, 1]}))
 
 
-def test_fast_quaternion_matches_geometry():
+def test_the_one_quaternion_conversion_is_unit_w_positive_and_matches_scipy():
     rng = np.random.default_rng(0)
     mats = [random_rotation(rng) for _ in range(500)] + [np.diag(d) for d in
                                                          ([1, -1, -1.], [-1, 1, -1.], [-1, -1, 1.], [1, 1, 1.])]
     for R in mats:
-        q = np.array(_quat_xyzw(R.tolist()))
+        q = np.array(mat_to_quat_xyzw(R.tolist()))
         assert q[3] >= 0 and abs(np.linalg.norm(q) - 1) < 1e-12
         assert np.allclose(quat_xyzw_to_mat(q), R, atol=1e-12)
-        ref = mat_to_quat_xyzw(R)
+        ref = Rotation.from_matrix(R).as_quat()
         assert min(np.abs(q - ref).max(), np.abs(q + ref).max()) < 1e-12
+        assert mat_to_quat_wxyz(R) == [q[3], *q[:3]]
 
 
 def test_sink_rejects_wildcard_prefix():

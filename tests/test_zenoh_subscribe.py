@@ -16,15 +16,22 @@ def _subscribe(*args, timeout=60):
                           text=True, timeout=timeout, env=env, cwd=ROOT)
 
 
-def test_json_lines_with_count_bound():
+def _subscribe_to_a_tracker(rate: int, *args):
+    """`any6d subscribe ARGS` while tracker "cam" publishes mug and box at `rate` Hz in another process;
+    returns the subscribe result and the tracker's exit code and stderr."""
     port = free_port()
     proc, _ = start_child("pub", ["--port", str(port), "--tracker-id", "cam", "--objects", "mug,box",
-                                  "--rate", "50", "--seconds", "40"])
+                                  "--rate", str(rate), "--seconds", "40"])
     try:
-        r = _subscribe("--zenoh-port", str(port), "--json", "--count", "20", "--seconds", "20")
+        r = _subscribe("--zenoh-port", str(port), *args)
     finally:
         rc, _, err = stop_child(proc)
     assert r.returncode == 0, r.stderr
+    return r, rc, err
+
+
+def test_json_lines_with_count_bound():
+    r, rc, err = _subscribe_to_a_tracker(50, "--json", "--count", "20", "--seconds", "20")
     lines = [json.loads(x) for x in r.stdout.splitlines()]
     types = [x["type"] for x in lines]
     assert types.count("pose") == 20
@@ -40,14 +47,7 @@ def test_json_lines_with_count_bound():
 
 
 def test_table_shows_one_line_per_object_and_the_tracker():
-    port = free_port()
-    proc, _ = start_child("pub", ["--port", str(port), "--tracker-id", "cam", "--objects", "mug,box",
-                                  "--rate", "30", "--seconds", "40"])
-    try:
-        r = _subscribe("--zenoh-port", str(port), "--table", "--seconds", "2.5", "--interval", "1")
-    finally:
-        stop_child(proc)
-    assert r.returncode == 0, r.stderr
+    r, _, _ = _subscribe_to_a_tracker(30, "--table", "--seconds", "2.5", "--interval", "1")
     final = r.stdout.strip().split("=" * 40)[-2]  # the last refresh
     assert "any6d/cam: ALIVE" in final and "state=TRACKING" in final
     rows = [ln for ln in final.splitlines() if ln.startswith("any6d/cam/")]

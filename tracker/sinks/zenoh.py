@@ -240,6 +240,14 @@ class ZenohSink:
     def __exit__(self, *exc) -> None:
         self.close()
 
+    def has_subscribers(self, object_name: str) -> bool:
+        """Whether any subscriber anywhere matches `object_name`'s pose key now."""
+        pub = self._pubs.get(object_name)
+        if pub is None:
+            return False
+        st = pub.matching_status  # an object with .matching in zenoh-python 1.x, whatever its stub says
+        return bool(getattr(st, "matching", st))
+
     @property
     def events_dropped(self) -> int:
         """Reliable samples (events, status) dropped because the network fell behind."""

@@ -102,7 +102,7 @@ class RunStats:
     dropped: int = 0
     bad_frames: int = 0               # unreadable input frames the source skipped (missing, cut short, corrupt)
     bad_frame_paths: list = field(default_factory=list)  # the first few of them
-    bad_depth_frames: int = 0         # readable frames whose depth was all zero or NaN (the tracker's count)
+    tracker_stats: Any = None         # the run's TrackerStats, which counts the bad-depth frames
     ended_early: str | None = None    # why the stream stopped before its end (source error, truncated recording)
     unpaired: dict = field(default_factory=dict)  # bag replays: colour / depth messages left without a partner
     intrinsics_changes: int = 0
@@ -117,6 +117,11 @@ class RunStats:
     interrupted: bool = False
     register_s: float | None = None   # the first-frame registration, on the loop
     dropped_at_register: int = 0      # source drops counted when tracking began
+
+    @property
+    def bad_depth_frames(self) -> int:
+        """Readable frames whose depth was all zero or NaN (the tracker's count)."""
+        return self.tracker_stats.bad_frames if self.tracker_stats is not None else 0
 
     def fps(self) -> float:
         return self.frames / max(time.monotonic() - self.started, 1e-9)
@@ -227,7 +232,9 @@ class Pipeline:
             # an unpaced replay hands over the next frame as soon as the last is done: a search on the worker
             # would see a 45-frame occlusion pass in 20 ms, so each LOST frame waits for its search instead
             tcfg = replace(tcfg, recovery="wait")
-        return Tracker(self.model, refiner, tcfg, fusion=fusion)
+        tracker = Tracker(self.model, refiner, tcfg, fusion=fusion)
+        self.stats.tracker_stats = tracker.stats
+        return tracker
 
     def _paced(self) -> bool:
         """Frames arrive on a clock (a live camera, or a replay with --realtime)."""
@@ -312,9 +319,9 @@ class Pipeline:
                     st.dropped_at_register = getattr(source, "dropped", 0)
                     mark_drops = False
                 t0 = time.perf_counter()
+                bad_before = st.bad_depth_frames
                 est = self.tracker.step(frame)
-                if self.tracker.stats.bad_frames != st.bad_depth_frames:
-                    st.bad_depth_frames = self.tracker.stats.bad_frames
+                if st.bad_depth_frames != bad_before:
                     if st.bad_depth_frames in (1, 10, 100) or st.bad_depth_frames % 1000 == 0:
                         log.warning("frame %d: depth is all zero or has NaN (%d such frames so far)",
                                     frame.index, st.bad_depth_frames)

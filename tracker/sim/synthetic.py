@@ -351,22 +351,27 @@ def camera_rgb(rgb: np.ndarray, gain: np.ndarray, rng: np.random.Generator) -> n
 
 # ------------------------------------------------------------------------------ generation
 
-def _light_at(spec, tt: float, light0: np.ndarray) -> tuple[np.ndarray, float]:
-    """Light direction and intensity at time tt (s): a slow swing when the spec asks for changing light."""
+def _light_at(spec, tt: float, light0: np.ndarray) -> np.ndarray:
+    """The light at time tt (s), as the renderer takes it: unit direction towards the light, then intensity;
+    a slow swing when the spec asks for changing light."""
     if not spec.lighting:
-        return light0, 0.8
-    ang = 0.6 * np.sin(2 * np.pi * tt / 7.0)
-    return (rotvec_to_mat([0, ang, 0.3 * np.cos(2 * np.pi * tt / 11.0)]) @ light0,
-            0.75 + 0.35 * np.sin(2 * np.pi * tt / 5.0 + 1.0))
+        ldir, inten = light0, 0.8
+    else:
+        ang = 0.6 * np.sin(2 * np.pi * tt / 7.0)
+        ldir = rotvec_to_mat([0, ang, 0.3 * np.cos(2 * np.pi * tt / 11.0)]) @ light0
+        inten = 0.75 + 0.35 * np.sin(2 * np.pi * tt / 5.0 + 1.0)
+    return np.append(-ldir / np.linalg.norm(ldir), inten)
 
 
-def _fresh_part_dir(out_dir) -> Path:
-    """The recording's temporary sibling (OUT.part), emptied: renamed into place when complete."""
+def _part_recorder(out_dir, intr, spec, name: str) -> tuple[Path, Recorder]:
+    """A Recorder on the recording's temporary sibling (OUT.part), emptied first: renamed into place when
+    complete."""
     tmp = Path(str(out_dir) + ".part")
     if tmp.exists():
         import shutil
         shutil.rmtree(tmp)
-    return tmp
+    info = {"kind": "synthetic", "spec": asdict(spec), "object": name, "sim_version": SIM_VERSION}
+    return tmp, Recorder(tmp, intr, info, overwrite=True)
 
 
 def generate(spec: SimSpec, out_dir: str | Path, renderer: Renderer | None = None, overwrite: bool = True) -> Path:
@@ -393,16 +398,13 @@ def _generate_easy(spec: SimSpec, out_dir: str | Path, renderer: Renderer | None
     light0 = rng.normal(size=3)
     light0[2] = abs(light0[2]) + 1.0
     occ_events = _occluder_events(spec, rng, n)
-    tmp = _fresh_part_dir(out_dir)
-    with Recorder(tmp, intr, {"kind": "synthetic", "spec": asdict(spec), "object": name, "sim_version": SIM_VERSION},
-                  overwrite=True) as rec:
+    tmp, rec = _part_recorder(out_dir, intr, spec, name)
+    with rec:
         for i in range(n):
             tt = i / spec.fps
-            ldir, inten = _light_at(spec, tt, light0)
+            light = _light_at(spec, tt, light0)
             gain = 1.0 + 0.12 * np.sin(2 * np.pi * tt / np.array([6.0, 8.0, 9.5]) + np.array([0, 1, 2])) \
                 if spec.lighting else np.ones(3)
-            ldir = -ldir / np.linalg.norm(ldir)
-            light = np.append(ldir, inten)
             layers = [render_layer(renderer, mesh, poses[i], intr, light), relight(table_albedo, light)]
             for occ in occ_events:
                 T_occ = occ.pose(i, poses[i], diameter)
@@ -645,14 +647,10 @@ def _generate_real(spec: SimSpec, out_dir: str | Path, renderer: Renderer | None
     vig = vignetting(intr.width, intr.height, sens.vignette, intr.cx, intr.cy) if sens.vignette else None
     rays = _unit_rays(intr)
     base_gain = 0.75 if sens.srgb else 1.0  # auto-exposure targets mid-grey in linear light
-    tmp = _fresh_part_dir(out_dir)
-    with Recorder(tmp, intr, {"kind": "synthetic", "spec": asdict(spec), "object": name, "sim_version": SIM_VERSION},
-                  overwrite=True) as rec:
+    tmp, rec = _part_recorder(out_dir, intr, spec, name)
+    with rec:
         for i in range(n):
-            tt = i / spec.fps
-            ldir, inten = _light_at(spec, tt, light0)
-            ldir = -ldir / np.linalg.norm(ldir)
-            light = np.append(ldir, inten)
+            light = _light_at(spec, i / spec.fps, light0)
             layers = [_working_layer(renderer, mesh, poses[i], intr, sens), back.layer]
             for occ in occ_events:
                 T_occ = occ.pose(i, poses[i], diameter)

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
@@ -76,26 +75,32 @@ def pose_to_bop(T: np.ndarray) -> tuple[list[float], list[float]]:
 
 
 # ---------------------------------------------------------------------------------------------- BOP
-def read_bop_scene_gt(path: str | Path) -> dict[int, list[tuple[int, np.ndarray]]]:
-    """scene_gt.json -> {im_id: [(obj_id, T_cam_obj in metres), ...]} in file order."""
+def _per_image(path: str | Path, what: str, parse) -> dict[int, Any]:
+    """A BOP per-image JSON file ({"<im_id>": entry}) as {im_id: parse(path, key, entry)}, sorted by id."""
     path = Path(path)
     doc = _load_json(path)
     if not isinstance(doc, dict):
-        raise _fail(path, "expected an object mapping image ids to lists of annotations")
-    out: dict[int, list[tuple[int, np.ndarray]]] = {}
-    for key, anns in doc.items():
-        im_id = _int_key(path, key)
-        if not isinstance(anns, list):
-            raise _fail(path, f"image {key}: expected a list of annotations")
-        rows = []
-        for j, a in enumerate(anns):
-            where = f"image {key} annotation {j}"
-            if not isinstance(a, dict) or not {"cam_R_m2c", "cam_t_m2c", "obj_id"} <= a.keys():
-                raise _fail(path, f"{where}: needs cam_R_m2c, cam_t_m2c and obj_id")
-            rows.append((_int_key(path, a["obj_id"], f"{where} obj_id"),
-                         pose_from_bop(path, a["cam_R_m2c"], a["cam_t_m2c"], where)))
-        out[im_id] = rows
+        raise _fail(path, f"expected an object mapping image ids to {what}")
+    out = {_int_key(path, key): parse(path, key, entry) for key, entry in doc.items()}
     return dict(sorted(out.items()))
+
+
+def _gt_annotations(path: Path, key: str, anns: Any) -> list[tuple[int, np.ndarray]]:
+    if not isinstance(anns, list):
+        raise _fail(path, f"image {key}: expected a list of annotations")
+    rows = []
+    for j, a in enumerate(anns):
+        where = f"image {key} annotation {j}"
+        if not isinstance(a, dict) or not {"cam_R_m2c", "cam_t_m2c", "obj_id"} <= a.keys():
+            raise _fail(path, f"{where}: needs cam_R_m2c, cam_t_m2c and obj_id")
+        rows.append((_int_key(path, a["obj_id"], f"{where} obj_id"),
+                     pose_from_bop(path, a["cam_R_m2c"], a["cam_t_m2c"], where)))
+    return rows
+
+
+def read_bop_scene_gt(path: str | Path) -> dict[int, list[tuple[int, np.ndarray]]]:
+    """scene_gt.json -> {im_id: [(obj_id, T_cam_obj in metres), ...]} in file order."""
+    return _per_image(path, "lists of annotations", _gt_annotations)
 
 
 def write_bop_scene_gt(path: str | Path, gt: dict[int, Iterable[tuple[int, np.ndarray]]]) -> None:
@@ -109,24 +114,20 @@ def write_bop_scene_gt(path: str | Path, gt: dict[int, Iterable[tuple[int, np.nd
     _write_json(path, doc)
 
 
+def _scene_camera(path: Path, key: str, cam: Any) -> tuple[np.ndarray, float]:
+    if not isinstance(cam, dict) or "cam_K" not in cam:
+        raise _fail(path, f"image {key}: needs cam_K")
+    K = _floats(path, cam["cam_K"], 9, f"image {key} cam_K").reshape(3, 3)
+    _check_K(path, K, f"image {key}")
+    scale = float(_floats(path, cam.get("depth_scale", 1.0), 1, f"image {key} depth_scale")[0])
+    if scale <= 0:
+        raise _fail(path, f"image {key}: depth_scale must be positive, got {scale}")
+    return K, scale
+
+
 def read_bop_scene_camera(path: str | Path) -> dict[int, tuple[np.ndarray, float]]:
     """scene_camera.json -> {im_id: (K 3x3, depth_scale)}; depth in mm = stored value * depth_scale."""
-    path = Path(path)
-    doc = _load_json(path)
-    if not isinstance(doc, dict):
-        raise _fail(path, "expected an object mapping image ids to camera entries")
-    out = {}
-    for key, cam in doc.items():
-        im_id = _int_key(path, key)
-        if not isinstance(cam, dict) or "cam_K" not in cam:
-            raise _fail(path, f"image {key}: needs cam_K")
-        K = _floats(path, cam["cam_K"], 9, f"image {key} cam_K").reshape(3, 3)
-        _check_K(path, K, f"image {key}")
-        scale = float(_floats(path, cam.get("depth_scale", 1.0), 1, f"image {key} depth_scale")[0])
-        if scale <= 0:
-            raise _fail(path, f"image {key}: depth_scale must be positive, got {scale}")
-        out[im_id] = (K, scale)
-    return dict(sorted(out.items()))
+    return _per_image(path, "camera entries", _scene_camera)
 
 
 def write_bop_scene_camera(path: str | Path, cams: dict[int, tuple[np.ndarray, float]]) -> None:
@@ -168,18 +169,15 @@ def _check_K(path: Path | str, K: np.ndarray, where: str) -> None:
         raise _fail(path, f"{where}: cam_K is not a pinhole matrix (fx, fy > 0, K[2,2] = 1)")
 
 
+def _gt_info_rows(path: Path, key: str, rows: Any) -> list[dict[str, Any]]:
+    if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
+        raise _fail(path, f"image {key}: expected a list of objects")
+    return rows
+
+
 def read_bop_scene_gt_info(path: str | Path) -> dict[int, list[dict[str, Any]]]:
     """scene_gt_info.json -> {im_id: [{bbox_obj, bbox_visib, px_count_*, visib_fract}, ...]} (raw)."""
-    path = Path(path)
-    doc = _load_json(path)
-    if not isinstance(doc, dict):
-        raise _fail(path, "expected an object mapping image ids to lists")
-    out = {}
-    for key, rows in doc.items():
-        if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
-            raise _fail(path, f"image {key}: expected a list of objects")
-        out[_int_key(path, key)] = rows
-    return dict(sorted(out.items()))
+    return _per_image(path, "lists", _gt_info_rows)
 
 
 @dataclass(frozen=True)

@@ -210,12 +210,7 @@ def _native(root: Path) -> tuple[list[FrameRef], Intrinsics]:
     except (KeyError, FrameError, TypeError, ValueError) as e:
         raise SourceError(f"{root / 'meta.json'}: bad intrinsics ({e})") from None
     scale = float(meta.get("depth_scale_m", 1e-3))
-    gt: dict[int, dict] = {}
-    if (root / "gt.jsonl").is_file():
-        try:
-            gt = {i: objs for i, _, objs in formats.read_gt_jsonl(root / "gt.jsonl")}
-        except ValueError as e:
-            raise SourceError(str(e)) from None
+    gt = {i: objs for i, _, objs in _read(formats.read_gt_jsonl, root / "gt.jsonl", optional=[])}
     refs = []
     text = (root / "frames.csv").read_text()
     complete = text if text.endswith("\n") else text[: text.rfind("\n") + 1]
@@ -246,19 +241,31 @@ def _native_truncated(root: Path, rows: int) -> bool:
     return meta.get("complete") is False or (expected is not None and expected > rows) or not text.endswith("\n")
 
 
-def _bop_scene(root: Path) -> tuple[list[FrameRef], Intrinsics]:
+def _read(read, path: Path, optional=None):
+    """`read(path)` with its ValueError as a SourceError; a missing `path` gives `optional` if one is given."""
+    if optional is not None and not path.exists():
+        return optional
     try:
-        cams = formats.read_bop_scene_camera(root / "scene_camera.json")
-        gts = formats.read_bop_scene_gt(root / "scene_gt.json") if (root / "scene_gt.json").is_file() else {}
+        return read(path)
     except ValueError as e:
         raise SourceError(str(e)) from None
+
+
+def _bop_gt(root: Path) -> dict[int, dict[str, np.ndarray]]:
+    """scene_gt.json, if there is one, as {im_id: {"obj_NNNNNN": T_cam_obj}}."""
+    gts = _read(formats.read_bop_scene_gt, root / "scene_gt.json", optional={})
+    return {im_id: {f"obj_{o:06d}": T for o, T in anns} for im_id, anns in gts.items()}
+
+
+def _bop_scene(root: Path) -> tuple[list[FrameRef], Intrinsics]:
+    cams = _read(formats.read_bop_scene_camera, root / "scene_camera.json")
+    gts = _bop_gt(root)
     rgb_dir = root / "rgb" if (root / "rgb").is_dir() else root / "gray"
     refs = []
     for im_id, (K, scale) in cams.items():
         rgb = _find_image(rgb_dir, im_id)
-        gt = {f"obj_{o:06d}": T for o, T in gts.get(im_id, [])} or None
-        refs.append(FrameRef(im_id, im_id * DEFAULT_PERIOD_NS, rgb, root / "depth" / f"{im_id:06d}.png", None, gt, K,
-                             scale * 1e-3))
+        refs.append(FrameRef(im_id, im_id * DEFAULT_PERIOD_NS, rgb, root / "depth" / f"{im_id:06d}.png", None,
+                             gts.get(im_id) or None, K, scale * 1e-3))
     if not refs:
         raise SourceError(f"{root / 'scene_camera.json'}: lists no images")
     first = _first_readable(refs)
@@ -285,24 +292,18 @@ def _find_image(d: Path, im_id: int) -> Path:
 
 
 def _bop_frame(root: Path) -> tuple[list[FrameRef], Intrinsics]:
-    try:
-        cam = formats.read_bop_camera(root / "camera.json")
-        gts = formats.read_bop_scene_gt(root / "scene_gt.json") if (root / "scene_gt.json").is_file() else {}
-    except ValueError as e:
-        raise SourceError(str(e)) from None
+    cam = _read(formats.read_bop_camera, root / "camera.json")
+    gts = _bop_gt(root)
     im_id = next(iter(gts), 0)
-    gt = {f"obj_{o:06d}": T for o, T in gts.get(im_id, [])} or None
+    gt = gts.get(im_id) or None
     first = read_image(root / "rgb.png", "rgb")
     intr = Intrinsics.from_K(cam.K, first.shape[1], first.shape[0])
     return [FrameRef(im_id, 0, root / "rgb.png", root / "depth.png", None, gt, cam.K, cam.depth_scale * 1e-3)], intr
 
 
 def _ycbineoat(root: Path) -> tuple[list[FrameRef], Intrinsics]:
-    try:
-        K = formats.read_ycbineoat_cam_K(root / "cam_K.txt")
-        poses = formats.read_ycbineoat_poses(root / "annotated_poses") if (root / "annotated_poses").is_dir() else {}
-    except ValueError as e:
-        raise SourceError(str(e)) from None
+    K = _read(formats.read_ycbineoat_cam_K, root / "cam_K.txt")
+    poses = _read(formats.read_ycbineoat_poses, root / "annotated_poses", optional={})
     rgbs = sorted((root / "rgb").glob("*.png")) + sorted((root / "rgb").glob("*.jpg"))
     if not rgbs:
         raise SourceError(f"{root / 'rgb'}: no images")

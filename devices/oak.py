@@ -209,11 +209,11 @@ def intrinsics_of(img: dai.ImgFrame, undistorted: bool = True) -> Intrinsics:
 def frame_from_images(rgb: dai.ImgFrame, depth: dai.ImgFrame, index: int, *, undistorted: bool = True,
                       extras: Mapping[str, Any] | None = None) -> Frame:
     """Colour + aligned depth ImgFrames -> Frame stamped with the colour frame's host-synced time."""
-    color = rgb_array(rgb)
+    colour = rgb_array(rgb)
     metres = depth_metres(depth)
-    if metres.shape != color.shape[:2]:
+    if metres.shape != colour.shape[:2]:
         raise FrameError(f"depth {metres.shape[1]}x{metres.shape[0]} is not aligned to colour "
-                         f"{color.shape[1]}x{color.shape[0]} (same size expected)")
+                         f"{colour.shape[1]}x{colour.shape[0]} (same size expected)")
     info = {
         "seq": int(rgb.getSequenceNum()),
         "stamp_device_ns": timedelta_ns(rgb.getTimestampDevice()),
@@ -222,7 +222,7 @@ def frame_from_images(rgb: dai.ImgFrame, depth: dai.ImgFrame, index: int, *, und
         "exposure_us": timedelta_ns(rgb.getExposureTime()) // 1000,
     }
     info.update(extras or {})
-    return Frame(color, metres, intrinsics_of(rgb, undistorted), timedelta_ns(rgb.getTimestamp()), int(index),
+    return Frame(colour, metres, intrinsics_of(rgb, undistorted), timedelta_ns(rgb.getTimestamp()), int(index),
                  extras=info)
 
 
@@ -350,17 +350,17 @@ def stop_pipeline(pipeline: dai.Pipeline) -> None:
 def _build_pipeline(pipeline: dai.Pipeline, device: dai.Device, config: OakConfig):
     cam_a = dai.CameraBoardSocket.CAM_A
     calib = device.readCalibration()
-    color_cam = pipeline.create(dai.node.Camera).build(cam_a)
+    colour_cam = pipeline.create(dai.node.Camera).build(cam_a)
     focus: Any = "auto"
     if config.fixed_focus:
         features = {f.socket: f for f in device.getConnectedCameraFeatures()}
         if cam_a in features and features[cam_a].hasAutofocus:
             lens = int(calib.getLensPosition(cam_a))
-            color_cam.initialControl.setManualFocus(lens)
+            colour_cam.initialControl.setManualFocus(lens)
             focus = lens
         else:
             focus = "fixed-focus module"
-    color = color_cam.requestOutput((config.width, config.height), type=dai.ImgFrame.Type.NV12,
+    colour = colour_cam.requestOutput((config.width, config.height), type=dai.ImgFrame.Type.NV12,
                                     resizeMode=dai.ImgResizeMode.CROP, fps=config.fps,
                                     enableUndistortion=config.undistort)
     mono = (config.mono_width, config.mono_height)
@@ -374,15 +374,15 @@ def _build_pipeline(pipeline: dai.Pipeline, device: dai.Device, config: OakConfi
         align = pipeline.create(dai.node.ImageAlign)
         align.setOutputSize(config.width, config.height)
         stereo.depth.link(align.input)
-        color.link(align.inputAlignTo)
+        colour.link(align.inputAlignTo)
         depth = align.outputAligned
     else:
         stereo.setOutputSize(config.width, config.height)
-        color.link(stereo.inputAlignTo)
+        colour.link(stereo.inputAlignTo)
         depth = stereo.depth
     sync = pipeline.create(dai.node.Sync)
     sync.setSyncThreshold(timedelta(seconds=0.5 / config.fps))
-    color.link(sync.inputs[RGB_NAME])
+    colour.link(sync.inputs[RGB_NAME])
     depth.link(sync.inputs[DEPTH_NAME])
     frames = sync.out.createOutputQueue(maxSize=config.queue_size, blocking=False)
     imu = None
@@ -409,10 +409,12 @@ class OakSource(SourceBase):
 
     name = "oak"
 
-    def __init__(self, config: OakConfig | None = None, *, link_factory: LinkFactory | None = None) -> None:
+    def __init__(self, config: OakConfig | None = None, *, link_factory: LinkFactory | None = None,
+                 sleep: Callable[[float], None] = time.sleep) -> None:
         super().__init__()
         self.config = config or OakConfig()
         self._factory = link_factory or open_device_link
+        self._sleep = sleep  # the reconnection back-off waits through it
         self._link_config = self.config
         self.reconnects = 0
         self.drained = 0
@@ -542,7 +544,7 @@ class OakSource(SourceBase):
                 log.warning("OAK: falling back to USB2 (480 Mbps) for the rest of this session; expect a lower "
                             "frame rate at high resolutions")
             log.info("OAK reconnection attempt %d/%d in %.2f s", attempt, cfg.reconnect_attempts, delay)
-            time.sleep(delay)
+            self._sleep(delay)
             if self._closed:
                 raise StopIteration
             try:
@@ -597,11 +599,11 @@ def edge_alignment(rgb: np.ndarray, depth: np.ndarray, max_shift: int = 6) -> di
     judge (a flat or empty scene).
     """
     gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-    color_edges = _jumps(gray, np.ones(gray.shape, bool), 12.0, relative=False)
+    colour_edges = _jumps(gray, np.ones(gray.shape, bool), 12.0, relative=False)
     ys, xs = np.nonzero(depth_edges(depth))
-    if ys.size < 50 or not color_edges.any():
+    if ys.size < 50 or not colour_edges.any():
         return None
-    dist = cv2.distanceTransform((~color_edges).astype(np.uint8), cv2.DIST_L2, 3)
+    dist = cv2.distanceTransform((~colour_edges).astype(np.uint8), cv2.DIST_L2, 3)
     dist = np.minimum(dist, max_shift)
     h, w = gray.shape
     shifts = sorted(((dx, dy) for dx in range(-max_shift, max_shift + 1) for dy in range(-max_shift, max_shift + 1)),
@@ -671,9 +673,9 @@ def measure(source: "OakSource", seconds: float = 10.0, overlay: str | Path | No
         valid = d > 0
         lo, hi = (np.percentile(d[valid], [2, 98]) if valid.any() else (0.0, 1.0))
         norm = np.clip((d - lo) / max(hi - lo, 1e-6) * 255, 0, 255).astype(np.uint8)
-        color = cv2.applyColorMap(norm, cv2.COLORMAP_TURBO)
-        color[~valid] = 0
-        blend = cv2.addWeighted(cv2.cvtColor(last.rgb, cv2.COLOR_RGB2BGR), 0.5, color, 0.5, 0)
+        colour = cv2.applyColorMap(norm, cv2.COLORMAP_TURBO)
+        colour[~valid] = 0
+        blend = cv2.addWeighted(cv2.cvtColor(last.rgb, cv2.COLOR_RGB2BGR), 0.5, colour, 0.5, 0)
         if not cv2.imwrite(str(overlay), blend):
             raise SourceError(f"{overlay}: could not write the overlay image")
         report["overlay"] = str(overlay)

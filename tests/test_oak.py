@@ -465,8 +465,9 @@ def test_reconnects_with_backoff_and_resumes_the_stream(links, caplog):
     factory = FlakyFactory([first.link, dai.XLinkError("X_LINK_DEVICE_NOT_FOUND"),
                             RuntimeError("No available devices"), second_link])
     cfg = oak.OakConfig(reconnect_attempts=4, **FAST)
+    waits = []
     with caplog.at_level(logging.INFO, logger="devices.oak"):
-        with oak.OakSource(cfg, link_factory=factory) as src:
+        with oak.OakSource(cfg, link_factory=factory, sleep=lambda s: (waits.append(s), time.sleep(s))) as src:
             assert next(src).index == 0
             first.stop()  # the device goes away: depthai closes the queues
             resumed = next(src)
@@ -483,9 +484,7 @@ def test_reconnects_with_backoff_and_resumes_the_stream(links, caplog):
     assert "reconnection attempt 2/4 failed: No available devices" in text
     assert "falling back to USB2" in text
     assert "reconnected after 3 attempt(s)" in text
-    delays = [r.getMessage().rsplit(" in ", 1)[1] for r in caplog.records if "reconnection attempt" in
-              r.getMessage() and r.getMessage().endswith(" s")]
-    assert delays == ["0.01 s", "0.02 s", "0.04 s"]
+    assert waits == pytest.approx([0.01, 0.02, 0.04])  # the back-off doubles
 
 
 def test_reconnection_gives_up_after_the_bounded_attempts(links):

@@ -11,7 +11,7 @@ from devices.frame import Frame, Intrinsics
 from tracker.model.object_model import ObjectModel
 from tracker.stage.render import Renderer
 from tracker.sinks import Sink
-from tracker.sinks.overlay import (CONTOUR_COLOR, OverlayVideoSink, draw_overlay, object_window,
+from tracker.sinks.overlay import (CONTOUR_COLOUR, OverlayVideoSink, draw_overlay, object_window,
                                    write_overlay_png)
 from tracker.types import PoseEstimate, TrackState
 
@@ -73,7 +73,7 @@ def test_draw_overlay_contour_axes_box_and_text(box):
     sil = Renderer(threads=1).render(box.mesh, T, INTR).mask[0].astype(np.uint8)
     edge = cv2.morphologyEx(sil, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8))
     near_edge = cv2.dilate(edge, np.ones((7, 7), np.uint8)).astype(bool)
-    contour = np.all(img == CONTOUR_COLOR, axis=-1)
+    contour = np.all(img == CONTOUR_COLOUR, axis=-1)
     assert contour.sum() > 40
     assert contour[near_edge].sum() >= 0.95 * contour.sum()  # the contour sits on the silhouette's edge
     assert edge.astype(bool)[contour].any()
@@ -92,7 +92,7 @@ def test_large_object_contour_from_a_reduced_render(box):
     sil = Renderer(threads=1).render(box.mesh, T, INTR).mask[0].astype(np.uint8)
     near_edge = cv2.dilate(cv2.morphologyEx(sil, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)),
                            np.ones((7, 7), np.uint8)).astype(bool)
-    contour = np.all(img == CONTOUR_COLOR, axis=-1)
+    contour = np.all(img == CONTOUR_COLOUR, axis=-1)
     assert contour.sum() > 100 and contour[near_edge].sum() >= 0.9 * contour.sum()
 
 
@@ -105,7 +105,7 @@ def test_precomputed_mask_skips_rendering(box):
             raise AssertionError("rendered although a mask was given")
 
     img = draw_overlay(_bg(), box, T, INTR, mask=sil, renderer=NoRender())
-    assert _count(img, CONTOUR_COLOR) > 40
+    assert _count(img, CONTOUR_COLOUR) > 40
     with pytest.raises(ValueError, match="mask"):
         draw_overlay(_bg(), box, T, INTR, mask=sil[:, :10])
 
@@ -171,7 +171,7 @@ def test_video_sink_png_fallback_every_and_objects_on_one_frame(tmp_path, box, c
     assert len(pngs) == 3 and not (tmp_path / "ov.mp4").exists()
     assert "PNG frames" in caplog.text
     img = cv2.cvtColor(cv2.imread(str(pngs[0])), cv2.COLOR_BGR2RGB)
-    assert _count(img, CONTOUR_COLOR) > 20 and _count(img, (255, 140, 0)) > 5  # both objects drawn
+    assert _count(img, CONTOUR_COLOUR) > 20 and _count(img, (255, 140, 0)) > 5  # both objects drawn
 
 
 def test_video_sink_drops_when_the_encoder_is_behind_and_flushes_on_close(tmp_path, box):

@@ -22,11 +22,11 @@ from tracker.types import PoseEstimate, TrackState
 
 log = logging.getLogger(__name__)
 
-AXIS_COLORS = ((255, 0, 0), (0, 255, 0), (0, 0, 255))  # x red, y green, z blue
-CONTOUR_COLOR = (255, 255, 0)
-CONTOUR_COLOR_UNSURE = (255, 140, 0)  # INIT / LOST: the pose shown is not one the tracker believes
-BOX_COLOR = (0, 255, 255)
-TEXT_COLOR = (255, 255, 255)
+AXIS_COLOURS = ((255, 0, 0), (0, 255, 0), (0, 0, 255))  # x red, y green, z blue
+CONTOUR_COLOUR = (255, 255, 0)
+CONTOUR_COLOUR_UNSURE = (255, 140, 0)  # INIT / LOST: the pose shown is not one the tracker believes
+BOX_COLOUR = (0, 255, 255)
+TEXT_COLOUR = (255, 255, 255)
 TEXT_BG = (20, 20, 20)
 AXIS_LENGTH = 0.5  # times the model diameter
 NEAR_M = 1e-3
@@ -49,14 +49,14 @@ def _box_corners(mesh: trimesh.Trimesh) -> np.ndarray:
                      for i in range(8)])
 
 
-def _segment(img: np.ndarray, p: np.ndarray, q: np.ndarray, color, thickness: int, arrow: bool = False) -> None:
+def _segment(img: np.ndarray, p: np.ndarray, q: np.ndarray, colour, thickness: int, arrow: bool = False) -> None:
     if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))) or max(np.abs(p).max(), np.abs(q).max()) > MAX_PIXEL:
         return
     a, b = tuple(int(round(v)) for v in p), tuple(int(round(v)) for v in q)
     if arrow:
-        cv2.arrowedLine(img, a, b, color, thickness, cv2.LINE_AA, tipLength=0.15)
+        cv2.arrowedLine(img, a, b, colour, thickness, cv2.LINE_AA, tipLength=0.15)
     else:
-        cv2.line(img, a, b, color, thickness, cv2.LINE_AA)
+        cv2.line(img, a, b, colour, thickness, cv2.LINE_AA)
 
 
 def object_window(model, T_cam_obj: np.ndarray, K: np.ndarray, width: int, height: int,
@@ -139,7 +139,7 @@ def _draw_text(img: np.ndarray, text: str, row: int = 0) -> None:
     pad = 3
     y0 = row * (th + base + 2 * pad)
     cv2.rectangle(img, (0, y0), (tw + 2 * pad, y0 + th + base + 2 * pad), TEXT_BG, -1)
-    cv2.putText(img, text, (pad, y0 + pad + th), cv2.FONT_HERSHEY_SIMPLEX, scale, TEXT_COLOR, 1, cv2.LINE_AA)
+    cv2.putText(img, text, (pad, y0 + pad + th), cv2.FONT_HERSHEY_SIMPLEX, scale, TEXT_COLOUR, 1, cv2.LINE_AA)
 
 
 def draw_overlay_into(img: np.ndarray, model, T_cam_obj, K, state=None, fps=None, confidence=None, mask=None,
@@ -157,11 +157,11 @@ def draw_overlay_into(img: np.ndarray, model, T_cam_obj, K, state=None, fps=None
         uv = project(c, Kmat)
         for i, j in BOX_EDGES:
             if c[i, 2] > NEAR_M and c[j, 2] > NEAR_M:
-                _segment(img, uv[i], uv[j], BOX_COLOR, max(1, lw // 2))
+                _segment(img, uv[i], uv[j], BOX_COLOUR, max(1, lw // 2))
         # contour
-        color = CONTOUR_COLOR if believed else CONTOUR_COLOR_UNSURE
+        colour = CONTOUR_COLOUR if believed else CONTOUR_COLOUR_UNSURE
         for pts, closed in _contours(model, T, intr, Kmat, (h, w), mask, renderer):
-            cv2.polylines(img, [pts.reshape(-1, 1, 2)], closed, color, lw + 1, cv2.LINE_AA)
+            cv2.polylines(img, [pts.reshape(-1, 1, 2)], closed, colour, lw + 1, cv2.LINE_AA)
         # axes, farthest first so the nearer ones stay visible
         L = AXIS_LENGTH * model.diameter if axis_length is None else float(axis_length)
         pts = transform_points(T, np.vstack([np.zeros(3), L * np.eye(3)]))
@@ -169,7 +169,7 @@ def draw_overlay_into(img: np.ndarray, model, T_cam_obj, K, state=None, fps=None
             puv = project(pts, Kmat)
             for a in sorted(range(3), key=lambda a: -pts[a + 1, 2]):
                 if pts[a + 1, 2] > NEAR_M:
-                    _segment(img, puv[0], puv[a + 1], AXIS_COLORS[a], lw + 1, arrow=True)
+                    _segment(img, puv[0], puv[a + 1], AXIS_COLOURS[a], lw + 1, arrow=True)
     _draw_text(img, status_text(state, fps, confidence, label), text_row)
     return img
 

@@ -62,13 +62,6 @@ def rotation_error_deg(R1: np.ndarray, R2: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-def orthonormalize(R: np.ndarray) -> np.ndarray:
-    U, _, Vt = np.linalg.svd(R)
-    D = np.eye(3)
-    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
-    return U @ D @ Vt
-
-
 def project(pts_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Nx3 camera points -> Nx2 pixel coordinates."""
     z = np.where(np.abs(pts_cam[:, 2]) < 1e-9, 1e-9, pts_cam[:, 2])
@@ -107,11 +100,3 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0,
     y = np.cross(z, x)
     return np.stack([x, y, z], axis=0)
 
-
-def se3_log(T: np.ndarray) -> np.ndarray:
-    """Rotation vector and translation (6,) of a relative transform (a first-order twist)."""
-    return np.concatenate([mat_to_rotvec(T[:3, :3]), T[:3, 3]])
-
-
-def se3_exp(xi: np.ndarray) -> np.ndarray:
-    return make_T(rotvec_to_mat(xi[:3]), xi[3:])

@@ -29,37 +29,38 @@ class BackgroundWriter:
         self._on_idle = on_idle
         self._queue: queue.Queue = queue.Queue(maxsize=max(1, maxsize))
         self.dropped = 0
+        self._stopping = False
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
     def put(self, item: Any, block: bool = False) -> bool:
-        """Queue `item`; False when it was dropped (only with keep="oldest" and block=False)."""
-        if self._keep == "oldest" or block:
-            try:
-                self._queue.put(item, block=block)
-                return True
-            except queue.Full:
+        """Queue `item`; False when it was dropped (keep="oldest" and block=False only)."""
+        try:
+            self._queue.put(item, block=block)
+            return True
+        except queue.Full:
+            if self._keep == "oldest":
                 self.dropped += 1
                 return False
         try:
+            self._queue.get_nowait()
+            self.dropped += 1
+        except queue.Empty:  # the worker took it meanwhile
+            pass
+        try:
             self._queue.put_nowait(item)
+            return True
         except queue.Full:
-            try:
-                self._queue.get_nowait()
-                self.dropped += 1
-            except queue.Empty:
-                pass
-            try:
-                self._queue.put_nowait(item)
-            except queue.Full:
-                self.dropped += 1
-                return False
-        return True
+            self.dropped += 1
+            return False
 
     def close(self, timeout: float | None = None) -> bool:
         """Stop after the items queued so far (keep="newest" may drop the oldest to make room);
-        wait up to `timeout` s (None: until done). Returns False if the thread is still busy."""
-        self.put(_STOP, block=self._keep == "oldest")
+        wait up to `timeout` s (None: until done). Returns False if the thread is still busy; call again
+        to wait more."""
+        if not self._stopping:
+            self._stopping = True
+            self.put(_STOP, block=self._keep == "oldest")
         self._thread.join(timeout)
         return not self._thread.is_alive()
 

@@ -148,6 +148,20 @@ def test_reader_rejects_a_corrupt_middle_line(tmp_path):
         read_tum(tmp_path / "t.txt")
 
 
+@pytest.mark.parametrize("schema, readable", [(SCHEMA, True), ("any6d.pose/1", True),  # the log's old name
+                                              ("any6d.pose_msg/1", False)])  # a Zenoh message is not a log line
+def test_reader_takes_the_pose_log_schema_under_its_old_name_too(tmp_path, schema, readable):
+    p = tmp_path / "p.jsonl"
+    p.write_text(json.dumps({"schema": schema, "object": "a", "stamp_ns": 1, "frame_index": 0, "state": "TRACKING",
+                             "confidence": 1.0, "T_cam_obj": np.eye(4).tolist()}) + "\n")
+    assert SCHEMA == "any6d.pose_log/1"
+    if readable:
+        assert [e.object_name for e in read_pose_log(p)] == ["a"]
+    else:
+        with pytest.raises(PoseLogError, match="schema"):
+            read_pose_log(p)
+
+
 @pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
 def test_disk_full_is_counted_and_logged(caplog):
     with caplog.at_level(logging.ERROR):

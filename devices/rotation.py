@@ -6,9 +6,10 @@ import math
 
 
 def mat_to_quat_xyzw(R) -> list[float]:
-    """Unit quaternion (x, y, z, w), w >= 0, of a 3x3 rotation (nested lists or an array). Plain floats
-    because scipy's Rotation costs ~90 us a call, most of a 200 Hz frame's publish budget."""
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = ((float(v) for v in row[:3]) for row in R[:3])
+    """Unit quaternion (x, y, z, w), w >= 0, of a rotation: the top-left 3x3 of `R` (nested lists or an
+    array, 3x3 or 4x4). Plain floats because scipy's Rotation costs ~90 us a call, most of a 200 Hz
+    frame's publish budget."""
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R[0][:3], R[1][:3], R[2][:3]
     tr = m00 + m11 + m22
     # Shepperd: divide by the largest of 4w^2, 4x^2, 4y^2, 4z^2 for numerical stability.
     if tr >= m00 and tr >= m11 and tr >= m22:

@@ -8,6 +8,11 @@ from tracker.wire.client import PoseClient, PoseMessage
 from tracker.wire.zenoh_config import ZenohSettings
 
 
+def test_the_documented_import_still_works():
+    from tracker.client import PoseClient as documented  # the README's example
+    assert documented is PoseClient
+
+
 @pytest.fixture
 def tracker():
     port = free_port()

@@ -241,17 +241,10 @@ class _Child:
         self.proc.wait()
 
 
-def matched(publisher) -> bool:
-    """Whether a zenoh Publisher has a matching subscriber (`matching_status` is an object, not a
-    bool, in zenoh-python 1.x, whatever its stub says)."""
-    st = publisher.matching_status
-    return bool(getattr(st, "matching", st))
-
-
 def _wait_matched(sink, names, timeout: float = 10.0) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        if all(matched(sink._pubs[n]) for n in names):
+        if all(sink.has_subscribers(n) for n in names):
             return
         time.sleep(0.02)
     raise RuntimeError("the bench subscriber never matched the publishers")

@@ -53,9 +53,9 @@ def test_contract_mismatch_is_clear(tmp_path):
 def test_training_runs_and_export_agrees_with_torch(tmp_path):
     torch = pytest.importorskip("torch")
     import onnxruntime as ort
-    from tracker.learn.pairs import SynthConfig, build_shards
+    from tracker.learn.pairs import PairsConfig, build_shards
     from tracker.learn.train import NetConfig, RefinerNet, ShardData, TrainConfig, export_onnx, train
-    cfg = SynthConfig(pool_size=4)
+    cfg = PairsConfig(pool_size=4)
     paths = build_shards(tmp_path / "shards", 48, 24, seed=3, cfg=cfg, workers=1)
     data = ShardData(paths)
     assert len(data) == 48
@@ -73,9 +73,9 @@ def test_training_runs_and_export_agrees_with_torch(tmp_path):
 
 def test_training_resumes_from_its_checkpoint_exactly(tmp_path):
     torch = pytest.importorskip("torch")
-    from tracker.learn.pairs import SynthConfig, build_shards
+    from tracker.learn.pairs import PairsConfig, build_shards
     from tracker.learn.train import NetConfig, RefinerNet, ShardData, TrainConfig, train
-    paths = build_shards(tmp_path / "shards", 40, 20, seed=5, cfg=SynthConfig(pool_size=3), workers=1)
+    paths = build_shards(tmp_path / "shards", 40, 20, seed=5, cfg=PairsConfig(pool_size=3), workers=1)
     data = ShardData(paths)
     cfg = TrainConfig(epochs=3, batch=8, max_minutes=600, threads=1)
 
@@ -132,9 +132,9 @@ def test_onnx_weights_load_back_into_the_net(tmp_path):
 
 def test_shard_stream_trains_on_new_pairs_each_epoch_and_resumes(tmp_path):
     torch = pytest.importorskip("torch")
-    from tracker.learn.pairs import SynthConfig, build_shards
+    from tracker.learn.pairs import PairsConfig, build_shards
     from tracker.learn.train import NetConfig, RefinerNet, ShardStream, TrainConfig, train
-    paths = build_shards(tmp_path / "shards", 50, 10, seed=6, cfg=SynthConfig(pool_size=3), workers=1)
+    paths = build_shards(tmp_path / "shards", 50, 10, seed=6, cfg=PairsConfig(pool_size=3), workers=1)
     stream = ShardStream(paths, resident=2)
     assert len(stream) == 50 and len(stream.val) == 10 and stream.window_size == 20
     w0, w1 = stream.window(0), stream.window(1)

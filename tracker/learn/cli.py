@@ -47,13 +47,13 @@ def run(args) -> int:
     except ImportError:
         raise SystemExit(_fail("training needs the train extra: pip install 'any6d[train]' (torch, onnx)"))
     from tracker.learn.card import write_card
-    from tracker.learn.pairs import SynthConfig, build_shards
+    from tracker.learn.pairs import PairsConfig, build_shards
     from tracker.learn.train import (NetConfig, RefinerNet, ShardData, ShardStream, TrainConfig, export_onnx, macs,
                                      train)
 
     cfg = yaml.safe_load(Path(args.config).read_text())
     data_cfg = cfg.get("data", {})
-    synth = _build(SynthConfig, cfg.get("synth"))
+    synth = _build(PairsConfig, cfg.get("synth"))
     net_cfg = _build(NetConfig, cfg.get("net"))
     tr = dict(cfg.get("train", {}))
     if args.minutes is not None:

@@ -31,7 +31,10 @@ log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
-class SynthConfig:
+class PairsConfig:
+    """How the refiner's training pairs are made (the train config's `synth:` section; the simulator of
+    recordings is tracker/sim/)."""
+
     S: int = 64
     crop_scale: float = 1.4
     small_rot_deg: float = 10.0
@@ -46,7 +49,7 @@ class SynthConfig:
     sim: str = "real"        # real: tracker/sim/sensor.py's sensor model; easy: the SIM_VERSION 3 sensor
 
 
-def _mesh_pool(rng: np.random.Generator, cfg: SynthConfig):
+def _mesh_pool(rng: np.random.Generator, cfg: PairsConfig):
     from tracker.model.object_model import load_mesh, ycb_mesh_path
     names = training_ycb()
     pool = []
@@ -62,7 +65,7 @@ def _mesh_pool(rng: np.random.Generator, cfg: SynthConfig):
     return pool
 
 
-def sample_hypothesis(rng: np.random.Generator, T_gt: np.ndarray, diameter: float, cfg: SynthConfig) -> np.ndarray:
+def sample_hypothesis(rng: np.random.Generator, T_gt: np.ndarray, diameter: float, cfg: PairsConfig) -> np.ndarray:
     small = rng.random() < cfg.p_small
     max_r = np.radians(cfg.small_rot_deg if small else cfg.large_rot_deg)
     max_t = (cfg.small_trans_frac if small else cfg.large_trans_frac) * diameter
@@ -75,7 +78,7 @@ def sample_hypothesis(rng: np.random.Generator, T_gt: np.ndarray, diameter: floa
     return T
 
 
-def make_pair(rng: np.random.Generator, mesh, others, renderer: Renderer, cfg: SynthConfig, K: np.ndarray,
+def make_pair(rng: np.random.Generator, mesh, others, renderer: Renderer, cfg: PairsConfig, K: np.ndarray,
               T_gt: np.ndarray | None = None, T_hyp: np.ndarray | None = None, occlusion: bool | None = None):
     """One training pair: (rendered C,S,S, observed C,S,S, rot 3, trans 3) as float32."""
     S = cfg.S
@@ -170,7 +173,7 @@ def make_shard(args: tuple) -> str:
     return str(path)
 
 
-def build_shards(out_dir: str | Path, n_samples: int, shard_size: int, seed: int, cfg: SynthConfig,
+def build_shards(out_dir: str | Path, n_samples: int, shard_size: int, seed: int, cfg: PairsConfig,
                  workers: int | None = None) -> list[Path]:
     """Make (or reuse) shards until n_samples pairs exist under out_dir."""
     if cfg.sim not in ("real", "easy"):

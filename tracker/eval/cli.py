@@ -303,8 +303,8 @@ class Plot:
         v = self.h - self.mb - (y - self.ylim[0]) / (self.ylim[1] - self.ylim[0]) * (self.h - self.mt - self.mb)
         return u, v
 
-    def _text(self, s, org, scale=0.45, color=(0, 0, 0), thick=1):
-        self.cv2.putText(self.img, s, (int(org[0]), int(org[1])), self.cv2.FONT_HERSHEY_SIMPLEX, scale, color, thick,
+    def _text(self, s, org, scale=0.45, colour=(0, 0, 0), thick=1):
+        self.cv2.putText(self.img, s, (int(org[0]), int(org[1])), self.cv2.FONT_HERSHEY_SIMPLEX, scale, colour, thick,
                          self.cv2.LINE_AA)
 
     def _axes(self, title, xlabel, ylabel):
@@ -325,13 +325,13 @@ class Plot:
         self._text(xlabel, ((x0 + x1) / 2 - 4 * len(xlabel), self.h - 12))
         self._text(ylabel, (6, y1 - 10), 0.45, (60, 60, 60))
 
-    def line(self, x, y, label=None, color=(31, 119, 180), thick=2, steps=False):
+    def line(self, x, y, label=None, colour=(31, 119, 180), thick=2, steps=False):
         x, y = np.asarray(x, float), np.asarray(y, float)
         y = np.clip(y, self.ylim[0], self.ylim[1])
         if steps and len(x) > 1:
             x = np.repeat(x, 2)[1:]
             y = np.repeat(y, 2)[:-1]
-        bgr = color[::-1]
+        bgr = colour[::-1]
         # Break the polyline at NaNs (gaps).
         ok = np.isfinite(x) & np.isfinite(y)
         for seg in np.split(np.arange(len(x)), np.flatnonzero(np.diff(ok.astype(int)) != 0) + 1):
@@ -345,15 +345,15 @@ class Plot:
             else:
                 self.cv2.polylines(self.img, [pts], False, bgr, thick, self.cv2.LINE_AA)
         if label:
-            self.legend.append((label, color))
+            self.legend.append((label, colour))
 
-    def ticks_at(self, xs, color=(214, 39, 40), label=None, height=8):
+    def ticks_at(self, xs, colour=(214, 39, 40), label=None, height=8):
         _, v = self.px(0, self.ylim[0])
         for x in xs:
             u, _ = self.px(x, 0)
-            self.cv2.line(self.img, (int(u), int(v) - height), (int(u), int(v)), color[::-1], 1)
+            self.cv2.line(self.img, (int(u), int(v) - height), (int(u), int(v)), colour[::-1], 1)
         if label and len(xs):
-            self.legend.append((label, color))
+            self.legend.append((label, colour))
 
     def save(self, path: Path, legend_at: str = "tr") -> Path:
         """Write the PNG with the legend in a boxed corner ("tr" top right or "br" bottom right)."""
@@ -376,8 +376,8 @@ class Plot:
             roi[:] = (0.15 * roi + 0.85 * 255).astype(np.uint8)
             cv2.rectangle(self.img, (x0, y0), (x1, y0 + bh), (160, 160, 160), 1)
             y = y0 + 17
-            for label, color in items:
-                cv2.line(self.img, (x0 + 8, y - 4), (x0 + 30, y - 4), color[::-1], 3)
+            for label, colour in items:
+                cv2.line(self.img, (x0 + 8, y - 4), (x0 + 30, y - 4), colour[::-1], 3)
                 self._text(label, (x0 + 36, y), sc)
                 y += 17
         self.legend = []

@@ -153,9 +153,9 @@ class DepthShape:
             faces = [tris, tris[:, ::-1] + n]
             faces.append(np.stack([be[:, 0], be[:, 1], be[:, 1] + n], 1))
             faces.append(np.stack([be[:, 0], be[:, 1] + n, be[:, 0] + n], 1))
-            colors = np.concatenate([col, col])
+            colours = np.concatenate([col, col])
             mesh = trimesh.Trimesh(verts, np.concatenate(faces), process=False,
-                                   vertex_colors=np.c_[colors, np.full(len(colors), 255)].astype(np.uint8))
+                                   vertex_colors=np.c_[colours, np.full(len(colours), 255)].astype(np.uint8))
             trimesh.repair.fix_normals(mesh)
         to_origin, _ = trimesh.bounds.oriented_bounds(mesh)
         mesh.apply_transform(to_origin)

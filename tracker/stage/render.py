@@ -50,13 +50,13 @@ class _MeshData:
     tris: np.ndarray          # F,3,3 float32
     face_normals: np.ndarray  # F,3 float32
     faces: np.ndarray         # F,3 int
-    vcolors: np.ndarray | None  # V,3 float32 0..255
+    vcolours: np.ndarray | None  # V,3 float32 0..255
     uv: np.ndarray | None     # V,2
     texture: np.ndarray | None  # Ht,Wt,3 uint8
-    base_color: np.ndarray    # 3 float32
+    base_colour: np.ndarray    # 3 float32
     corners: np.ndarray       # 8,3 bounding-box corners in the object frame
     face_uv: np.ndarray | None = None      # F,3,2: UVs gathered per face once, for one lookup per pixel
-    face_colors: np.ndarray | None = None  # F,3,3
+    face_colours: np.ndarray | None = None  # F,3,3
     scene: object | None = None
 
 
@@ -66,7 +66,7 @@ def _mesh_data(mesh: trimesh.Trimesh) -> _MeshData:
     tris = verts[faces].astype(np.float32)
     fn = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
     fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
-    vcolors = uv = texture = None
+    vcolours = uv = texture = None
     base = np.array([180.0, 180.0, 180.0], np.float32)
     vis = mesh.visual
     if getattr(vis, "kind", None) == "texture" and getattr(vis, "uv", None) is not None:
@@ -81,15 +81,15 @@ def _mesh_data(mesh: trimesh.Trimesh) -> _MeshData:
             if col is not None:
                 base = np.asarray(col[:3], np.float32)
     elif getattr(vis, "kind", None) == "vertex":
-        vcolors = np.asarray(vis.vertex_colors[:, :3], dtype=np.float32)
+        vcolours = np.asarray(vis.vertex_colors[:, :3], dtype=np.float32)
     elif getattr(vis, "kind", None) == "face":
         fc = np.asarray(vis.face_colors[:, :3], dtype=np.float32)
-        vcolors = None
+        vcolours = None
         base = fc.mean(axis=0)
     face_uv = uv[faces].astype(np.float32) if texture is not None else None
-    face_colors = vcolors[faces] if vcolors is not None else None
-    return _MeshData(face_uv=face_uv, face_colors=face_colors, tris=tris, face_normals=fn.astype(np.float32), faces=faces, vcolors=vcolors, uv=uv,
-                     texture=texture, base_color=base,
+    face_colours = vcolours[faces] if vcolours is not None else None
+    return _MeshData(face_uv=face_uv, face_colours=face_colours, tris=tris, face_normals=fn.astype(np.float32), faces=faces, vcolours=vcolours, uv=uv,
+                     texture=texture, base_colour=base,
                      corners=np.asarray(trimesh.bounds.corners(mesh.bounds), np.float64))
 
 
@@ -362,10 +362,10 @@ def _albedo(md: _MeshData, p: np.ndarray, bu: np.ndarray, bv: np.ndarray) -> np.
         tx = ((uv[:, 0] % 1.0) * (tw - 1)).astype(np.int32)
         ty = ((1.0 - uv[:, 1] % 1.0) * (th - 1)).astype(np.int32)
         return md.texture[ty, tx].astype(np.float32)
-    if md.face_colors is not None:
-        fc = md.face_colors[p]
+    if md.face_colours is not None:
+        fc = md.face_colours[p]
         return fc[:, 0] + (fc[:, 1] - fc[:, 0]) * bu[:, None] + (fc[:, 2] - fc[:, 0]) * bv[:, None]
-    return np.broadcast_to(md.base_color, (len(p), 3)).astype(np.float32)
+    return np.broadcast_to(md.base_colour, (len(p), 3)).astype(np.float32)
 
 
 _default: Renderer | None = None

@@ -8,9 +8,7 @@ the stream goes on.
 from __future__ import annotations
 
 import logging
-import signal
 import sys
-import threading
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -20,6 +18,7 @@ import numpy as np
 
 from devices import SourceError
 from tracker import config
+from devices.stop import StopOnSignal
 from tracker.register.anchor import RegisterConfig, RegistrationError, UnitError, register
 from tracker.model.fusion import FusionConfig, ModelFusion
 from tracker.model.object_model import ObjectModel
@@ -80,7 +79,7 @@ class RunStats:
     dropped: int = 0
     bad_frames: int = 0               # unreadable input frames the source skipped (missing, cut short, corrupt)
     bad_frame_paths: list = field(default_factory=list)  # the first few of them
-    bad_depth_frames: int = 0         # readable frames whose depth was all zero or NaN (the tracker's count)
+    tracker_stats: Any = None         # the run's TrackerStats, which counts the bad-depth frames
     ended_early: str | None = None    # why the stream stopped before its end (source error, truncated recording)
     unpaired: dict = field(default_factory=dict)  # bag replays: colour / depth messages left without a partner
     intrinsics_changes: int = 0
@@ -96,6 +95,11 @@ class RunStats:
     register_s: float | None = None   # the first-frame registration, on the loop
     dropped_at_register: int = 0      # source drops counted when tracking began
 
+    @property
+    def bad_depth_frames(self) -> int:
+        """Readable frames whose depth was all zero or NaN (the tracker's count)."""
+        return self.tracker_stats.bad_frames if self.tracker_stats is not None else 0
+
     def fps(self) -> float:
         return self.frames / max(time.monotonic() - self.started, 1e-9)
 
@@ -103,28 +107,6 @@ class RunStats:
         """Poses published (LOST included) over frames that arrived after registration."""
         arrived = self.frames + self.dropped - self.dropped_at_register
         return self.frames / arrived if arrived else 1.0
-
-
-class _Stop:
-    """Flag set by SIGINT/SIGTERM so the loop ends between frames and the sinks get flushed."""
-
-    def __init__(self):
-        self.event = threading.Event()
-        self._old = {}
-
-    def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._old[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def _handle(self, signum, _frame):
-        log.warning("signal %d: stopping after this frame", signum)
-        self.event.set()
-
-    def __exit__(self, *exc):
-        for sig, h in self._old.items():
-            signal.signal(sig, h)
 
 
 def make_sinks(cfg: SinkConfig, out_objects: list[str]):
@@ -227,7 +209,9 @@ class Pipeline:
             # an unpaced replay hands over the next frame as soon as the last is done: a search on the worker
             # would see a 45-frame occlusion pass in 20 ms, so each LOST frame waits for its search instead
             tcfg = replace(tcfg, recovery="wait")
-        return Tracker(self.model, refiner, tcfg, fusion=fusion)
+        tracker = Tracker(self.model, refiner, tcfg, fusion=fusion)
+        self.stats.tracker_stats = tracker.stats
+        return tracker
 
     def _paced(self) -> bool:
         """Frames arrive on a clock (a live camera, or a replay with --realtime)."""
@@ -254,14 +238,14 @@ class Pipeline:
             self.model = ObjectModel.load(cfg.model)
             if cfg.object:
                 self.model = replace(self.model, name=cfg.object)
-        with _Stop() as stop:
+        with StopOnSignal("stopping after this frame") as stop:
             try:
                 return self._run(stop)
             finally:
                 if self.tracker is not None:
                     self.tracker.close()   # the recovery worker stops with the loop
 
-    def _run(self, stop: "_Stop") -> RunStats:
+    def _run(self, stop: StopOnSignal) -> RunStats:
         cfg = self.cfg
         st = self.stats
         sinks = self._sinks
@@ -312,9 +296,9 @@ class Pipeline:
                     st.dropped_at_register = getattr(source, "dropped", 0)
                     mark_drops = False
                 t0 = time.perf_counter()
+                bad_before = st.bad_depth_frames
                 est = self.tracker.step(frame)
-                if self.tracker.stats.bad_frames != st.bad_depth_frames:
-                    st.bad_depth_frames = self.tracker.stats.bad_frames
+                if st.bad_depth_frames != bad_before:
                     if st.bad_depth_frames in (1, 10, 100) or st.bad_depth_frames % 1000 == 0:
                         log.warning("frame %d: depth is all zero or has NaN (%d such frames so far)",
                                     frame.index, st.bad_depth_frames)

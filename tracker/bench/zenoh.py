@@ -233,17 +233,10 @@ class _Child:
         self.proc.wait()
 
 
-def matched(publisher) -> bool:
-    """Whether a zenoh Publisher has a matching subscriber (`matching_status` is an object, not a
-    bool, in zenoh-python 1.x, whatever its stub says)."""
-    st = publisher.matching_status
-    return bool(getattr(st, "matching", st))
-
-
 def _wait_matched(sink, names, timeout: float = 10.0) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        if all(matched(sink._pubs[n]) for n in names):
+        if all(sink.has_subscribers(n) for n in names):
             return
         time.sleep(0.02)
     raise RuntimeError("the bench subscriber never matched the publishers")
@@ -378,7 +371,7 @@ def run(args) -> int:
     results["publish_block_ms_max_not_preempted"] = max(b["write_ms_max_not_preempted"] for b in block)
     config = {"objects": len(names), "seconds": args.seconds, "block_seconds": args.block_seconds,
               "transport": "tcp/127.0.0.1 peer-to-peer, multicast scouting off", "express": True,
-              "congestion_control": "DROP", "payload": "any6d.pose/1 JSON"}
+              "congestion_control": "DROP", "payload": "any6d.pose_msg/1 JSON"}
     common.emit("zenoh", config, results, args.json_path)
     return 0
 

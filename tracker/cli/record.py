@@ -1,4 +1,4 @@
-"""`any6d record`: any source -> a native recording or a ROS 2 bag (the loop is devices/record_cli.py)."""
+"""`any6d record`: any source -> a native recording or a ROS 2 bag (the loop is devices/recorder.py)."""
 from __future__ import annotations
 
 import argparse
@@ -27,9 +27,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import logging
     from devices.base import SourceError
-    from devices.record_cli import frames_on_disk, make_recorder, record_source
+    from devices.bag_recorder import recorder_for
+    from devices.recorder import frames_on_disk, record
     from devices.sources import open_source
-    log = logging.getLogger("devices.record_cli")
+    log = logging.getLogger("devices.recorder")
     try:
         source = open_source(args.source, realtime=args.realtime)
     except KeyboardInterrupt:
@@ -38,9 +39,9 @@ def run(args: argparse.Namespace) -> int:
     fresh = args.overwrite or not (args.out.is_dir() and any(args.out.iterdir()))  # else the recorder refuses
     try:
         with source:
-            result = record_source(source, args.out, max_frames=args.frames, max_seconds=args.seconds,
-                                   overwrite=args.overwrite,
-                                   recorder=make_recorder(args.format, args.bag_storage, args.bag_compressed))
+            result = record(source, args.out, max_frames=args.frames, max_seconds=args.seconds,
+                            overwrite=args.overwrite,
+                            recorder=recorder_for(args.format, args.bag_storage, args.bag_compressed))
     except SourceError as e:
         written = frames_on_disk(args.out) if fresh else 0
         if not written:

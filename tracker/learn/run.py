@@ -30,7 +30,7 @@ def train_refiner(config: str | Path, *, samples: int | None = None, minutes: fl
     except ImportError:
         raise SystemExit(_fail("training needs the train extra: pip install 'any6d[train]' (torch, onnx)"))
     from tracker.learn.card import write_card
-    from tracker.learn.pairs import SynthConfig, build_shards
+    from tracker.learn.pairs import PairsConfig, build_shards
     from tracker.learn.train import (NetConfig, RefinerNet, ShardData, ShardStream, TrainConfig, export_onnx, macs,
                                      train)
 
@@ -39,7 +39,7 @@ def train_refiner(config: str | Path, *, samples: int | None = None, minutes: fl
     if unknown:
         raise ConfigError(f"{config}: unknown key '{unknown[0]}' (known: data, synth, net, train, init, out)")
     data_cfg = cfg.get("data", {})
-    synth = from_mapping(SynthConfig, cfg.get("synth"), str(config), "synth.")
+    synth = from_mapping(PairsConfig, cfg.get("synth"), str(config), "synth.")
     net_cfg = from_mapping(NetConfig, cfg.get("net"), str(config), "net.")
     tr = dict(cfg.get("train", {}))
     if minutes is not None:

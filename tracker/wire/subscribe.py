@@ -99,7 +99,7 @@ def _table(stats: dict, alive: set, status: dict, events: collections.deque, now
 def watch(settings: ZenohSettings, args: WatchOptions) -> int:
     """Print poses, liveliness, status and events until the bounds in `args`; 1 when --count fell short."""
     from tracker.wire.client import PoseClient
-    from tracker.sinks.zenoh import watch_key
+    from tracker.wire.messages import watch_key
 
     session = open_session(settings)
     as_json = bool(args.as_json)

@@ -56,7 +56,7 @@ def test_an_unknown_key_names_the_key_and_the_file(tmp_path):
 
 @pytest.mark.parametrize("section", ["tracker", "register", "fusion", "sinks"])
 def test_every_section_rejects_unknown_keys(section, tmp_path):
-    from tracker.config import ConfigError
+    from tracker.core.config import ConfigError
     from tracker.pipeline import load_config
     cfg = tmp_path / "c.yaml"
     cfg.write_text(f"{section}:\n  bogus: 1\n")

@@ -7,12 +7,12 @@ import pytest
 import trimesh
 
 from devices.frame import Intrinsics
-from tracker.model.fusion import FusionConfig, ModelFusion, TsdfMap, surface_pixels
-from tracker.geometry import make_T, rotvec_to_mat
+from tracker.track.fusion import FusionConfig, ModelFusion, TsdfMap, surface_pixels
+from tracker.core.geometry import make_T, rotvec_to_mat
 from tracker.model.object_model import ObjectModel
 from tracker.stage.render import Renderer
 from tracker.model.shape import DepthShape
-from tracker.types import Observation
+from tracker.core.types import Observation
 
 INTR = Intrinsics(300.0, 300.0, 159.5, 119.5, 320, 240)
 

@@ -10,7 +10,7 @@ from tracker.stage.refiner import DEFAULT_MODEL, Refiner, RefinerError
 
 def test_shipped_model_reduces_error():
     from tracker.bench._scenes import make_scene, perturb
-    from tracker.geometry import rotation_error_deg
+    from tracker.core.geometry import rotation_error_deg
     from tracker.model.meshes import HELDOUT_SEED0, textured_shape
     from tracker.model.object_model import ObjectModel
     from tracker.stage.render import Renderer

@@ -7,10 +7,10 @@ import trimesh
 
 from devices import open_source
 from tracker.register.anchor import RegistrationError, proper_rotations, register
-from tracker.geometry import relative_pose
+from tracker.core.geometry import relative_pose
 from tracker.register.masks import MaskError, mask_from_bbox, mask_from_click
 from tracker.model.shape import CadShape, DepthShape, MeshShape
-from tracker.types import Observation
+from tracker.core.types import Observation
 
 
 def _obs(frame) -> Observation:

@@ -11,14 +11,14 @@ from tracker.register.anchor import (LowConfidenceError, RegisterConfig, UnitErr
                                      resolve_twins)
 from tracker.bench._scenes import INTR, make_scene
 from tracker.cli import main
-from tracker.geometry import make_T, rotation_error_deg
+from tracker.core.geometry import make_T, rotation_error_deg
 from tracker.model.meshes import apply_texture, procedural_shape, random_texture
 from tracker.model.object_model import ObjectModel
 from tracker.stage.render import Renderer
 from tracker.model.shape import CadShape, parse_shape
 from tracker.track.tracker import Tracker, TrackerConfig
 from tracker.stage.twins import appearance_crop, box_turns, twin_transforms, twins_of
-from tracker.types import Observation
+from tracker.core.types import Observation
 
 
 def _obs(frame) -> Observation:

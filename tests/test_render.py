@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from tracker.geometry import make_T, rotvec_to_mat
+from tracker.core.geometry import make_T, rotvec_to_mat
 from tracker.model.meshes import textured_shape
 from tracker.stage.render import HAVE_EMBREE, Renderer
 

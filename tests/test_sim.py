@@ -211,7 +211,7 @@ def test_switching_an_effect_off_changes_only_that_effect(tmp_path):
 
 
 def test_symmetric_objects_differ_only_by_texture():
-    from tracker.geometry import make_T, rotvec_to_mat
+    from tracker.core.geometry import make_T, rotvec_to_mat
     from tracker.sim.synthetic import object_mesh
     r = Renderer(threads=1)
     K = np.array([[300.0, 0, 79.5], [0, 300.0, 59.5], [0, 0, 1]])

@@ -13,7 +13,7 @@ from tracker.stage.render import Renderer
 from tracker.sinks import Sink
 from tracker.sinks.overlay import (CONTOUR_COLOUR, OverlayVideoSink, draw_overlay, object_window,
                                    write_overlay_png)
-from tracker.types import PoseEstimate, TrackState
+from tracker.core.types import PoseEstimate, TrackState
 
 INTR = Intrinsics(300.0, 300.0, 79.5, 59.5, 160, 120)
 

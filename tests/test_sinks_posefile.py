@@ -16,7 +16,7 @@ from devices.formats import read_bop_results_csv
 from tracker.sinks import Sink
 from tracker.sinks.posefile import (SCHEMA, PoseLogError, PoseLogSink, pose_log_to_bop, read_pose_log, read_tum,
                                     read_tum_arrays)
-from tracker.types import PoseEstimate, TrackState
+from tracker.core.types import PoseEstimate, TrackState
 
 REPO = Path(__file__).resolve().parents[1]
 STAMP0 = 1_712_345_678_123_456_789  # a realistic epoch stamp: float seconds cannot hold it to the ns

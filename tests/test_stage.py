@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 
 from tracker.bench._scenes import make_scene
-from tracker.geometry import make_T, rotation_error_deg, rotvec_to_mat
+from tracker.core.geometry import make_T, rotation_error_deg, rotvec_to_mat
 from tracker.model.meshes import HELDOUT_SEED0, textured_shape
 from tracker.model.object_model import ObjectModel
 from tracker.stage.render import Renderer
 from tracker.stage.stage import Stage, StageConfig
-from tracker.types import Observation, clean_depth
+from tracker.core.types import Observation, clean_depth
 
 
 @pytest.fixture(scope="module")

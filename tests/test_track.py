@@ -10,7 +10,7 @@ from devices import Frame, open_source
 from tracker.model.object_model import ObjectModel, load_mesh
 from tracker.sim.synthetic import SimSpec, generate
 from tracker.track.tracker import Tracker, TrackerConfig
-from tracker.types import TrackState
+from tracker.core.types import TrackState
 
 
 def _model(rec):
@@ -111,7 +111,7 @@ def test_bad_frames_are_counted_not_fatal(short_sequence):
 
 
 def test_point_to_plane_with_extra_rows_recovers_a_known_twist():
-    from tracker.geometry import rotvec_to_mat
+    from tracker.core.geometry import rotvec_to_mat
     from tracker.stage.icp import point_to_plane_step
     rng = np.random.default_rng(0)
     p = rng.normal(size=(200, 3))
@@ -177,7 +177,7 @@ def test_worker_results_never_land_on_another_loss():
         seen.append(job.index)
         return Result(job.generation, job.T_last, 0.9, job.stamp_ns, job.index, 1, 0.0)
     w = RecoveryWorker(search)
-    from tracker.types import Observation
+    from tracker.core.types import Observation
     obs = Observation(np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.float32), np.eye(3))
     job = Job(1, obs, 0, 7, np.eye(4), None, 0.0, 1)
     w.submit(job)
@@ -201,7 +201,7 @@ def test_worker_results_never_land_on_another_loss():
 
 
 def test_prediction_uses_the_stamps_so_a_dropped_frame_keeps_the_motion(box_sequence):
-    from tracker.geometry import make_T
+    from tracker.core.geometry import make_T
     _, model = _model(box_sequence)
     tr = Tracker(model, None, TrackerConfig(use_refiner=False, velocity_damping=1.0))
     T0 = make_T(np.eye(3), [0.0, 0.0, 0.6])

@@ -12,10 +12,10 @@ from scipy.spatial.transform import Rotation
 
 from devices.rotation import mat_to_quat_wxyz, mat_to_quat_xyzw
 from tracker.bench.zenoh import _Child, free_port, start_child, stop_child, synthetic_estimate
-from tracker.geometry import quat_xyzw_to_mat, random_rotation
+from tracker.core.geometry import quat_xyzw_to_mat, random_rotation
 from tracker.sinks import Sink
 from tracker.sinks.zenoh import ZenohSink, ZenohSinkConfig
-from tracker.types import PoseEstimate, TrackState
+from tracker.core.types import PoseEstimate, TrackState
 from tracker.wire.messages import LEGACY_POSE_SCHEMA, POSE_SCHEMA, SchemaError, decode_pose, encode_pose
 from tracker.wire.zenoh_config import ZenohSettings, close_session, open_session
 

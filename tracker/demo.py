@@ -20,7 +20,7 @@ log = logging.getLogger(__name__)
 def damaged_shape(mesh_path: Path, out: Path, seed: int = 0) -> Path:
     """The object mesh as an image-to-3D model would give it: arbitrary scale and frame, noisy surface."""
     import trimesh
-    from tracker.geometry import random_rotation
+    from tracker.core.geometry import random_rotation
     rng = np.random.default_rng(seed)
     m = trimesh.load(str(mesh_path), force="mesh", process=False)
     R = random_rotation(rng)

@@ -17,13 +17,13 @@ from typing import Any
 import numpy as np
 
 from devices import SourceError
-from tracker import config
+from tracker.core import config
 from devices.stop import StopOnSignal
 from tracker.register.anchor import RegisterConfig, RegistrationError, UnitError, register
-from tracker.model.fusion import FusionConfig, ModelFusion
+from tracker.track.fusion import FusionConfig, ModelFusion
 from tracker.model.object_model import ObjectModel
 from tracker.track.tracker import Tracker, TrackerConfig
-from tracker.types import Observation, PoseEstimate, TrackState
+from tracker.core.types import Observation, PoseEstimate, TrackState
 
 log = logging.getLogger(__name__)
 
@@ -232,7 +232,7 @@ class Pipeline:
 
     def run(self) -> RunStats:
         cfg = self.cfg
-        from tracker.threads import pin_threads
+        from tracker.stage.threads import pin_threads
         pin_threads()
         if cfg.model:
             self.model = ObjectModel.load(cfg.model)

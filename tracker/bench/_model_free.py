@@ -16,9 +16,9 @@ def _anchor_relative_run(rec: Path, shape_source, refiner, tcfg, fusion_cfg, min
     """Register on frame 0, track the rest; per-frame anchor-relative ADD/ADD-S (m) and the final model."""
     from devices import open_source
     from tracker.register.anchor import register
-    from tracker.types import Observation
+    from tracker.core.types import Observation
     from tracker.eval.metrics import add, adds
-    from tracker.model.fusion import ModelFusion
+    from tracker.track.fusion import ModelFusion
     from tracker.model.object_model import load_mesh
     from tracker.track.tracker import Tracker
     meta = json.loads((rec / "meta.json").read_text())
@@ -62,7 +62,7 @@ def size_error(mesh, M: np.ndarray, true_extents: np.ndarray) -> np.ndarray:
 def run(recs: list[Path], refiner, tcfg, min_visible_px: int = 200) -> dict:
     """results.model_free, .model_free_no_fusion and .model_based_cad, on the same recordings."""
     from tracker.eval.metrics import auc_vocap
-    from tracker.model.fusion import FusionConfig
+    from tracker.track.fusion import FusionConfig
     from dataclasses import replace
     from tracker.model.shape import CadShape, DepthShape
     tcfg = replace(tcfg, recovery="wait")   # offline evaluation: each LOST frame waits for its search, as fusion waits

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from devices.frame import Intrinsics
-from tracker.geometry import make_T, random_rotation, rotvec_to_mat
+from tracker.core.geometry import make_T, random_rotation, rotvec_to_mat
 from tracker.stage.render import Renderer
 from tracker.sim.sensor import SensorEffects, observe, random_gain, to_working
 from tracker.sim.synthetic import Layer, camera_rgb, composite, hand_mesh, relight, sensor_depth, table_mesh

@@ -13,7 +13,7 @@ from tracker.bench.common import emit, latency
 
 
 def _errors(T, T_gt):
-    from tracker.geometry import rotation_error_deg
+    from tracker.core.geometry import rotation_error_deg
     return rotation_error_deg(T[:3, :3], T_gt[:3, :3]), float(np.linalg.norm(T[:3, 3] - T_gt[:3, 3]) * 1000)
 
 

@@ -19,7 +19,7 @@ def damage(mesh: trimesh.Trimesh, rng: np.random.Generator):
     """O_N as image-to-3D gives it: random frame, +-10% per-axis stretch, smoothing, vertex noise, [-1, 1].
 
     Returns the damaged mesh and the per-axis factors that turn it back into the metric object."""
-    from tracker.geometry import random_rotation
+    from tracker.core.geometry import random_rotation
     from tracker.model.shape import normalise
     R = random_rotation(rng)
     stretch = rng.uniform(0.9, 1.1, 3)
@@ -99,9 +99,9 @@ def _synthetic_objects(args):
 
 def synthetic(args, rng, renderer, refiner) -> dict:
     from tracker.register.anchor import RegisterConfig, alignment_stage, estimate, register
-    from tracker.types import Observation
+    from tracker.core.types import Observation
     from tracker.bench._scenes import make_scene
-    from tracker.geometry import inv_T, make_T, rotvec_to_mat
+    from tracker.core.geometry import inv_T, make_T, rotvec_to_mat
     from tracker.model.object_model import ObjectModel
     from tracker.model.shape import MeshShape
     from tracker.eval.metrics import auc_vocap
@@ -179,7 +179,7 @@ def dexycb(root: Path, refiner) -> dict:
     import cv2
     from devices.formats import read_xyz
     from tracker.register.anchor import register
-    from tracker.types import Observation
+    from tracker.core.types import Observation
     from tracker.model.shape import DepthShape, MeshShape
     rgb = cv2.cvtColor(cv2.imread(str(root / "color.png")), cv2.COLOR_BGR2RGB)
     depth = cv2.imread(str(root / "depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000.0
@@ -239,7 +239,7 @@ def twin_gap(model, sc, renderer) -> float:
     the way registration polishes): how well the confidence separates the right twin from the wrong."""
     from tracker.register.anchor import alignment_stage, polished
     from tracker.stage.twins import box_turns, twins_of
-    from tracker.types import Observation
+    from tracker.core.types import Observation
     stage, obs = alignment_stage(model, None, renderer), Observation.of(sc.rgb, sc.depth, sc.K, sc.visible)
     s = stage.score(obs, polished(stage, obs, twins_of(sc.T_gt, box_turns(model.mesh))))
     return float(s[0] - np.max(s[1:]))
@@ -247,9 +247,9 @@ def twin_gap(model, sc, renderer) -> float:
 
 def twins_case(n: int, rng: np.random.Generator, renderer) -> dict:
     from tracker.register.anchor import register
-    from tracker.types import Observation
+    from tracker.core.types import Observation
     from tracker.bench._scenes import make_scene
-    from tracker.geometry import rotation_error_deg
+    from tracker.core.geometry import rotation_error_deg
     from tracker.model.object_model import ObjectModel
     from tracker.model.shape import CadShape
     objs = twins_objects()
@@ -305,14 +305,14 @@ def _mask(root: Path, oid: int) -> np.ndarray:
 
 def _register_real(rgb, depth, K, mask, shape):
     t0 = time.perf_counter()
-    from tracker.types import Observation
+    from tracker.core.types import Observation
     reg, refused = _register(Observation.of(rgb, depth, K, mask), shape, None)
     return reg, time.perf_counter() - t0, refused
 
 
 def ycbv_frame(root: Path, mesh_path: str | None, renderer) -> dict:
     """YCB-V frame 2, object 9 (potted meat can) with its textured cm mesh, as `cad:MESH@cm`."""
-    from tracker.geometry import rotation_error_deg
+    from tracker.core.geometry import rotation_error_deg
     from tracker.model.shape import CadShape
     mesh_path = mesh_path or str(root.parent.parent / "meshes" / "ycb_textured" / "010_potted_meat_can" /
                                  "textured.obj")
@@ -329,7 +329,7 @@ def lmo_frame(root: Path, renderer) -> dict:
     """LM-O scene 2 frame 3: every object registered from its visible mask with its mm model; ADD (ADD-S
     for the symmetric 10 and 11) against 0.1 d, and the visible fraction of each."""
     from tracker.eval.metrics import add, adds
-    from tracker.geometry import rotation_error_deg
+    from tracker.core.geometry import rotation_error_deg
     from tracker.model.object_model import ObjectModel, load_mesh
     from tracker.model.shape import CadShape
     rgb, depth, K, gts = _bop_frame(root, "3")

@@ -7,7 +7,7 @@ import numpy as np
 
 from devices.frame import Intrinsics
 from tracker.bench.common import emit, latency
-from tracker.geometry import look_at, make_T
+from tracker.core.geometry import look_at, make_T
 
 
 def _mesh(spec: str):

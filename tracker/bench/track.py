@@ -55,7 +55,7 @@ def track_sequence(rec: Path, tracker_factory, init: str = "register", pace: boo
     latency; with check_scores (a TrackerConfig) the sparse and dense confidence of each tracked pose."""
     from devices import open_source
     from tracker.register.anchor import register
-    from tracker.types import Observation
+    from tracker.core.types import Observation
     from tracker.eval.metrics import add, adds
     from tracker.model.object_model import ObjectModel, load_mesh
     from tracker.stage.render import default_renderer
@@ -111,7 +111,7 @@ def track_sequence(rec: Path, tracker_factory, init: str = "register", pace: boo
                 from tracker.stage.score import score_poses
                 from tracker.stage.sparse import sparse_score
                 K = f.intrinsics.K
-                from tracker.types import clean_depth
+                from tracker.core.types import clean_depth
                 depth = clean_depth(f.depth)
                 row["conf_sparse"] = sparse_score(model, f.rgb, depth, K, est.T_cam_obj).confidence
                 row["conf_dense"] = score_poses(model, f.rgb, depth, K, est.T_cam_obj)[0].confidence
@@ -178,7 +178,7 @@ class IcpTracker:
 
     def step(self, frame):
         from tracker.stage.icp import icp
-        from tracker.types import PoseEstimate, TrackState, clean_depth
+        from tracker.core.types import PoseEstimate, TrackState, clean_depth
         t0 = time.perf_counter()
         depth = clean_depth(frame.depth)
         res = icp(self.model, depth, frame.intrinsics.K, self.T, self.cfg)
@@ -242,7 +242,7 @@ def run(args) -> int:
     from tracker.pipeline import Pipeline, PipelineConfig, SinkConfig
     from tracker.stage.refiner import Refiner
     from tracker.sim.synthetic import resolve
-    from tracker.threads import pin_threads
+    from tracker.stage.threads import pin_threads
     from tracker.track.tracker import Tracker, TrackerConfig
     pinned = pin_threads()
     load0 = os.getloadavg()[0]

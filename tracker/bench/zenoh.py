@@ -28,8 +28,8 @@ import time
 import numpy as np
 
 from tracker.bench import common
-from tracker.geometry import make_T, rotvec_to_mat
-from tracker.types import PoseEstimate, TrackState
+from tracker.core.geometry import make_T, rotvec_to_mat
+from tracker.core.types import PoseEstimate, TrackState
 from tracker.wire.zenoh_config import ZenohSettings
 
 OBJECTS = ("obj0", "obj1", "obj2", "obj3", "obj4")

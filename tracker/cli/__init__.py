@@ -32,7 +32,7 @@ COMMANDS = {
 # The library's exception types for a user's mistake (a missing or bad file, key, spec or recording), by module:
 # main() checks only modules already imported, so a command pays for no import it did not make.
 USER_ERRORS = {
-    "tracker.config": ("ConfigError", "SpecError"),
+    "tracker.core.config": ("ConfigError", "SpecError"),
     "devices.base": ("SourceError",),
     "devices.frame": ("FrameError",),
     "tracker.model.object_model": ("MeshError",),

@@ -12,6 +12,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from tracker.config import DEFAULT_CONFIG
+    from tracker.core.config import DEFAULT_CONFIG
     from tracker.demo import demo
     return demo(args.config or DEFAULT_CONFIG, args.out, spec=args.spec, zenoh=not args.no_zenoh)

@@ -19,7 +19,7 @@ def run(args) -> int:
     import json
     from tracker.model.object_model import ObjectModel
     from tracker.register.anchor import alignment_stage, estimate, relative_anchor_to_query
-    from tracker.types import Observation
+    from tracker.core.types import Observation
     model = ObjectModel.load(args.model)
     frame = load_frame(args.query)
     mask = resolve_mask(args, frame)

@@ -58,7 +58,7 @@ def refiner(path: str | None):
 
 def pose_json(T) -> dict:
     import numpy as np
-    from tracker.geometry import mat_to_quat_xyzw
+    from tracker.core.geometry import mat_to_quat_xyzw
     return {"T": np.round(T, 6).tolist(), "position_m": np.round(T[:3, 3], 6).tolist(),
             "orientation_xyzw": np.round(mat_to_quat_xyzw(T[:3, :3]), 6).tolist()}
 
@@ -69,7 +69,7 @@ def run(args) -> int:
     import numpy as np
     from tracker.model.shape import parse_shape
     from tracker.register.anchor import RegisterConfig, register
-    from tracker.types import Observation
+    from tracker.core.types import Observation
     frame = load_frame(args.anchor)
     mask = resolve_mask(args, frame)
     ref = refiner(args.refiner)

@@ -61,7 +61,7 @@ def recording_name(source: str) -> str | None:
 def config_from_args(args):
     """The PipelineConfig the flags and the --config file ask for."""
     from dataclasses import replace
-    from tracker.config import DEFAULT_CONFIG
+    from tracker.core.config import DEFAULT_CONFIG
     from tracker.pipeline import load_config
     ov = {"source": args.source, "object": args.object, "model": args.model, "shape": args.shape,
           "mask": args.mask, "realtime": args.realtime, "max_frames": args.max_frames}
@@ -99,7 +99,7 @@ def config_from_args(args):
 def run(args) -> int:
     import json
     import logging
-    from tracker.config import ConfigError
+    from tracker.core.config import ConfigError
     from tracker.pipeline import Pipeline, summary
     cfg = config_from_args(args)
     if not cfg.model and not cfg.shape:

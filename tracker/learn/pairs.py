@@ -20,7 +20,7 @@ import numpy as np
 
 from devices.frame import Intrinsics
 from tracker.stage.crop import crop_windows, make_input
-from tracker.geometry import make_T, random_rotation
+from tracker.core.geometry import make_T, random_rotation
 from tracker.model.meshes import HELDOUT_SEED0, SHAPES, apply_texture, procedural_shape, random_texture, training_ycb
 from tracker.stage.refiner import target_update
 from tracker.stage.render import Renderer, window_K

@@ -9,7 +9,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from tracker.config import ConfigError, from_mapping, read_yaml
+from tracker.core.config import ConfigError, from_mapping, read_yaml
 
 log = logging.getLogger(__name__)
 

@@ -84,7 +84,7 @@ class ObjectModel:
     symmetry: str = "none"  # "none" | "axial" | "discrete" | "sphere"
     provenance: dict[str, Any] = field(default_factory=dict)
     T_anchor: np.ndarray | None = None  # T_cam_obj of the anchor frame, when registered
-    version: int = 0  # bumped each time online fusion replaces the mesh (tracker/model/fusion.py)
+    version: int = 0  # bumped each time online fusion replaces the mesh (tracker/track/fusion.py)
 
     @cached_property
     def extents(self) -> np.ndarray:

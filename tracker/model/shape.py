@@ -21,10 +21,10 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from tracker.config import SpecError
-from tracker.geometry import backproject
+from tracker.core.config import SpecError
+from tracker.core.geometry import backproject, fit_plane
 from tracker.model.object_model import _UNIT_SCALE, MeshError, check_mesh, detect_unit_scale, load_mesh
-from tracker.types import clean_depth
+from tracker.core.types import clean_depth
 
 
 @dataclass(frozen=True)
@@ -197,7 +197,6 @@ def _mirror_back(front: np.ndarray, boundary_edges: np.ndarray, widths: tuple[fl
 def _support_plane(front: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.ndarray, tol: float):
     """(n, d) of the plane the object stands on (n points to the object), or None when no plane around
     the mask touches the object's lowest points."""
-    from tracker.register.masks import fit_plane
     ring = cv2.dilate(mask.astype(np.uint8), np.ones((41, 41), np.uint8)) > 0
     ring &= ~(cv2.dilate(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0)
     depth = clean_depth(depth)

@@ -30,7 +30,7 @@ import numpy as np
 import trimesh
 
 from tracker.stage.crop import crop_image, crop_windows
-from tracker.geometry import backproject, make_T, relative_pose, rotvec_to_mat, viewpoint_rotations
+from tracker.core.geometry import backproject, make_T, relative_pose, rotvec_to_mat, viewpoint_rotations
 from tracker.model.object_model import MeshError, ObjectModel
 from tracker.stage.refiner import Refiner
 from tracker.stage.render import Renderer
@@ -38,7 +38,7 @@ from tracker.stage.stage import Stage, StageConfig
 from tracker.model.shape import Shape, ShapeSource, remove_outliers
 from tracker.stage.twins import (TwinConfig, appearance, appearance_crop, choose, principal_frame, twin_transforms,
                                  twins_of)
-from tracker.types import Observation
+from tracker.core.types import Observation
 
 log = logging.getLogger(__name__)
 

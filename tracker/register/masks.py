@@ -9,8 +9,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from tracker.geometry import backproject
-from tracker.types import clean_depth
+from tracker.core.geometry import backproject, fit_plane
+from tracker.core.types import clean_depth
 
 
 class MaskError(ValueError):
@@ -26,27 +26,6 @@ def load_mask(path: str, shape: tuple[int, int]) -> np.ndarray:
     if img.shape[:2] != shape:
         raise MaskError(f"{path}: mask is {img.shape[1]}x{img.shape[0]} but the frame is {shape[1]}x{shape[0]}")
     return img > 0
-
-
-def fit_plane(pts: np.ndarray, rng: np.random.Generator, iters: int = 200, tol: float = 0.008):
-    """RANSAC plane (n, d) with n.p + d = 0, or None when there are too few points."""
-    if len(pts) < 50:
-        return None
-    best, best_n = None, 0
-    for _ in range(iters):
-        a, b, c = pts[rng.choice(len(pts), 3, replace=False)]
-        n = np.cross(b - a, c - a)
-        nn = np.linalg.norm(n)
-        if nn < 1e-9:
-            continue
-        n /= nn
-        d = -n @ a
-        cnt = int((np.abs(pts @ n + d) < tol).sum())
-        if cnt > best_n:
-            best, best_n = (n, d), cnt
-    if best is None or best_n < 0.2 * len(pts):
-        return None
-    return best
 
 
 def _grow(depth: np.ndarray, allowed: np.ndarray, seed: tuple[int, int], step: float) -> np.ndarray:

@@ -31,8 +31,8 @@ import trimesh
 
 from devices.frame import Frame, Intrinsics
 from devices.recorder import Recorder
-from tracker.config import SpecError
-from tracker.geometry import make_T, rotvec_to_mat
+from tracker.core.config import SpecError
+from tracker.core.geometry import make_T, rotvec_to_mat
 from tracker.stage.render import Renderer
 
 log = logging.getLogger(__name__)

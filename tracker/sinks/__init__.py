@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any, Mapping, Protocol, runtime_checkable
 
-from tracker.types import PoseEstimate
+from tracker.core.types import PoseEstimate
 
 
 @runtime_checkable

@@ -15,10 +15,10 @@ import numpy as np
 import trimesh
 
 from devices.frame import Intrinsics
-from tracker.geometry import project, transform_points
+from tracker.core.geometry import project, transform_points
 from tracker.sinks.writer import BackgroundWriter
 from tracker.stage.render import Renderer, default_renderer
-from tracker.types import PoseEstimate, TrackState
+from tracker.core.types import PoseEstimate, TrackState
 
 log = logging.getLogger(__name__)
 

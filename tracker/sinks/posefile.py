@@ -21,8 +21,8 @@ import numpy as np
 
 from devices.formats import _BOP_CSV_HEADER as BOP_CSV_HEADER
 from devices.formats import BopEstimate, pose_to_bop, write_bop_results_csv
-from tracker.geometry import mat_to_quat_xyzw, quat_xyzw_to_mat
-from tracker.types import PoseEstimate, TrackState
+from tracker.core.geometry import mat_to_quat_xyzw, quat_xyzw_to_mat
+from tracker.core.types import PoseEstimate, TrackState
 
 log = logging.getLogger(__name__)
 

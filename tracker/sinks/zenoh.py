@@ -24,7 +24,7 @@ from typing import Any, Mapping
 import zenoh
 
 from tracker.sinks.writer import BackgroundWriter
-from tracker.types import PoseEstimate
+from tracker.core.types import PoseEstimate
 from tracker.wire import ros2_cdr
 from tracker.wire.messages import (EVENT_ENCODING, EVENT_SCHEMA, POSE_ENCODING, STATUS_ENCODING, STATUS_SCHEMA,
                                    alive_key, default_prefix, default_tracker_id, encode_pose, events_key,

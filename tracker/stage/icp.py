@@ -16,7 +16,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from tracker.stage.crop import crop_depth, crop_observed, crop_windows
-from tracker.geometry import rotvec_to_mat
+from tracker.core.geometry import rotvec_to_mat
 from tracker.stage.render import Renderer, default_renderer
 
 

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from tracker.config import data_path
+from tracker.core.config import data_path
 from tracker.stage.crop import crop_observed, crop_windows, make_input
-from tracker.geometry import rotvec_to_mat
+from tracker.core.geometry import rotvec_to_mat
 from tracker.stage.render import Renderer, default_renderer
 
 MODELS_DIR = Path(os.environ.get("ANY6D_MODELS", data_path("models")))
@@ -68,7 +68,7 @@ def read_card_contract(card: Path) -> Contract:
 
 def load_session(path: Path, threads: int | None):
     import onnxruntime as ort
-    from tracker import threads as th
+    from tracker.stage import threads as th
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = threads or th.ORT_THREADS
     opts.inter_op_num_threads = 1

@@ -369,7 +369,7 @@ def _albedo(md: _MeshData, p: np.ndarray, bu: np.ndarray, bv: np.ndarray) -> np.
 
 
 _default: Renderer | None = None
-DEFAULT_THREADS: int | None = None   # batch pool size for renderers made without `threads` (tracker/threads.py)
+DEFAULT_THREADS: int | None = None   # batch pool size for renderers made without `threads` (tracker/stage/threads.py)
 
 
 def set_default_threads(n: int) -> None:

@@ -17,7 +17,7 @@ from tracker.stage.refiner import Refiner
 from tracker.stage.render import Renderer, default_renderer
 from tracker.stage.score import ScoreConfig, score_poses
 from tracker.stage.sparse import SparseConfig, ViewSphere, sparse_polish, sparse_score, view_sphere
-from tracker.types import Observation
+from tracker.core.types import Observation
 
 # a quick (triage) polish: many hypotheses a few degrees off each need only a few steps to rank alike
 QUICK_ICP = IcpConfig(iterations=5, max_points=300, S=48)

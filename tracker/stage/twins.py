@@ -21,7 +21,7 @@ import numpy as np
 import trimesh
 
 from tracker.stage.crop import crop_image, render_crops
-from tracker.geometry import make_T, rotvec_to_mat
+from tracker.core.geometry import make_T, rotvec_to_mat
 
 
 @dataclass(frozen=True)

@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from tracker.geometry import make_T, rotvec_to_mat
-from tracker.types import Observation
+from tracker.core.geometry import make_T, rotvec_to_mat
+from tracker.core.types import Observation
 
 log = logging.getLogger(__name__)
 

@@ -24,14 +24,14 @@ import numpy as np
 
 from devices.frame import Frame
 from tracker.stage.crop import crop_windows
-from tracker.geometry import inv_T, make_T, random_rotation, rotvec_to_mat, mat_to_rotvec, viewpoint_rotations
+from tracker.core.geometry import inv_T, make_T, random_rotation, rotvec_to_mat, mat_to_rotvec, viewpoint_rotations
 from tracker.model.object_model import ObjectModel
 from tracker.track.recovery import Appearance, Job, RecoveryWorker, Result, hypothesis_centres, rotations_at
 from tracker.stage.refiner import Refiner
 from tracker.stage.render import Renderer
 from tracker.stage.sparse import SparseConfig, view_sphere
 from tracker.stage.stage import Stage, StageConfig, StageResult
-from tracker.types import Observation, PoseEstimate, TrackState
+from tracker.core.types import Observation, PoseEstimate, TrackState
 
 log = logging.getLogger(__name__)
 
@@ -112,7 +112,7 @@ class Tracker:
                  renderer: Renderer | None = None, fusion=None, stage: Stage | None = None):
         """`stage` (optional) is a prepared Stage for this model (e.g. one sharing a renderer and refiner
         session with other objects' trackers); else one is built from cfg.stage()."""
-        self.fusion = fusion   # a tracker.model.fusion.ModelFusion that grows the model, or None
+        self.fusion = fusion   # a tracker.track.fusion.ModelFusion that grows the model, or None
         self.cfg = cfg
         self.state = TrackState.INIT
         for key, allowed in (("polish", ("sparse", "dense")), ("score", ("sparse", "dense")),

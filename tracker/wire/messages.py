@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import zenoh
 
 from devices.rotation import mat_to_quat_xyzw
-from tracker.types import PoseEstimate
+from tracker.core.types import PoseEstimate
 
 POSE_SCHEMA = "any6d.pose_msg/1"
 LEGACY_POSE_SCHEMA = "any6d.pose/1"  # the name up to 0.x; readers still accept it
@@ -137,7 +137,7 @@ class PoseMessage:
     @property
     def T_cam_obj(self):
         import numpy as np
-        from tracker.geometry import quat_xyzw_to_mat
+        from tracker.core.geometry import quat_xyzw_to_mat
         T = np.eye(4)
         T[:3, :3] = quat_xyzw_to_mat(np.asarray(self.orientation))
         T[:3, 3] = self.position

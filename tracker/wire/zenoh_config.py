@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tracker.config import data_path
+from tracker.core.config import data_path
 
 DEFAULT_PORT = 7447
 MODES = ("peer", "client", "router")

@@ -113,3 +113,24 @@ def viewpoint_rotations(n: int, inplane: int) -> list[np.ndarray]:
         for a in np.linspace(0, 2 * np.pi, inplane, endpoint=False):
             out.append(rotvec_to_mat([0, 0, a]) @ R_co)
     return out
+
+
+def fit_plane(pts: np.ndarray, rng: np.random.Generator, iters: int = 200, tol: float = 0.008):
+    """RANSAC plane (n, d) with n.p + d = 0, or None when there are too few points."""
+    if len(pts) < 50:
+        return None
+    best, best_n = None, 0
+    for _ in range(iters):
+        a, b, c = pts[rng.choice(len(pts), 3, replace=False)]
+        n = np.cross(b - a, c - a)
+        nn = np.linalg.norm(n)
+        if nn < 1e-9:
+            continue
+        n /= nn
+        d = -n @ a
+        cnt = int((np.abs(pts @ n + d) < tol).sum())
+        if cnt > best_n:
+            best, best_n = (n, d), cnt
+    if best is None or best_n < 0.2 * len(pts):
+        return None
+    return best

@@ -58,5 +58,5 @@ class PoseEstimate:
 
     @property
     def quaternion_xyzw(self) -> np.ndarray:
-        from tracker.geometry import mat_to_quat_xyzw
+        from tracker.core.geometry import mat_to_quat_xyzw
         return mat_to_quat_xyzw(self.T_cam_obj[:3, :3])

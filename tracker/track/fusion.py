@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 
 from tracker.stage.crop import crop_windows
 from tracker.model.object_model import ObjectModel
-from tracker.types import Observation
+from tracker.core.types import Observation
 
 log = logging.getLogger(__name__)
 

@@ -1,0 +1,1 @@
+"""Foundations every layer uses: poses and geometry, result and observation types, the config loader."""

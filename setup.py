@@ -1,4 +1,4 @@
-"""Build hook: the wheel carries the repository's models/ and config/ as tracker/_data/ (tracker.core.config.data_path).
+"""Build hook: the wheel carries the repository's models/ and config/ as tracker/_data/ (core.config.data_path).
 
 Everything else is in pyproject.toml. An editable install reads models/ and config/ where they are.
 """

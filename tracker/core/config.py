@@ -20,8 +20,8 @@ class SpecError(ValueError):
 def data_path(*parts: str) -> Path:
     """A file shipped with any6d: under tracker/_data/ in a built wheel, the repository's own models/ and
     config/ in a source checkout or an editable install."""
-    here = Path(__file__).resolve().parent
-    root = here / "_data" if (here / "_data").is_dir() else here.parent
+    package = Path(__file__).resolve().parents[1]   # tracker/
+    root = package / "_data" if (package / "_data").is_dir() else package.parent
     return root.joinpath(*parts)
 
 

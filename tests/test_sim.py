@@ -1,5 +1,6 @@
 """Synthetic sequences: replayed through the native reader with ground truth that matches the images."""
 import json
+from pathlib import Path
 
 import numpy as np
 
@@ -237,3 +238,18 @@ def test_a_clip_too_short_for_the_hand_keeps_its_full_occlusion(tmp_path):
     meta = json.loads((rec / "meta.json").read_text())
     (a, b), = meta["full_occlusion"]
     assert b - a == 8 and meta["effects"]["hand"] == 0 and meta["effects"]["gripper"] == 0
+
+
+def test_processes_making_the_same_recording_at_once_all_get_it(tmp_path):
+    """Benches and tests run side by side share the synthetic cache: each writes its own part folder."""
+    import subprocess
+    import sys
+    code = ("import sys; from tracker.sim.synthetic import resolve; "
+            "print(resolve('object=shape:blob:1,frames=6,width=160,height=120,seed=9', root=sys.argv[1]))")
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(tmp_path)], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(3)]
+    results = [(p.wait(timeout=300), p.stdout.read().strip(), p.stderr.read()) for p in procs]
+    assert [rc for rc, _, _ in results] == [0, 0, 0], [err[-400:] for _, _, err in results]
+    assert len({out for _, out, _ in results}) == 1
+    assert [p.name for p in tmp_path.iterdir()] == [Path(results[0][1]).name]
+    assert json.loads((Path(results[0][1]) / "meta.json").read_text())["complete"]

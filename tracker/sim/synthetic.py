@@ -364,9 +364,9 @@ def _light_at(spec, tt: float, light0: np.ndarray) -> np.ndarray:
 
 
 def _part_recorder(out_dir, intr, spec, name: str) -> tuple[Path, Recorder]:
-    """A Recorder on the recording's temporary sibling (OUT.part), emptied first: renamed into place when
-    complete."""
-    tmp = Path(str(out_dir) + ".part")
+    """A Recorder on the recording's temporary sibling (OUT.part-PID, so that two processes making the same
+    recording do not write into one folder), emptied first: renamed into place when complete."""
+    tmp = Path(f"{out_dir}.part-{os.getpid()}")
     if tmp.exists():
         import shutil
         shutil.rmtree(tmp)
@@ -426,14 +426,25 @@ def _generate_easy(spec: SimSpec, out_dir: str | Path, renderer: Renderer | None
 
 
 def _finish(tmp: Path, meta: dict, mesh, out_dir) -> Path:
+    import shutil
     (tmp / "meta.json").write_text(json.dumps(meta, indent=2))
     mesh.export(str(tmp / "object.glb"))
     out = Path(out_dir)
+    if _same_recording(out, meta):   # another process made this very recording meanwhile: keep it, it may be read
+        shutil.rmtree(tmp, ignore_errors=True)
+        return out
     if out.exists():
-        import shutil
         shutil.rmtree(out)
     os.replace(tmp, out)
     return out
+
+
+def _same_recording(out: Path, meta: dict) -> bool:
+    try:
+        old = json.loads((out / "meta.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return bool(old.get("complete")) and old.get("device") == meta.get("device")
 
 
 # ------------------------------------------------------------------------------ the realistic scene

@@ -159,8 +159,14 @@ def agreement(rows, tcfg) -> dict:
     if not pairs:
         return {"frames": 0}
     same = float(np.mean([a == b for a, b in pairs]))
+    # what the tracker decides: the sparse score, re-checked densely within score_margin of a threshold
+    rows_s = [r for r in rows if "conf_sparse" in r]
+    recheck = [min(abs(r["conf_sparse"] - t) for t in tcfg.thresholds) < tcfg.score_margin for r in rows_s]
+    used = [r["conf_dense"] if c else r["conf_sparse"] for r, c in zip(rows_s, recheck)]
+    same_used = float(np.mean([decision(u, tcfg) == decision(r["conf_dense"], tcfg) for u, r in zip(used, rows_s)]))
     diff = np.abs([r["conf_sparse"] - r["conf_dense"] for r in rows if "conf_sparse" in r])
-    return {"frames": len(pairs), "same_decision": same, "abs_diff_median": float(np.median(diff)),
+    return {"frames": len(pairs), "same_decision": same, "same_decision_with_recheck": same_used,
+            "dense_recheck_fraction": float(np.mean(recheck)), "abs_diff_median": float(np.median(diff)),
             "abs_diff_p99": float(np.percentile(diff, 99)),
             "confusion": {f"{a}->{b}": sum(1 for p in pairs if p == (a, b)) for a in DECISIONS for b in DECISIONS
                           if sum(1 for p in pairs if p == (a, b))}}

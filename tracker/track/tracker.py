@@ -73,6 +73,11 @@ class TrackerConfig:
     recovery_hypotheses: int = 64  # polished and scored per search, before the refiner sees the best few
     recovery_refine_top: int = 3
 
+    @property
+    def thresholds(self) -> tuple[float, ...]:
+        """The confidences a decision turns on; a sparse score within score_margin of one is re-checked densely."""
+        return (self.hard_conf, self.soft_conf, self.retry_conf, self.reacquire_conf)
+
     def stage(self) -> StageConfig:
         """The stage this tracker runs (refiner on/off, polish kind, colour) from its YAML keys."""
         return StageConfig(use_refiner=self.use_refiner, refine_iters=self.refine_iters, use_polish=self.use_icp,
@@ -213,16 +218,12 @@ class Tracker:
         xi = self.velocity * dt * self.cfg.velocity_damping
         return make_T(rotvec_to_mat(xi[:3]), xi[3:]) @ self.T
 
-    def _thresholds(self) -> tuple[float, ...]:
-        c = self.cfg
-        return (c.hard_conf, c.soft_conf, c.retry_conf, c.reacquire_conf)
-
     def _run(self, obs: Observation, T: np.ndarray, stages, net: bool = True, dense: bool = False) -> StageResult:
         """The stage on poses: the refiner when `net`, the polish, and the score (sparse, re-checked densely
         near a decision threshold, unless `dense` or the config says dense)."""
         return self.stage.run(obs, T, refine_iters=None if net else 0,
                               score="dense" if dense or self.cfg.score == "dense" else "sparse",
-                              near=self._thresholds(), margin=self.cfg.score_margin, ms=stages)
+                              near=self.cfg.thresholds, margin=self.cfg.score_margin, ms=stages)
 
     def _track(self, obs: Observation, frame, stages):
         T_pred = self._predict(frame.stamp_ns)

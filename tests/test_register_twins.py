@@ -7,16 +7,22 @@ import pytest
 import trimesh
 
 from devices.frame import Frame
-from tracker.register.anchor import (Aligner, LowConfidenceError, RegisterConfig, UnitError, register, resolve_twins)
+from tracker.register.anchor import (LowConfidenceError, RegisterConfig, UnitError, alignment_stage, polished, register,
+                                     resolve_twins)
 from tracker.bench._scenes import INTR, make_scene
 from tracker.cli import main
-from tracker.geometry import make_T, rotation_error_deg
+from tracker.core.geometry import make_T, rotation_error_deg
 from tracker.model.meshes import apply_texture, procedural_shape, random_texture
 from tracker.model.object_model import ObjectModel
 from tracker.stage.render import Renderer
 from tracker.model.shape import CadShape, parse_shape
 from tracker.track.tracker import Tracker, TrackerConfig
 from tracker.stage.twins import appearance_crop, box_turns, twin_transforms, twins_of
+from tracker.core.types import Observation
+
+
+def _obs(frame) -> Observation:
+    return Observation.of(frame.rgb, frame.depth, frame.intrinsics.K, frame.mask)
 
 
 def _textured_box(seed: int, extents=(0.11, 0.08, 0.05)) -> trimesh.Trimesh:
@@ -66,15 +72,14 @@ def test_registration_picks_the_textured_twin(box_scene, renderer, tmp_path):
     mesh, sc = box_scene
     path = tmp_path / "box.glb"
     mesh.export(str(path))
-    reg = register(sc.rgb, sc.depth, sc.K, sc.visible, CadShape(str(path), "m"), None)
+    reg = register(Observation.of(sc.rgb, sc.depth, sc.K, sc.visible), CadShape(str(path), "m"), None)
     assert rotation_error_deg(reg.T_cam_obj[:3, :3], sc.T_gt[:3, :3]) < 10
     assert not reg.ambiguous
     # started from each wrong twin, the twin stage turns it back, and the confidence separates them
-    model = ObjectModel("box", mesh)
-    al = Aligner(None, renderer)
+    stage = alignment_stage(ObjectModel("box", mesh), None, renderer)
+    obs = Observation.of(sc.rgb, sc.depth, sc.K, sc.visible)
     for S in box_turns(mesh):
-        P, scores, v = resolve_twins(al, model, sc.rgb, sc.depth, sc.K, sc.T_gt @ S, sc.visible,
-                                     [np.linalg.inv(S)])
+        P, scores, v = resolve_twins(stage, obs, sc.T_gt @ S, [np.linalg.inv(S)])
         assert v.best == 1 and scores[1] > scores[0] + 0.05 and v.margin > 0.15
 
 
@@ -83,7 +88,7 @@ def test_untextured_symmetric_box_is_reported_ambiguous(renderer, tmp_path):
     sc = make_scene(mesh, np.random.default_rng(2), renderer, occlusion=(0.0, 0.05))
     path = tmp_path / "plain.glb"
     mesh.export(str(path))
-    reg = register(sc.rgb, sc.depth, sc.K, sc.visible, CadShape(str(path), "m"), None)
+    reg = register(Observation.of(sc.rgb, sc.depth, sc.K, sc.visible), CadShape(str(path), "m"), None)
     assert reg.ambiguous and reg.twin_poses is not None and len(reg.twin_poses) >= 2
     assert np.allclose(reg.twin_poses[0], reg.T_cam_obj)
     # every listed twin is a pose the shape fits: one of them is the ground truth up to the symmetry
@@ -100,7 +105,7 @@ def test_off_centre_cad_mesh_keeps_its_frame(box_scene, tmp_path):
     T_gt_file = sc.T_gt @ make_T(np.eye(3), -off)   # the same physical pose, in the file's frame
     path = tmp_path / "offcentre.glb"
     moved.export(str(path))
-    reg = register(sc.rgb, sc.depth, sc.K, sc.visible, CadShape(str(path), "m"), None)
+    reg = register(Observation.of(sc.rgb, sc.depth, sc.K, sc.visible), CadShape(str(path), "m"), None)
     assert np.linalg.norm(reg.T_cam_obj[:3, 3] - T_gt_file[:3, 3]) < 0.01
     assert rotation_error_deg(reg.T_cam_obj[:3, :3], T_gt_file[:3, :3]) < 10
     assert np.allclose(reg.model.mesh.bounds, moved.bounds, atol=1e-6)
@@ -117,8 +122,8 @@ def test_cm_mesh_without_unit_is_a_named_error(box_scene, tmp_path):
     path = tmp_path / "box_cm.glb"
     cm.export(str(path))
     with pytest.raises(UnitError, match=r"most likely in cm.*@cm"):
-        register(sc.rgb, sc.depth, sc.K, sc.visible, parse_shape(f"cad:{path}"), None)
-    reg = register(sc.rgb, sc.depth, sc.K, sc.visible, parse_shape(f"cad:{path}@cm"), None)
+        register(Observation.of(sc.rgb, sc.depth, sc.K, sc.visible), parse_shape(f"cad:{path}"), None)
+    reg = register(Observation.of(sc.rgb, sc.depth, sc.K, sc.visible), parse_shape(f"cad:{path}@cm"), None)
     assert np.allclose(np.sort(reg.model.extents), np.sort(mesh.extents), rtol=1e-6)
     assert isinstance(parse_shape(f"cad:{path}", "cm"), CadShape) and parse_shape(f"cad:{path}", "cm").units == "cm"
 
@@ -129,7 +134,7 @@ def test_below_the_floor_raises_and_the_cli_writes_nothing(short_sequence, tmp_p
         frame = next(iter(src))
     mesh_path = short_sequence / "object.glb"
     with pytest.raises(LowConfidenceError) as e:
-        register(frame.rgb, frame.depth, frame.intrinsics.K, frame.mask, CadShape(str(mesh_path), "m"), None,
+        register(_obs(frame), CadShape(str(mesh_path), "m"), None,
                  RegisterConfig(min_confidence=1.01))
     assert e.value.registration is not None and e.value.registration.confidence < 1.01
     out = tmp_path / "model"
@@ -177,10 +182,9 @@ def test_run_stops_on_a_cad_mesh_in_the_wrong_unit(short_sequence, tmp_path, cap
 def test_polish_holds_a_face_on_the_noisy_sensor(box_scene, renderer):
     # low-frequency depth noise let plain point-to-plane ICP slide the box 13 mm along its face from GT
     mesh, sc = box_scene
-    model = ObjectModel("box", mesh)
-    depth = np.where(np.isfinite(sc.depth), sc.depth, 0).astype(np.float32)
-    al = Aligner(None, renderer)
-    for kw in ({}, {"quick": True}, {"rgb": sc.rgb}):
-        T = al.polish(model, depth, sc.K, sc.T_gt[None], sc.visible, **kw)[0]
+    stage = alignment_stage(ObjectModel("box", mesh), None, renderer)
+    obs = Observation.of(sc.rgb, sc.depth, sc.K, sc.visible)
+    for kw in ({}, {"quick": True}, {"colour": True}):
+        T = polished(stage, obs, sc.T_gt[None], **kw)[0]
         assert np.linalg.norm(T[:3, 3] - sc.T_gt[:3, 3]) < 0.004, kw
         assert rotation_error_deg(T[:3, :3], sc.T_gt[:3, :3]) < 3, kw

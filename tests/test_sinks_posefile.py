@@ -16,7 +16,7 @@ from devices.formats import read_bop_results_csv
 from tracker.sinks import Sink
 from tracker.sinks.posefile import (SCHEMA, PoseLogError, PoseLogSink, pose_log_to_bop, read_pose_log, read_tum,
                                     read_tum_arrays)
-from tracker.types import PoseEstimate, TrackState
+from tracker.core.types import PoseEstimate, TrackState
 
 REPO = Path(__file__).resolve().parents[1]
 STAMP0 = 1_712_345_678_123_456_789  # a realistic epoch stamp: float seconds cannot hold it to the ns
@@ -146,6 +146,20 @@ def test_reader_rejects_a_corrupt_middle_line(tmp_path):
     (tmp_path / "t.txt").write_text("1.0 0 0 0 0 0 0\n")
     with pytest.raises(PoseLogError, match="line 1"):
         read_tum(tmp_path / "t.txt")
+
+
+@pytest.mark.parametrize("schema, readable", [(SCHEMA, True), ("any6d.pose/1", True),  # the log's old name
+                                              ("any6d.pose_msg/1", False)])  # a Zenoh message is not a log line
+def test_reader_takes_the_pose_log_schema_under_its_old_name_too(tmp_path, schema, readable):
+    p = tmp_path / "p.jsonl"
+    p.write_text(json.dumps({"schema": schema, "object": "a", "stamp_ns": 1, "frame_index": 0, "state": "TRACKING",
+                             "confidence": 1.0, "T_cam_obj": np.eye(4).tolist()}) + "\n")
+    assert SCHEMA == "any6d.pose_log/1"
+    if readable:
+        assert [e.object_name for e in read_pose_log(p)] == ["a"]
+    else:
+        with pytest.raises(PoseLogError, match="schema"):
+            read_pose_log(p)
 
 
 @pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")

@@ -7,26 +7,23 @@ the stream goes on.
 """
 from __future__ import annotations
 
-import argparse
-import json
 import logging
-import signal
 import sys
-import threading
 import time
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from devices import SourceError
+from tracker.core import config
+from devices.stop import StopOnSignal
 from tracker.register.anchor import RegisterConfig, RegistrationError, UnitError, register
-from tracker.model.fusion import FusionConfig, ModelFusion
+from tracker.track.fusion import FusionConfig, ModelFusion
 from tracker.model.object_model import ObjectModel
 from tracker.track.tracker import Tracker, TrackerConfig
-from tracker.types import PoseEstimate, TrackState
+from tracker.core.types import Observation, PoseEstimate, TrackState
 
 log = logging.getLogger(__name__)
 
@@ -71,30 +68,9 @@ class PipelineConfig:
     sinks: SinkConfig = SinkConfig()
 
 
-def _dc(cls, d: dict | None, where: str):
-    d = dict(d or {})
-    names = {f.name: f for f in fields(cls)}
-    bad = set(d) - set(names)
-    if bad:
-        raise ValueError(f"{where}: unknown keys {sorted(bad)}")
-    for k, v in list(d.items()):
-        if isinstance(v, list):
-            d[k] = tuple(v)
-    return cls(**d)
-
-
 def load_config(path: str | Path | None, overrides: dict[str, Any] | None = None) -> PipelineConfig:
-    raw = yaml.safe_load(Path(path).read_text()) if path else {}
-    raw = raw or {}
-    for k, v in (overrides or {}).items():
-        if v is not None:
-            raw[k] = v
-    tracker = _dc(TrackerConfig, raw.pop("tracker", None), "tracker")
-    reg = _dc(RegisterConfig, raw.pop("register", None), "register")
-    fusion = _dc(FusionConfig, raw.pop("fusion", None), "fusion")
-    sinks = _dc(SinkConfig, raw.pop("sinks", None), "sinks")
-    cfg = _dc(PipelineConfig, raw, "config")
-    return replace(cfg, tracker=tracker, register=reg, fusion=fusion, sinks=sinks)
+    """The run's config from a YAML file (None: the defaults); unknown keys are a ConfigError."""
+    return config.load(PipelineConfig, path, overrides)
 
 
 @dataclass
@@ -103,7 +79,7 @@ class RunStats:
     dropped: int = 0
     bad_frames: int = 0               # unreadable input frames the source skipped (missing, cut short, corrupt)
     bad_frame_paths: list = field(default_factory=list)  # the first few of them
-    bad_depth_frames: int = 0         # readable frames whose depth was all zero or NaN (the tracker's count)
+    tracker_stats: Any = None         # the run's TrackerStats, which counts the bad-depth frames
     ended_early: str | None = None    # why the stream stopped before its end (source error, truncated recording)
     unpaired: dict = field(default_factory=dict)  # bag replays: colour / depth messages left without a partner
     intrinsics_changes: int = 0
@@ -119,6 +95,11 @@ class RunStats:
     register_s: float | None = None   # the first-frame registration, on the loop
     dropped_at_register: int = 0      # source drops counted when tracking began
 
+    @property
+    def bad_depth_frames(self) -> int:
+        """Readable frames whose depth was all zero or NaN (the tracker's count)."""
+        return self.tracker_stats.bad_frames if self.tracker_stats is not None else 0
+
     def fps(self) -> float:
         return self.frames / max(time.monotonic() - self.started, 1e-9)
 
@@ -126,28 +107,6 @@ class RunStats:
         """Poses published (LOST included) over frames that arrived after registration."""
         arrived = self.frames + self.dropped - self.dropped_at_register
         return self.frames / arrived if arrived else 1.0
-
-
-class _Stop:
-    """Flag set by SIGINT/SIGTERM so the loop ends between frames and the sinks get flushed."""
-
-    def __init__(self):
-        self.event = threading.Event()
-        self._old = {}
-
-    def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._old[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def _handle(self, signum, _frame):
-        log.warning("signal %d: stopping after this frame", signum)
-        self.event.set()
-
-    def __exit__(self, *exc):
-        for sig, h in self._old.items():
-            signal.signal(sig, h)
 
 
 def make_sinks(cfg: SinkConfig, out_objects: list[str]):
@@ -221,7 +180,7 @@ class Pipeline:
             mask = anchor_mask(cfg, frame)
             if mask is None:
                 raise RegistrationError("no anchor mask: pass --mask, --bbox or --click (or a model)")
-            reg = register(frame.rgb, frame.depth, frame.intrinsics.K, mask, parse_shape(cfg.shape),
+            reg = register(Observation.of(frame.rgb, frame.depth, frame.intrinsics.K, mask), parse_shape(cfg.shape),
                            self._refiner_or_none(), cfg.register, name=cfg.object, stamp_ns=frame.stamp_ns)
         except UnitError:
             raise  # the user's mesh is in the wrong unit: no later frame will fix that
@@ -250,7 +209,9 @@ class Pipeline:
             # an unpaced replay hands over the next frame as soon as the last is done: a search on the worker
             # would see a 45-frame occlusion pass in 20 ms, so each LOST frame waits for its search instead
             tcfg = replace(tcfg, recovery="wait")
-        return Tracker(self.model, refiner, tcfg, fusion=fusion)
+        tracker = Tracker(self.model, refiner, tcfg, fusion=fusion)
+        self.stats.tracker_stats = tracker.stats
+        return tracker
 
     def _paced(self) -> bool:
         """Frames arrive on a clock (a live camera, or a replay with --realtime)."""
@@ -271,20 +232,20 @@ class Pipeline:
 
     def run(self) -> RunStats:
         cfg = self.cfg
-        from tracker.threads import pin_threads
+        from tracker.stage.threads import pin_threads
         pin_threads()
         if cfg.model:
             self.model = ObjectModel.load(cfg.model)
             if cfg.object:
                 self.model = replace(self.model, name=cfg.object)
-        with _Stop() as stop:
+        with StopOnSignal("stopping after this frame") as stop:
             try:
                 return self._run(stop)
             finally:
                 if self.tracker is not None:
                     self.tracker.close()   # the recovery worker stops with the loop
 
-    def _run(self, stop: "_Stop") -> RunStats:
+    def _run(self, stop: StopOnSignal) -> RunStats:
         cfg = self.cfg
         st = self.stats
         sinks = self._sinks
@@ -335,9 +296,9 @@ class Pipeline:
                     st.dropped_at_register = getattr(source, "dropped", 0)
                     mark_drops = False
                 t0 = time.perf_counter()
+                bad_before = st.bad_depth_frames
                 est = self.tracker.step(frame)
-                if self.tracker.stats.bad_frames != st.bad_depth_frames:
-                    st.bad_depth_frames = self.tracker.stats.bad_frames
+                if st.bad_depth_frames != bad_before:
                     if st.bad_depth_frames in (1, 10, 100) or st.bad_depth_frames % 1000 == 0:
                         log.warning("frame %d: depth is all zero or has NaN (%d such frames so far)",
                                     frame.index, st.bad_depth_frames)
@@ -452,76 +413,3 @@ def summary(st: RunStats) -> dict:
         out["adds_auc"] = round(float(auc_ycbv(np.asarray(st.adds_m))), 2)
         out["add_mm_median"] = round(float(np.median(st.add_m)) * 1000, 2)
     return out
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default="config/default.yaml", help="YAML config (command-line flags override it)")
-    p.add_argument("--source", help="oak | oak:CONFIG | replay:PATH | rosbag:PATH[?rgb=&depth=&info=] | synthetic:SPEC")
-    p.add_argument("--object", help="object name used in poses and topics")
-    p.add_argument("--model", help="a registered model directory (skips registration)")
-    p.add_argument("--shape", help="mesh:PATH | cad:PATH | depth (register on the first frame)")
-    g = p.add_mutually_exclusive_group()
-    g.add_argument("--mask", help="anchor mask PNG, or 'recording' to use the source's mask")
-    g.add_argument("--bbox", help="anchor box x0,y0,x1,y1 (pixels)")
-    g.add_argument("--click", help="anchor pixel x,y on the object")
-    p.add_argument("--realtime", action="store_true", default=None, help="pace replay by its stamps, dropping stale frames")
-    p.add_argument("--max-frames", type=int)
-    p.add_argument("--out", help="directory for the pose log, overlay video and model (overrides the sinks' paths)")
-    p.add_argument("--no-zenoh", action="store_true")
-    p.add_argument("--no-video", action="store_true")
-    p.add_argument("--bop-csv", help="also write BOP results CSV here")
-    p.add_argument("--tum", help="also write a TUM trajectory here")
-    p.add_argument("--no-progress", action="store_true")
-    from tracker.wire.zenoh_config import add_zenoh_arguments
-    add_zenoh_arguments(p, short="mel")  # -c is not taken: --config is the pipeline's YAML
-
-
-def config_from_args(args) -> PipelineConfig:
-    ov: dict[str, Any] = {"source": args.source, "object": args.object, "model": args.model, "shape": args.shape,
-                          "mask": args.mask, "realtime": args.realtime, "max_frames": args.max_frames}
-    if args.bbox:
-        ov["bbox"] = tuple(int(v) for v in args.bbox.split(","))
-        ov["mask"] = None
-    if args.click:
-        ov["click"] = tuple(int(v) for v in args.click.split(","))
-        ov["mask"] = None
-    cfg = load_config(args.config if args.config and Path(args.config).is_file() else None, ov)
-    sinks = cfg.sinks
-    if getattr(args, "out", None):
-        o = Path(args.out)
-        sinks = replace(sinks, pose_log=str(o / "poses.jsonl"), video=None if sinks.video is None else str(o / "overlay.mp4"))
-        cfg = replace(cfg, save_model=str(o / "model"))
-    if args.no_zenoh:
-        sinks = replace(sinks, zenoh=False)
-    if getattr(args, "mode", None) or getattr(args, "connect", None) or getattr(args, "listen", None) \
-            or getattr(args, "zenoh_config", None) or getattr(args, "zenoh_port", 7447) != 7447:
-        sinks = replace(sinks, zenoh_mode=args.mode or sinks.zenoh_mode,
-                        zenoh_connect=tuple(args.connect) or sinks.zenoh_connect,
-                        zenoh_listen=tuple(args.listen) or sinks.zenoh_listen,
-                        zenoh_config=args.zenoh_config or sinks.zenoh_config, zenoh_port=args.zenoh_port)
-    if args.no_video:
-        sinks = replace(sinks, video=None)
-    if args.bop_csv:
-        sinks = replace(sinks, bop_csv=args.bop_csv)
-    if args.tum:
-        sinks = replace(sinks, tum=args.tum)
-    return replace(cfg, sinks=sinks, progress=not args.no_progress)
-
-
-def run(args) -> int:
-    cfg = config_from_args(args)
-    if not cfg.model and not cfg.shape:
-        raise SystemExit("any6d run: give --model DIR, or --shape (with --mask/--bbox/--click) to register")
-    try:
-        st = Pipeline(cfg).run()
-    except SourceError as e:  # the source cannot be opened: a missing or unreadable recording, no camera
-        print(f"any6d run: {e}", file=sys.stderr)
-        return 2
-    except UnitError as e:
-        print(f"any6d run: UnitError: {e}", file=sys.stderr)
-        return 2
-    print(json.dumps(summary(st), indent=2))
-    if st.ended_early:
-        log.error("the stream ended early (%s)", st.ended_early)
-        return 1
-    return 0 if st.frames > 0 else 1

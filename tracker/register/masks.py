@@ -9,7 +9,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from tracker.geometry import backproject
+from tracker.core.geometry import backproject, fit_plane
+from tracker.core.types import clean_depth
 
 
 class MaskError(ValueError):
@@ -25,27 +26,6 @@ def load_mask(path: str, shape: tuple[int, int]) -> np.ndarray:
     if img.shape[:2] != shape:
         raise MaskError(f"{path}: mask is {img.shape[1]}x{img.shape[0]} but the frame is {shape[1]}x{shape[0]}")
     return img > 0
-
-
-def fit_plane(pts: np.ndarray, rng: np.random.Generator, iters: int = 200, tol: float = 0.008):
-    """RANSAC plane (n, d) with n.p + d = 0, or None when there are too few points."""
-    if len(pts) < 50:
-        return None
-    best, best_n = None, 0
-    for _ in range(iters):
-        a, b, c = pts[rng.choice(len(pts), 3, replace=False)]
-        n = np.cross(b - a, c - a)
-        nn = np.linalg.norm(n)
-        if nn < 1e-9:
-            continue
-        n /= nn
-        d = -n @ a
-        cnt = int((np.abs(pts @ n + d) < tol).sum())
-        if cnt > best_n:
-            best, best_n = (n, d), cnt
-    if best is None or best_n < 0.2 * len(pts):
-        return None
-    return best
 
 
 def _grow(depth: np.ndarray, allowed: np.ndarray, seed: tuple[int, int], step: float) -> np.ndarray:
@@ -75,7 +55,7 @@ def mask_from_bbox(depth: np.ndarray, K: np.ndarray, bbox: tuple[int, int, int, 
     x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
     inside = np.zeros((h, w), bool)
     inside[y0:y1, x0:x1] = True
-    allowed = _surface_without_plane(depth, K, inside, seed)
+    allowed = surface_without_plane(depth, K, inside, seed)
     cx, cy = (x0 + x1) // 2, (y0 + y1) // 2
     start = _nearest_allowed(allowed, cx, cy)
     if start is None:
@@ -99,7 +79,7 @@ def mask_from_click(depth: np.ndarray, K: np.ndarray, click: tuple[int, int], ra
         raise MaskError(f"click {click} lies outside the {w}x{h} image")
     region = np.zeros((h, w), bool)
     region[max(y - radius_px, 0):y + radius_px, max(x - radius_px, 0):x + radius_px] = True
-    allowed = _surface_without_plane(depth, K, region, seed)
+    allowed = surface_without_plane(depth, K, region, seed)
     start = _nearest_allowed(allowed, x, y)
     if start is None or (start[0] - x) ** 2 + (start[1] - y) ** 2 > 20 ** 2:
         raise MaskError(f"no valid depth off the support plane near the click {click}")
@@ -119,11 +99,13 @@ def _tidy(m: np.ndarray, depth: np.ndarray, hole_px: int = 3) -> np.ndarray:
     return out
 
 
-def _surface_without_plane(depth: np.ndarray, K: np.ndarray, region: np.ndarray, seed: int) -> np.ndarray:
-    valid = region & (depth > 0) & np.isfinite(depth)
+def surface_without_plane(depth: np.ndarray, K: np.ndarray, region: np.ndarray, seed: int) -> np.ndarray:
+    """Pixels of `region` with valid depth off the RANSAC support plane, split at depth jumps."""
+    depth = clean_depth(depth)
+    valid = region & (depth > 0)
     if valid.sum() < 30:
         raise MaskError("no valid depth in the selected region")
-    xyz = backproject(np.nan_to_num(depth), K)
+    xyz = backproject(depth, K)
     # fit the support on a ring around the region, where the object is least likely to be
     ring = cv2.dilate(region.astype(np.uint8), np.ones((41, 41), np.uint8)) > 0
     pts = xyz[(ring | region) & (depth > 0)]

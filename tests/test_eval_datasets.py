@@ -227,7 +227,7 @@ def test_bop_multi_instance_matching_is_greedy_by_score_and_error(tmp_path):
 
 
 def test_multi_instance_scores_each_instance(tmp_path):
-    from tracker.eval import cli
+    from tracker.eval import report as cli
     a, b, c = _write_bop_two_instances(tmp_path)
     gt = D.load_ground_truth(tmp_path)
     est = [D.Estimate((2, 0), "obj_000003", b, 0.9), D.Estimate((2, 0), "obj_000003", a, 0.8),

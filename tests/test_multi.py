@@ -7,14 +7,14 @@ import pytest
 from devices import Frame, open_source
 from devices.frame import Intrinsics
 from devices.recorder import Recorder
-from tracker.geometry import make_T, rotvec_to_mat
+from tracker.core.geometry import make_T, rotvec_to_mat
 from tracker.model.object_model import ObjectModel
 from tracker.sim.multi import MultiSpec, generate, load_models
 from tracker.stage.occlusion import occluder_masks
 from tracker.stage.render import Renderer
 from tracker.track.multi import MultiTracker
 from tracker.track.tracker import Tracker, TrackerConfig
-from tracker.types import TrackState
+from tracker.core.types import TrackState
 
 CFG = TrackerConfig(recovery="wait")   # each LOST frame waits for its search: deterministic
 

@@ -12,7 +12,10 @@ import pytest
 
 from devices.formats import read_bop_results_csv
 from tracker import pipeline as P
-from tracker.eval import cli as eval_cli
+from tracker.cli import main
+from tracker.cli import run as run_cli
+from tracker.core.config import ConfigError
+from tracker.eval import report as eval_cli
 from tracker.eval import datasets as D
 from tracker.register.masks import MaskError, load_label_mask
 from tracker.sinks.posefile import read_pose_log
@@ -29,7 +32,7 @@ def two_objects(tmp_path_factory):
 
 def _parse(argv):
     p = argparse.ArgumentParser()
-    P.add_arguments(p)
+    run_cli.add_arguments(p)
     return p.parse_args(argv)
 
 
@@ -50,15 +53,15 @@ def test_label_mask_picks_one_object(tmp_path):
 
 
 def test_repeated_object_groups_and_the_objects_list(tmp_path):
-    args = _parse(["--config", "none", "--object", "mug", "--shape", "cad:mug.ply", "--mask", "l.png", "--label", "2",
+    args = _parse(["--object", "mug", "--shape", "cad:mug.ply", "--mask", "l.png", "--label", "2",
                    "--obj-id", "5", "--object", "box", "--model", "out/box", "--object", "tool", "--shape", "depth",
                    "--bbox", "1,2,30,40"])
-    cfg = P.config_from_args(args)
+    cfg = run_cli.config_from_args(args)
     assert [o.name for o in cfg.objects] == ["mug", "box", "tool"]
     assert cfg.objects[0] == P.ObjectSpec("mug", None, "cad:mug.ply", "l.png", 2, None, None, 5)
     assert cfg.objects[1].model == "out/box" and cfg.objects[2].bbox == (1, 2, 30, 40)
     # one group is today's one-object command
-    one = P.config_from_args(_parse(["--config", "none", "--object", "mug", "--shape", "depth", "--click", "3,4"]))
+    one = run_cli.config_from_args(_parse(["--object", "mug", "--shape", "depth", "--click", "3,4"]))
     assert one.objects == () and one.object == "mug" and one.click == (3, 4)
     assert [o.name for o in P.object_specs(one)] == ["mug"]
     # the YAML list
@@ -75,11 +78,11 @@ def test_repeated_object_groups_and_the_objects_list(tmp_path):
     ([{"shape": "depth"}], "needs a name"),
     ([{"name": "a", "shape": "depth", "mask": "m.png", "bbox": [0, 0, 5, 5]}], "one of mask, bbox and click"),
     ([{"name": "a", "shape": "depth", "label": 2}], "needs mask: a multi-label PNG"),
-    ([{"name": "a", "shape": "depth", "colour": "red"}], "unknown keys"),
+    ([{"name": "a", "shape": "depth", "colour": "red"}], r"unknown key 'objects\[0\]\.colour'"),
 ])
 def test_bad_objects_are_named(tmp_path, objects, why):
     (tmp_path / "c.yaml").write_text(json.dumps({"objects": objects}))
-    with pytest.raises(ValueError, match=why):
+    with pytest.raises(ConfigError, match=why):
         P.load_config(tmp_path / "c.yaml")
 
 
@@ -88,12 +91,11 @@ def test_bad_object_flags_exit_2(capsys):
         _parse(["--object", "a", "--mask", "m.png", "--bbox", "0,0,4,4"])
     assert e.value.code == 2
     assert "--bbox: not allowed with argument --mask" in capsys.readouterr().err
-    args = _parse(["--config", "none", "--shape", "depth", "--object", "a", "--object", "b", "--shape", "depth"])
-    assert P.run(args) == 2
+    assert main(["run", "--shape", "depth", "--object", "a", "--object", "b", "--shape", "depth"]) == 2
     assert "before the first --object" in capsys.readouterr().err
-    assert P.run(_parse(["--config", "none", "--object", "a", "--shape", "depth", "--object", "b",
-                         "--shape", "depth", "--bbox", "1,2"])) == 2
-    assert "--bbox '1,2': expected 4" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        _parse(["--object", "a", "--shape", "depth", "--object", "b", "--shape", "depth", "--bbox", "1,2"])
+    assert e.value.code == 2 and "'1,2': expected 4" in capsys.readouterr().err
 
 
 def _free_port():
@@ -171,7 +173,6 @@ def test_two_objects_end_to_end_over_zenoh(two_objects, tmp_path):
 def test_register_one_object_of_a_label_png(two_objects, tmp_path, capsys):
     """`any6d register --mask LABELS.png --label K`: the object with that id, at its ground-truth pose."""
     from devices import formats as F
-    from tracker.cli import main
     rec = Path(two_objects)
     label = json.loads((rec / "meta.json").read_text())["mask_labels"]["box_5"]
     rc = main(["register", "--anchor", f"{rec}:0", "--mask", str(rec / "masks" / "000000.png"), "--label",

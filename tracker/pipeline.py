@@ -11,27 +11,24 @@ the stream goes on.
 """
 from __future__ import annotations
 
-import argparse
-import json
 import logging
-import signal
 import sys
-import threading
 import time
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from devices import SourceError
+from devices.stop import StopOnSignal
+from tracker.core import config
 from tracker.register.anchor import RegisterConfig, RegistrationError, UnitError, register
-from tracker.model.fusion import FusionConfig, ModelFusion
+from tracker.track.fusion import FusionConfig, ModelFusion
 from tracker.model.object_model import ObjectModel
 from tracker.track.multi import MultiTracker
 from tracker.track.tracker import Tracker, TrackerConfig
-from tracker.types import PoseEstimate, TrackState
+from tracker.core.types import Observation, PoseEstimate, TrackState
 
 log = logging.getLogger(__name__)
 
@@ -94,53 +91,33 @@ class PipelineConfig:
     sinks: SinkConfig = SinkConfig()
 
 
-def _dc(cls, d: dict | None, where: str):
-    d = dict(d or {})
-    names = {f.name: f for f in fields(cls)}
-    bad = set(d) - set(names)
-    if bad:
-        raise ValueError(f"{where}: unknown keys {sorted(bad)}")
-    for k, v in list(d.items()):
-        if isinstance(v, list):
-            d[k] = tuple(v)
-    return cls(**d)
-
-
 def load_config(path: str | Path | None, overrides: dict[str, Any] | None = None) -> PipelineConfig:
-    raw = yaml.safe_load(Path(path).read_text()) if path else {}
-    raw = raw or {}
-    for k, v in (overrides or {}).items():
-        if v is not None:
-            raw[k] = v
-    tracker = _dc(TrackerConfig, raw.pop("tracker", None), "tracker")
-    reg = _dc(RegisterConfig, raw.pop("register", None), "register")
-    fusion = _dc(FusionConfig, raw.pop("fusion", None), "fusion")
-    sinks = _dc(SinkConfig, raw.pop("sinks", None), "sinks")
-    objects = object_list(raw.pop("objects", None))
-    cfg = _dc(PipelineConfig, raw, "config")
-    return replace(cfg, tracker=tracker, register=reg, fusion=fusion, sinks=sinks, objects=objects)
+    """The run's config from a YAML file (None: the defaults); unknown keys are a ConfigError."""
+    cfg = config.load(PipelineConfig, path, overrides)
+    return replace(cfg, objects=object_list(cfg.objects, str(path) if path is not None else "config"))
 
 
-def object_list(raw) -> tuple[ObjectSpec, ...]:
+def object_list(raw, where: str = "config") -> tuple[ObjectSpec, ...]:
     """The `objects:` list of a config: [{name, model | shape, mask [label] | bbox | click, obj_id}, ...]."""
     if not raw:
         return ()
     if not isinstance(raw, (list, tuple)) or not all(isinstance(d, (dict, ObjectSpec)) for d in raw):
-        raise ValueError("objects: must be a list of mappings (name, shape or model, mask / bbox / click)")
-    specs = tuple(d if isinstance(d, ObjectSpec) else _dc(ObjectSpec, d, f"objects[{i}]") for i, d in enumerate(raw))
+        raise config.ConfigError(f"{where}: objects must be a list of mappings (name, shape or model, mask ...)")
+    specs = tuple(d if isinstance(d, ObjectSpec) else config.from_mapping(ObjectSpec, d, where, f"objects[{i}].")
+                  for i, d in enumerate(raw))
     names = [s.name for s in specs]
     for i, o in enumerate(specs):
         if not o.name:
-            raise ValueError(f"objects[{i}]: needs a name")
+            raise config.ConfigError(f"{where}: objects[{i}]: needs a name")
         if not o.model and not o.shape:
-            raise ValueError(f"object {o.name!r}: give a model (a registered model directory) or a shape")
+            raise config.ConfigError(f"{where}: object {o.name!r}: give a model (a registered model directory) or a shape")
         if sum(v is not None for v in (o.mask, o.bbox, o.click)) > 1:
-            raise ValueError(f"object {o.name!r}: give one of mask, bbox and click")
+            raise config.ConfigError(f"{where}: object {o.name!r}: give one of mask, bbox and click")
         if o.label is not None and o.mask in (None, "recording"):
-            raise ValueError(f"object {o.name!r}: label {o.label} needs mask: a multi-label PNG")
+            raise config.ConfigError(f"{where}: object {o.name!r}: label {o.label} needs mask: a multi-label PNG")
     repeated = sorted({n for n in names if names.count(n) > 1})
     if repeated:
-        raise ValueError(f"objects: names must be unique, {repeated} repeated")
+        raise config.ConfigError(f"{where}: objects: names must be unique, {repeated} repeated")
     return specs
 
 
@@ -157,7 +134,7 @@ class RunStats:
     dropped: int = 0
     bad_frames: int = 0               # unreadable input frames the source skipped (missing, cut short, corrupt)
     bad_frame_paths: list = field(default_factory=list)  # the first few of them
-    bad_depth_frames: int = 0         # readable frames whose depth was all zero or NaN (the tracker's count)
+    tracker_stats: Any = None         # the run's TrackerStats, which counts the bad-depth frames
     ended_early: str | None = None    # why the stream stopped before its end (source error, truncated recording)
     unpaired: dict = field(default_factory=dict)  # bag replays: colour / depth messages left without a partner
     intrinsics_changes: int = 0
@@ -174,6 +151,11 @@ class RunStats:
     dropped_at_register: int = 0      # source drops counted when tracking began
     per_object: dict = field(default_factory=dict)  # several objects: name -> {states, latency_ms, add_m, adds_m}
 
+    @property
+    def bad_depth_frames(self) -> int:
+        """Readable frames whose depth was all zero or NaN (the tracker's count)."""
+        return self.tracker_stats.bad_frames if self.tracker_stats is not None else 0
+
     def fps(self) -> float:
         return self.frames / max(time.monotonic() - self.started, 1e-9)
 
@@ -181,28 +163,6 @@ class RunStats:
         """Poses published (LOST included) over frames that arrived after registration."""
         arrived = self.frames + self.dropped - self.dropped_at_register
         return self.frames / arrived if arrived else 1.0
-
-
-class _Stop:
-    """Flag set by SIGINT/SIGTERM so the loop ends between frames and the sinks get flushed."""
-
-    def __init__(self):
-        self.event = threading.Event()
-        self._old = {}
-
-    def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._old[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def _handle(self, signum, _frame):
-        log.warning("signal %d: stopping after this frame", signum)
-        self.event.set()
-
-    def __exit__(self, *exc):
-        for sig, h in self._old.items():
-            signal.signal(sig, h)
 
 
 def make_sinks(cfg: SinkConfig, out_objects: list[str], bop_obj_ids: dict[str, int] | None = None):
@@ -302,6 +262,7 @@ class Pipeline:
             tr.init(T, stamp_ns)
         self.tracker = trackers[0] if len(trackers) == 1 else MultiTracker({m.name: t for m, t in
                                                                              zip(self.models, trackers)})
+        self.stats.tracker_stats = self.tracker.stats
         return True
 
     def _register(self, i: int, frame) -> bool:
@@ -311,7 +272,7 @@ class Pipeline:
             mask = anchor_mask(spec, frame)
             if mask is None:
                 raise RegistrationError("no anchor mask: pass --mask, --bbox or --click (or a model)")
-            reg = register(frame.rgb, frame.depth, frame.intrinsics.K, mask, parse_shape(spec.shape),
+            reg = register(Observation.of(frame.rgb, frame.depth, frame.intrinsics.K, mask), parse_shape(spec.shape),
                            self._refiner_or_none(), cfg.register, name=spec.name, stamp_ns=frame.stamp_ns)
         except UnitError:
             raise  # the user's mesh is in the wrong unit: no later frame will fix that
@@ -371,20 +332,20 @@ class Pipeline:
                 fusion.close()
 
     def run(self) -> RunStats:
-        from tracker.threads import pin_threads
+        from tracker.stage.threads import pin_threads
         pin_threads()
         for i, spec in enumerate(self.specs):
             if spec.model:
                 model = ObjectModel.load(spec.model)
                 self.models[i] = replace(model, name=spec.name) if spec.name else model
-        with _Stop() as stop:
+        with StopOnSignal("stopping after this frame") as stop:
             try:
                 return self._run(stop)
             finally:
                 if self.tracker is not None:
                     self.tracker.close()   # the recovery workers stop with the loop
 
-    def _run(self, stop: "_Stop") -> RunStats:
+    def _run(self, stop: StopOnSignal) -> RunStats:
         cfg = self.cfg
         st = self.stats
         sinks = self._sinks
@@ -433,9 +394,9 @@ class Pipeline:
                     st.dropped_at_register = getattr(source, "dropped", 0)
                     mark_drops = False
                 t0 = time.perf_counter()
+                bad_before = st.bad_depth_frames
                 ests = self._step(frame)
-                if self.tracker.stats.bad_frames != st.bad_depth_frames:
-                    st.bad_depth_frames = self.tracker.stats.bad_frames
+                if st.bad_depth_frames != bad_before:
                     if st.bad_depth_frames in (1, 10, 100) or st.bad_depth_frames % 1000 == 0:
                         log.warning("frame %d: depth is all zero or has NaN (%d such frames so far)",
                                     frame.index, st.bad_depth_frames)
@@ -585,138 +546,3 @@ def summary(st: RunStats) -> dict:
                     adds_auc=round(float(auc_ycbv(np.asarray(o["adds_m"]))), 2),
                     add_mm_median=round(float(np.median(o["add_m"])) * 1000, 2))
     return out
-
-
-class _ObjectFlag(argparse.Action):
-    """`--object NAME` opens an object's group; the per-object flags after it belong to that object, so
-    `--object a --shape ... --mask ... --object b --model ...` gives several objects in one command."""
-
-    EXCLUSIVE = ("mask", "bbox", "click")
-
-    def __call__(self, parser, ns, value, option=None):
-        groups = ns.object_groups = list(getattr(ns, "object_groups", None) or [])
-        if self.dest == "object":
-            groups.append({"name": value})
-        elif not groups:
-            ns.object_loose = [*(getattr(ns, "object_loose", None) or []), option]
-        group = groups[-1] if groups else vars(ns)
-        if self.dest in self.EXCLUSIVE:
-            other = next((k for k in self.EXCLUSIVE if k != self.dest and group.get(k) is not None), None)
-            if other:
-                parser.error(f"argument {option}: not allowed with argument --{other}")
-        if groups and self.dest != "object":
-            if self.dest in group:
-                parser.error(f"argument {option}: given twice for object {group['name']!r}")
-            group[self.dest] = value
-        setattr(ns, self.dest, value)
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default="config/default.yaml", help="YAML config (command-line flags override it)")
-    p.add_argument("--source", help="oak | oak:CONFIG | replay:PATH | rosbag:PATH[?rgb=&depth=&info=] | synthetic:SPEC")
-    p.add_argument("--object", action=_ObjectFlag, help="object name used in poses and topics; repeat it, each "
-                   "followed by its own --model/--shape/--mask/--label/--bbox/--click/--obj-id, for several objects")
-    p.add_argument("--model", action=_ObjectFlag, help="a registered model directory (skips registration)")
-    p.add_argument("--shape", action=_ObjectFlag, help="mesh:PATH | cad:PATH | depth (register on the first frame)")
-    p.add_argument("--mask", action=_ObjectFlag, help="anchor mask PNG, or 'recording' to use the source's mask")
-    p.add_argument("--label", action=_ObjectFlag, type=int, help="with --mask: the object's id in a multi-label PNG")
-    p.add_argument("--bbox", action=_ObjectFlag, help="anchor box x0,y0,x1,y1 (pixels)")
-    p.add_argument("--click", action=_ObjectFlag, help="anchor pixel x,y on the object")
-    p.add_argument("--obj-id", action=_ObjectFlag, type=int, help="the object's obj_id in the BOP results CSV")
-    p.add_argument("--realtime", action="store_true", default=None, help="pace replay by its stamps, dropping stale frames")
-    p.add_argument("--max-frames", type=int)
-    p.add_argument("--out", help="directory for the pose log, overlay video and model (overrides the sinks' paths)")
-    p.add_argument("--no-zenoh", action="store_true")
-    p.add_argument("--no-video", action="store_true")
-    p.add_argument("--bop-csv", help="also write BOP results CSV here")
-    p.add_argument("--tum", help="also write a TUM trajectory here")
-    p.add_argument("--no-progress", action="store_true")
-    from tracker.wire.zenoh_config import add_zenoh_arguments
-    add_zenoh_arguments(p, short="mel")  # -c is not taken: --config is the pipeline's YAML
-
-
-def _ints(text: str | None, n: int, flag: str) -> tuple[int, ...] | None:
-    if text is None:
-        return None
-    try:
-        v = tuple(int(x) for x in str(text).split(","))
-    except ValueError:
-        v = ()
-    if len(v) != n:
-        raise ValueError(f"{flag} {text!r}: expected {n} comma-separated integers")
-    return v
-
-
-def objects_from_args(args) -> tuple[ObjectSpec, ...]:
-    """The objects of repeated `--object NAME ...` groups (two or more); () for a one-object command."""
-    groups = getattr(args, "object_groups", None) or []
-    if len(groups) < 2:
-        return ()
-    if getattr(args, "object_loose", None):
-        raise ValueError(f"{', '.join(args.object_loose)} before the first --object: with several objects, "
-                         "give each object's flags after its --object NAME")
-    return object_list([ObjectSpec(g["name"], g.get("model"), g.get("shape"), g.get("mask"), g.get("label"),
-                                   _ints(g.get("bbox"), 4, "--bbox"), _ints(g.get("click"), 2, "--click"),
-                                   g.get("obj_id")) for g in groups])
-
-
-def config_from_args(args) -> PipelineConfig:
-    objects = objects_from_args(args)
-    ov: dict[str, Any] = {"source": args.source, "realtime": args.realtime, "max_frames": args.max_frames}
-    if not objects:
-        ov.update(object=args.object, model=args.model, shape=args.shape, mask=args.mask,
-                  label=getattr(args, "label", None), obj_id=getattr(args, "obj_id", None))
-        if args.bbox:
-            ov["bbox"] = _ints(args.bbox, 4, "--bbox")
-            ov["mask"] = None
-        if args.click:
-            ov["click"] = _ints(args.click, 2, "--click")
-            ov["mask"] = None
-    cfg = load_config(args.config if args.config and Path(args.config).is_file() else None, ov)
-    if objects:
-        cfg = replace(cfg, objects=objects)
-    elif cfg.objects and getattr(args, "object_groups", None):
-        raise ValueError("the config lists objects: give every object as its own --object NAME group, or none")
-    sinks = cfg.sinks
-    if getattr(args, "out", None):
-        o = Path(args.out)
-        sinks = replace(sinks, pose_log=str(o / "poses.jsonl"), video=None if sinks.video is None else str(o / "overlay.mp4"))
-        cfg = replace(cfg, save_model=str(o / "model"))
-    if args.no_zenoh:
-        sinks = replace(sinks, zenoh=False)
-    if getattr(args, "mode", None) or getattr(args, "connect", None) or getattr(args, "listen", None) \
-            or getattr(args, "zenoh_config", None) or getattr(args, "zenoh_port", 7447) != 7447:
-        sinks = replace(sinks, zenoh_mode=args.mode or sinks.zenoh_mode,
-                        zenoh_connect=tuple(args.connect) or sinks.zenoh_connect,
-                        zenoh_listen=tuple(args.listen) or sinks.zenoh_listen,
-                        zenoh_config=args.zenoh_config or sinks.zenoh_config, zenoh_port=args.zenoh_port)
-    if args.no_video:
-        sinks = replace(sinks, video=None)
-    if args.bop_csv:
-        sinks = replace(sinks, bop_csv=args.bop_csv)
-    if args.tum:
-        sinks = replace(sinks, tum=args.tum)
-    return replace(cfg, sinks=sinks, progress=not args.no_progress)
-
-
-def run(args) -> int:
-    try:
-        cfg = config_from_args(args)
-    except ValueError as e:  # a bad key or value in the config or the flags
-        print(f"any6d run: {e}", file=sys.stderr)
-        return 2
-    if not cfg.objects and not cfg.model and not cfg.shape:
-        raise SystemExit("any6d run: give --model DIR, or --shape (with --mask/--bbox/--click) to register")
-    try:
-        st = Pipeline(cfg).run()
-    except SourceError as e:  # the source cannot be opened: a missing or unreadable recording, no camera
-        print(f"any6d run: {e}", file=sys.stderr)
-        return 2
-    except UnitError as e:
-        print(f"any6d run: UnitError: {e}", file=sys.stderr)
-        return 2
-    print(json.dumps(summary(st), indent=2))
-    if st.ended_early:
-        log.error("the stream ended early (%s)", st.ended_early)
-        return 1
-    return 0 if st.frames > 0 else 1

@@ -15,27 +15,11 @@ from scipy.spatial import cKDTree
 from tracker.bench.common import emit
 
 
-def add_arguments(p) -> None:
-    p.add_argument("--objects", type=int, default=8, help="held-out YCB meshes (plus 2 unseen procedural)")
-    p.add_argument("--cases", type=int, default=2, help="anchors per object")
-    p.add_argument("--pairs", type=int, default=2, help="relative-pose pairs per object")
-    p.add_argument("--dexycb", default=None, help="../shared/data/real/dexycb_mustard")
-    p.add_argument("--twins", type=int, default=24, help="anchors in the twins case (0 skips it)")
-    p.add_argument("--only", default=None,
-                   help="comma list of cases to run: synthetic (with ablations and relative), twins, real")
-    p.add_argument("--ycbv-frame", default=None, help="../shared/data/real/ycbv_frame2 (object 9, textured mesh)")
-    p.add_argument("--ycbv-mesh", default=None, help="textured mesh of object 9 in cm (default: "
-                   "FRAME/../../meshes/ycb_textured/010_potted_meat_can/textured.obj)")
-    p.add_argument("--lmo", default=None, help="../shared/data/real/lmo_scene2_frame3 (cad: per object)")
-    p.add_argument("--with-refiner", action="store_true", help="put the ONNX refiner in the stage (off by default)")
-    p.add_argument("--seed", type=int, default=0)
-
-
 def damage(mesh: trimesh.Trimesh, rng: np.random.Generator):
     """O_N as image-to-3D gives it: random frame, +-10% per-axis stretch, smoothing, vertex noise, [-1, 1].
 
     Returns the damaged mesh and the per-axis factors that turn it back into the metric object."""
-    from tracker.geometry import random_rotation
+    from tracker.core.geometry import random_rotation
     from tracker.model.shape import normalise
     R = random_rotation(rng)
     stretch = rng.uniform(0.9, 1.1, 3)
@@ -114,9 +98,10 @@ def _synthetic_objects(args):
 
 
 def synthetic(args, rng, renderer, refiner) -> dict:
-    from tracker.register.anchor import RegisterConfig, estimate, register
+    from tracker.register.anchor import RegisterConfig, alignment_stage, estimate, register
+    from tracker.core.types import Observation
     from tracker.bench._scenes import make_scene
-    from tracker.geometry import inv_T, make_T, rotvec_to_mat
+    from tracker.core.geometry import inv_T, make_T, rotvec_to_mat
     from tracker.model.object_model import ObjectModel
     from tracker.model.shape import MeshShape
     from tracker.eval.metrics import auc_vocap
@@ -142,7 +127,7 @@ def synthetic(args, rng, renderer, refiner) -> dict:
             o_n.export(str(path))
             for v, cfg in variants.items():
                 t0 = time.perf_counter()
-                reg, refused = _register(sc.rgb, sc.depth, sc.K, sc.visible, MeshShape(str(path)),
+                reg, refused = _register(Observation.of(sc.rgb, sc.depth, sc.K, sc.visible), MeshShape(str(path)),
                                          refiner if cfg.use_refiner else None, cfg)
                 dt = time.perf_counter() - t0
                 est_pts = _posed(reg.model.sample_points(1500), reg.T_cam_obj)
@@ -168,7 +153,8 @@ def synthetic(args, rng, renderer, refiner) -> dict:
             except RuntimeError:
                 continue
             t0 = time.perf_counter()
-            T_est, _ = estimate(full_reg.model, q.rgb, q.depth, q.K, q.visible, refiner)
+            q_obs = Observation.of(q.rgb, q.depth, q.K, q.visible)
+            T_est, _ = estimate(alignment_stage(full_reg.model, refiner), q_obs)
             est_times.append(time.perf_counter() - t0)
             T_rel = T_est @ inv_T(full_reg.T_cam_obj)
             T_pred = T_rel @ anchor.T_gt  # the GT object carried by the estimated relative pose
@@ -193,6 +179,7 @@ def dexycb(root: Path, refiner) -> dict:
     import cv2
     from devices.formats import read_xyz
     from tracker.register.anchor import register
+    from tracker.core.types import Observation
     from tracker.model.shape import DepthShape, MeshShape
     rgb = cv2.cvtColor(cv2.imread(str(root / "color.png")), cv2.COLOR_BGR2RGB)
     depth = cv2.imread(str(root / "depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000.0
@@ -208,7 +195,7 @@ def dexycb(root: Path, refiner) -> dict:
     out = {}
     for kind, shape in (("mesh", MeshShape(str(root / "mustard_image_to_3d.obj"))), ("depth", DepthShape())):
         t0 = time.perf_counter()
-        reg, refused = _register(rgb, depth, K, seg == 5, shape, refiner)
+        reg, refused = _register(Observation.of(rgb, depth, K, seg == 5), shape, refiner)
         est = _posed(reg.model.sample_points(3000), reg.T_cam_obj)
         ext = np.sort(trimesh.bounds.oriented_bounds(reg.model.mesh.vertices)[1])
         out[kind] = {"size_err_per_axis": (ext / gt_ext - 1).round(3).tolist(),
@@ -250,18 +237,19 @@ def camera_look(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 def twin_gap(model, sc, renderer) -> float:
     """Registration confidence at the right pose minus the best of its 180 deg twins (each polished
     the way registration polishes): how well the confidence separates the right twin from the wrong."""
-    from tracker.register.anchor import Aligner
+    from tracker.register.anchor import alignment_stage, polished
     from tracker.stage.twins import box_turns, twins_of
-    al = Aligner(None, renderer)
-    P = al.polish(model, sc.depth, sc.K, twins_of(sc.T_gt, box_turns(model.mesh)), sc.visible)
-    s = al.score(model, sc.rgb, sc.depth, sc.K, P, sc.visible)
+    from tracker.core.types import Observation
+    stage, obs = alignment_stage(model, None, renderer), Observation.of(sc.rgb, sc.depth, sc.K, sc.visible)
+    s = stage.score(obs, polished(stage, obs, twins_of(sc.T_gt, box_turns(model.mesh))))
     return float(s[0] - np.max(s[1:]))
 
 
 def twins_case(n: int, rng: np.random.Generator, renderer) -> dict:
     from tracker.register.anchor import register
+    from tracker.core.types import Observation
     from tracker.bench._scenes import make_scene
-    from tracker.geometry import rotation_error_deg
+    from tracker.core.geometry import rotation_error_deg
     from tracker.model.object_model import ObjectModel
     from tracker.model.shape import CadShape
     objs = twins_objects()
@@ -277,7 +265,7 @@ def twins_case(n: int, rng: np.random.Generator, renderer) -> dict:
         sc = make_scene(mesh, rng, renderer, occlusion=(0.0, 0.15))
         sc = replace(sc, rgb=camera_look(sc.rgb, rng))
         t0 = time.perf_counter()
-        reg, refused = _register(sc.rgb, sc.depth, sc.K, sc.visible, CadShape(str(path)), None)
+        reg, refused = _register(Observation.of(sc.rgb, sc.depth, sc.K, sc.visible), CadShape(str(path)), None)
         n_refused += refused
         times.append(time.perf_counter() - t0)
         rot.append(rotation_error_deg(reg.T_cam_obj[:3, :3], sc.T_gt[:3, :3]))
@@ -317,13 +305,14 @@ def _mask(root: Path, oid: int) -> np.ndarray:
 
 def _register_real(rgb, depth, K, mask, shape):
     t0 = time.perf_counter()
-    reg, refused = _register(rgb, depth, K, mask, shape, None)
+    from tracker.core.types import Observation
+    reg, refused = _register(Observation.of(rgb, depth, K, mask), shape, None)
     return reg, time.perf_counter() - t0, refused
 
 
 def ycbv_frame(root: Path, mesh_path: str | None, renderer) -> dict:
     """YCB-V frame 2, object 9 (potted meat can) with its textured cm mesh, as `cad:MESH@cm`."""
-    from tracker.geometry import rotation_error_deg
+    from tracker.core.geometry import rotation_error_deg
     from tracker.model.shape import CadShape
     mesh_path = mesh_path or str(root.parent.parent / "meshes" / "ycb_textured" / "010_potted_meat_can" /
                                  "textured.obj")
@@ -340,7 +329,7 @@ def lmo_frame(root: Path, renderer) -> dict:
     """LM-O scene 2 frame 3: every object registered from its visible mask with its mm model; ADD (ADD-S
     for the symmetric 10 and 11) against 0.1 d, and the visible fraction of each."""
     from tracker.eval.metrics import add, adds
-    from tracker.geometry import rotation_error_deg
+    from tracker.core.geometry import rotation_error_deg
     from tracker.model.object_model import ObjectModel, load_mesh
     from tracker.model.shape import CadShape
     rgb, depth, K, gts = _bop_frame(root, "3")

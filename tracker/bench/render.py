@@ -7,13 +7,7 @@ import numpy as np
 
 from devices.frame import Intrinsics
 from tracker.bench.common import emit, latency
-from tracker.geometry import look_at, make_T
-
-
-def add_arguments(p) -> None:
-    p.add_argument("--repeats", type=int, default=50)
-    p.add_argument("--mesh", default="ycb:006_mustard_bottle", help="ycb:NAME or a mesh path")
-    p.add_argument("--backend", default="auto", choices=["auto", "embree", "raster"])
+from tracker.core.geometry import look_at, make_T
 
 
 def _mesh(spec: str):

@@ -16,32 +16,6 @@ MODEL_FREE_OBJECTS = ("003_cracker_box", "004_sugar_box", "006_mustard_bottle")
 OBJECTS = ("003_cracker_box", "004_sugar_box", "005_tomato_soup_can", "006_mustard_bottle", "010_potted_meat_can")
 
 
-def add_arguments(p) -> None:
-    p.add_argument("--frames", type=int, default=300)
-    p.add_argument("--objects", type=int, default=len(OBJECTS))
-    p.add_argument("--soak", action="store_true", help="also run 10,000 looped frames through the pipeline")
-    p.add_argument("--soak-frames", type=int, default=10_000)
-    p.add_argument("--no-refiner", action="store_true", help="track without the ONNX refiner")
-    p.add_argument("--sim", default="", metavar="EXTRA",
-                   help="spec items appended to every sequence's synthetic spec, e.g. shadow=0 or difficulty=easy")
-    p.add_argument("--no-pace", action="store_true", help="feed frames as fast as the tracker takes them instead "
-                   "of at the recording's camera rate (the recovery worker then sees fewer frames)")
-    p.add_argument("--no-gt-init", action="store_true", help="skip the GT-initialised case")
-    p.add_argument("--model-free", type=int, default=3, metavar="N",
-                   help="model-free (depth + fusion) against cad: on N turntable sequences (0: skip)")
-    p.add_argument("--objects-per-frame", type=_objects_per_frame, default=1, metavar="N",
-                   help="N (2-4) objects crossing each other on one camera, together and each alone, instead of "
-                   "the single-object cases (tracker/bench/_multi.py)")
-
-
-def _objects_per_frame(text: str) -> int:
-    import argparse
-    n = int(text) if text.isdigit() else 0
-    if not 1 <= n <= 4:
-        raise argparse.ArgumentTypeError(f"objects per frame must be 1 to 4, not {text!r}")
-    return n
-
-
 def spec_for(name: str, frames: int, seed: int, extra: str = "") -> str:
     return (f"object=ycb:{name},frames={frames},profile=mixed,occluders=2,full_occlusion=30,seed={seed},"
             f"distance=0.6" + (f",{extra.strip(',')}" if extra.strip(",") else ""))
@@ -81,6 +55,7 @@ def track_sequence(rec: Path, tracker_factory, init: str = "register", pace: boo
     latency; with check_scores (a TrackerConfig) the sparse and dense confidence of each tracked pose."""
     from devices import open_source
     from tracker.register.anchor import register
+    from tracker.core.types import Observation
     from tracker.eval.metrics import add, adds
     from tracker.model.object_model import ObjectModel, load_mesh
     from tracker.stage.render import default_renderer
@@ -105,7 +80,8 @@ def track_sequence(rec: Path, tracker_factory, init: str = "register", pace: boo
                     tr.init(gt, f.stamp_ns)
                 else:
                     t = time.perf_counter()
-                    reg = register(f.rgb, f.depth, f.intrinsics.K, f.mask, parse_shape(f"cad:{rec / 'object.glb'}"),
+                    reg = register(Observation.of(f.rgb, f.depth, f.intrinsics.K, f.mask),
+                                   parse_shape(f"cad:{rec / 'object.glb'}"),
                                    refiner, name=name, stamp_ns=f.stamp_ns)
                     info["register_s"] = time.perf_counter() - t
                     info["register_add_mm"] = add(reg.T_cam_obj, gt, pts) * 1e3
@@ -135,7 +111,8 @@ def track_sequence(rec: Path, tracker_factory, init: str = "register", pace: boo
                 from tracker.stage.score import score_poses
                 from tracker.stage.sparse import sparse_score
                 K = f.intrinsics.K
-                depth = np.where(np.isfinite(f.depth), f.depth, 0).astype(np.float32)
+                from tracker.core.types import clean_depth
+                depth = clean_depth(f.depth)
                 row["conf_sparse"] = sparse_score(model, f.rgb, depth, K, est.T_cam_obj).confidence
                 row["conf_dense"] = score_poses(model, f.rgb, depth, K, est.T_cam_obj)[0].confidence
                 check_cpu += time.process_time() - c_chk   # the bench's own check is not the tracker's CPU
@@ -182,8 +159,14 @@ def agreement(rows, tcfg) -> dict:
     if not pairs:
         return {"frames": 0}
     same = float(np.mean([a == b for a, b in pairs]))
+    # what the tracker decides: the sparse score, re-checked densely within score_margin of a threshold
+    rows_s = [r for r in rows if "conf_sparse" in r]
+    recheck = [min(abs(r["conf_sparse"] - t) for t in tcfg.thresholds) < tcfg.score_margin for r in rows_s]
+    used = [r["conf_dense"] if c else r["conf_sparse"] for r, c in zip(rows_s, recheck)]
+    same_used = float(np.mean([decision(u, tcfg) == decision(r["conf_dense"], tcfg) for u, r in zip(used, rows_s)]))
     diff = np.abs([r["conf_sparse"] - r["conf_dense"] for r in rows if "conf_sparse" in r])
-    return {"frames": len(pairs), "same_decision": same, "abs_diff_median": float(np.median(diff)),
+    return {"frames": len(pairs), "same_decision": same, "same_decision_with_recheck": same_used,
+            "dense_recheck_fraction": float(np.mean(recheck)), "abs_diff_median": float(np.median(diff)),
             "abs_diff_p99": float(np.percentile(diff, 99)),
             "confusion": {f"{a}->{b}": sum(1 for p in pairs if p == (a, b)) for a in DECISIONS for b in DECISIONS
                           if sum(1 for p in pairs if p == (a, b))}}
@@ -201,9 +184,9 @@ class IcpTracker:
 
     def step(self, frame):
         from tracker.stage.icp import icp
-        from tracker.types import PoseEstimate, TrackState
+        from tracker.core.types import PoseEstimate, TrackState, clean_depth
         t0 = time.perf_counter()
-        depth = np.where(np.isfinite(frame.depth), frame.depth, 0).astype(np.float32)
+        depth = clean_depth(frame.depth)
         res = icp(self.model, depth, frame.intrinsics.K, self.T, self.cfg)
         if np.isfinite(res.rmse_m):
             self.T = res.T
@@ -265,7 +248,7 @@ def run(args) -> int:
     from tracker.pipeline import Pipeline, PipelineConfig, SinkConfig
     from tracker.stage.refiner import Refiner
     from tracker.sim.synthetic import resolve
-    from tracker.threads import pin_threads
+    from tracker.stage.threads import pin_threads
     from tracker.track.tracker import Tracker, TrackerConfig
     pinned = pin_threads()
     load0 = os.getloadavg()[0]

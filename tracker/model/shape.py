@@ -21,8 +21,10 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from tracker.geometry import backproject
+from tracker.core.config import SpecError
+from tracker.core.geometry import backproject, fit_plane
 from tracker.model.object_model import _UNIT_SCALE, MeshError, check_mesh, detect_unit_scale, load_mesh
+from tracker.core.types import clean_depth
 
 
 @dataclass(frozen=True)
@@ -115,10 +117,11 @@ class DepthShape:
     support_tol_m: float = 0.015  # the object's lowest points within this of a plane: it stands on it
 
     def build(self, rgb, depth, K, mask) -> Shape:
+        depth = clean_depth(depth)
         h, w = depth.shape
         m = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
-        m &= (depth > 0) & np.isfinite(depth)
-        xyz = backproject(np.nan_to_num(depth), K).astype(np.float64)
+        m &= depth > 0
+        xyz = backproject(depth, K).astype(np.float64)
         ys, xs = np.nonzero(m)
         if len(xs) < 50:
             raise MeshError("depth shape: fewer than 50 valid depth pixels inside the mask")
@@ -153,9 +156,9 @@ class DepthShape:
             faces = [tris, tris[:, ::-1] + n]
             faces.append(np.stack([be[:, 0], be[:, 1], be[:, 1] + n], 1))
             faces.append(np.stack([be[:, 0], be[:, 1] + n, be[:, 0] + n], 1))
-            colors = np.concatenate([col, col])
+            colours = np.concatenate([col, col])
             mesh = trimesh.Trimesh(verts, np.concatenate(faces), process=False,
-                                   vertex_colors=np.c_[colors, np.full(len(colors), 255)].astype(np.uint8))
+                                   vertex_colors=np.c_[colours, np.full(len(colours), 255)].astype(np.uint8))
             trimesh.repair.fix_normals(mesh)
         to_origin, _ = trimesh.bounds.oriented_bounds(mesh)
         mesh.apply_transform(to_origin)
@@ -194,11 +197,11 @@ def _mirror_back(front: np.ndarray, boundary_edges: np.ndarray, widths: tuple[fl
 def _support_plane(front: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.ndarray, tol: float):
     """(n, d) of the plane the object stands on (n points to the object), or None when no plane around
     the mask touches the object's lowest points."""
-    from tracker.register.masks import fit_plane
     ring = cv2.dilate(mask.astype(np.uint8), np.ones((41, 41), np.uint8)) > 0
     ring &= ~(cv2.dilate(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0)
-    ring &= (depth > 0) & np.isfinite(depth)
-    pts = backproject(np.nan_to_num(depth), K)[ring].astype(np.float64)
+    depth = clean_depth(depth)
+    ring &= depth > 0
+    pts = backproject(depth, K)[ring].astype(np.float64)
     if len(pts) < 200:
         return None
     rng = np.random.default_rng(0)
@@ -241,11 +244,11 @@ def parse_shape(spec: str, units: str | None = None) -> ShapeSource:
         path, at, u = arg.rpartition("@")
         if at and u in UNITS:
             if units and units != u:
-                raise ValueError(f"{spec}: unit @{u} disagrees with --units {units}")
+                raise SpecError(f"{spec}: unit @{u} disagrees with --units {units}")
             return CadShape(path, u)
         if units and units not in UNITS:
-            raise ValueError(f"unknown unit {units!r}: use m, cm, mm or auto")
+            raise SpecError(f"unknown unit {units!r}: use m, cm, mm or auto")
         return CadShape(arg, units or "auto")
     if kind == "depth":
         return DepthShape()
-    raise ValueError(f"unknown shape source {spec!r}: use mesh:PATH, cad:PATH[@m|cm|mm] or depth")
+    raise SpecError(f"unknown shape source {spec!r}: use mesh:PATH, cad:PATH[@m|cm|mm] or depth")

@@ -28,8 +28,8 @@ import numpy as np
 
 from devices.frame import Frame
 from devices.recorder import Recorder
-from tracker.geometry import make_T, rotvec_to_mat
-from tracker.sim.synthetic import (SIM_VERSION, SimSpec, _backdrop, _fresh_part_dir, _light_at, _unit_rays,
+from tracker.core.geometry import make_T, rotvec_to_mat
+from tracker.sim.synthetic import (SIM_VERSION, SimSpec, _backdrop, _light_at, _same_recording, _unit_rays,
                                    _working_layer, cache_dir, cached, composite, object_mesh, relight)
 from tracker.stage.render import Renderer
 
@@ -173,12 +173,13 @@ def generate(spec: MultiSpec, out_dir: str | Path, renderer: Renderer | None = N
     rays = _unit_rays(intr)
     base_gain = 0.75 if sens.srgb else 1.0
     hidden_frames: dict[str, list[int]] = {nm: [] for nm in names}
-    tmp = _fresh_part_dir(out_dir)
+    tmp = Path(f"{out_dir}.part-{os.getpid()}")   # as the single-object simulator: one part folder per process
+    if tmp.exists():
+        shutil.rmtree(tmp)
     with Recorder(tmp, intr, {"kind": "synthetic-multi", "spec": _spec_dict(spec), "objects": names,
                               "sim_version": SIM_VERSION}, overwrite=True) as rec:
         for i in range(n):
-            ldir, inten = _light_at(b, i / b.fps, light0)
-            light = np.append(-ldir / np.linalg.norm(ldir), inten)
+            light = _light_at(b, i / b.fps, light0)
             layers = [_working_layer(renderer, m, poses[j, i], intr, sens) for j, m in enumerate(meshes)]
             depth, rgb, nrm, who = composite([relight(L, light) for L in layers + [back.layer]])
             masks = {nm: who == j for j, nm in enumerate(names)}
@@ -204,6 +205,9 @@ def generate(spec: MultiSpec, out_dir: str | Path, renderer: Renderer | None = N
     meta["scene"] = {**back.info, "lanes_m": [float(poses[j, 0, 2, 3]) for j in range(len(names))]}
     (tmp / "meta.json").write_text(json.dumps(meta, indent=2))
     out = Path(out_dir)
+    if _same_recording(out, meta):   # another process made this very recording meanwhile: keep it
+        shutil.rmtree(tmp, ignore_errors=True)
+        return out
     if out.exists():
         shutil.rmtree(out)
     os.replace(tmp, out)

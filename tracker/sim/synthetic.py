@@ -19,7 +19,6 @@ from the spec (0 = off): shadow, jitter, axial, smooth, holes, exposure, wb, vig
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import logging
@@ -32,7 +31,8 @@ import trimesh
 
 from devices.frame import Frame, Intrinsics
 from devices.recorder import Recorder
-from tracker.geometry import make_T, rotvec_to_mat
+from tracker.core.config import SpecError
+from tracker.core.geometry import make_T, rotvec_to_mat
 from tracker.stage.render import Renderer
 
 log = logging.getLogger(__name__)
@@ -97,22 +97,22 @@ class SimSpec:
             key, eq, val = part.partition("=")
             key = key.strip()
             if not eq or key not in types:
-                raise ValueError(f"synthetic spec: bad item {part!r}; keys are {', '.join(types)}")
+                raise SpecError(f"synthetic spec: bad item {part!r}; keys are {', '.join(types)}")
             t = str(types[key]).replace(" | None", "")
             try:
                 kw[key] = (val.lower() in ("1", "true", "yes")) if t == "bool" else \
                     int(float(val)) if t == "int" else float(val) if t == "float" else val
             except ValueError:
-                raise ValueError(f"synthetic spec: {key} needs a number, got {val!r}") from None
+                raise SpecError(f"synthetic spec: {key} needs a number, got {val!r}") from None
         spec = cls(**kw)
         if spec.profile not in PROFILES:
-            raise ValueError(f"synthetic spec: unknown profile {spec.profile!r}; use one of {PROFILES}")
+            raise SpecError(f"synthetic spec: unknown profile {spec.profile!r}; use one of {PROFILES}")
         if spec.difficulty not in DIFFICULTIES:
-            raise ValueError(f"synthetic spec: unknown difficulty {spec.difficulty!r}; use one of {DIFFICULTIES}")
+            raise SpecError(f"synthetic spec: unknown difficulty {spec.difficulty!r}; use one of {DIFFICULTIES}")
         if spec.difficulty == "easy" and any(getattr(spec, k) is not None for k in EFFECT_KEYS):
-            raise ValueError("synthetic spec: sensor/scene effects need difficulty=real")
+            raise SpecError("synthetic spec: sensor/scene effects need difficulty=real")
         if spec.frames < 1:
-            raise ValueError("synthetic spec: frames must be at least 1")
+            raise SpecError("synthetic spec: frames must be at least 1")
         return spec
 
     def key(self) -> str:
@@ -351,22 +351,27 @@ def camera_rgb(rgb: np.ndarray, gain: np.ndarray, rng: np.random.Generator) -> n
 
 # ------------------------------------------------------------------------------ generation
 
-def _light_at(spec, tt: float, light0: np.ndarray) -> tuple[np.ndarray, float]:
-    """Light direction and intensity at time tt (s): a slow swing when the spec asks for changing light."""
+def _light_at(spec, tt: float, light0: np.ndarray) -> np.ndarray:
+    """The light at time tt (s), as the renderer takes it: unit direction towards the light, then intensity;
+    a slow swing when the spec asks for changing light."""
     if not spec.lighting:
-        return light0, 0.8
-    ang = 0.6 * np.sin(2 * np.pi * tt / 7.0)
-    return (rotvec_to_mat([0, ang, 0.3 * np.cos(2 * np.pi * tt / 11.0)]) @ light0,
-            0.75 + 0.35 * np.sin(2 * np.pi * tt / 5.0 + 1.0))
+        ldir, inten = light0, 0.8
+    else:
+        ang = 0.6 * np.sin(2 * np.pi * tt / 7.0)
+        ldir = rotvec_to_mat([0, ang, 0.3 * np.cos(2 * np.pi * tt / 11.0)]) @ light0
+        inten = 0.75 + 0.35 * np.sin(2 * np.pi * tt / 5.0 + 1.0)
+    return np.append(-ldir / np.linalg.norm(ldir), inten)
 
 
-def _fresh_part_dir(out_dir) -> Path:
-    """The recording's temporary sibling (OUT.part), emptied: renamed into place when complete."""
-    tmp = Path(str(out_dir) + ".part")
+def _part_recorder(out_dir, intr, spec, name: str) -> tuple[Path, Recorder]:
+    """A Recorder on the recording's temporary sibling (OUT.part-PID, so that two processes making the same
+    recording do not write into one folder), emptied first: renamed into place when complete."""
+    tmp = Path(f"{out_dir}.part-{os.getpid()}")
     if tmp.exists():
         import shutil
         shutil.rmtree(tmp)
-    return tmp
+    info = {"kind": "synthetic", "spec": asdict(spec), "object": name, "sim_version": SIM_VERSION}
+    return tmp, Recorder(tmp, intr, info, overwrite=True)
 
 
 def generate(spec: SimSpec, out_dir: str | Path, renderer: Renderer | None = None, overwrite: bool = True) -> Path:
@@ -393,16 +398,13 @@ def _generate_easy(spec: SimSpec, out_dir: str | Path, renderer: Renderer | None
     light0 = rng.normal(size=3)
     light0[2] = abs(light0[2]) + 1.0
     occ_events = _occluder_events(spec, rng, n)
-    tmp = _fresh_part_dir(out_dir)
-    with Recorder(tmp, intr, {"kind": "synthetic", "spec": asdict(spec), "object": name, "sim_version": SIM_VERSION},
-                  overwrite=True) as rec:
+    tmp, rec = _part_recorder(out_dir, intr, spec, name)
+    with rec:
         for i in range(n):
             tt = i / spec.fps
-            ldir, inten = _light_at(spec, tt, light0)
+            light = _light_at(spec, tt, light0)
             gain = 1.0 + 0.12 * np.sin(2 * np.pi * tt / np.array([6.0, 8.0, 9.5]) + np.array([0, 1, 2])) \
                 if spec.lighting else np.ones(3)
-            ldir = -ldir / np.linalg.norm(ldir)
-            light = np.append(ldir, inten)
             layers = [render_layer(renderer, mesh, poses[i], intr, light), relight(table_albedo, light)]
             for occ in occ_events:
                 T_occ = occ.pose(i, poses[i], diameter)
@@ -424,14 +426,25 @@ def _generate_easy(spec: SimSpec, out_dir: str | Path, renderer: Renderer | None
 
 
 def _finish(tmp: Path, meta: dict, mesh, out_dir) -> Path:
+    import shutil
     (tmp / "meta.json").write_text(json.dumps(meta, indent=2))
     mesh.export(str(tmp / "object.glb"))
     out = Path(out_dir)
+    if _same_recording(out, meta):   # another process made this very recording meanwhile: keep it, it may be read
+        shutil.rmtree(tmp, ignore_errors=True)
+        return out
     if out.exists():
-        import shutil
         shutil.rmtree(out)
     os.replace(tmp, out)
     return out
+
+
+def _same_recording(out: Path, meta: dict) -> bool:
+    try:
+        old = json.loads((out / "meta.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return bool(old.get("complete")) and old.get("device") == meta.get("device")
 
 
 # ------------------------------------------------------------------------------ the realistic scene
@@ -645,14 +658,10 @@ def _generate_real(spec: SimSpec, out_dir: str | Path, renderer: Renderer | None
     vig = vignetting(intr.width, intr.height, sens.vignette, intr.cx, intr.cy) if sens.vignette else None
     rays = _unit_rays(intr)
     base_gain = 0.75 if sens.srgb else 1.0  # auto-exposure targets mid-grey in linear light
-    tmp = _fresh_part_dir(out_dir)
-    with Recorder(tmp, intr, {"kind": "synthetic", "spec": asdict(spec), "object": name, "sim_version": SIM_VERSION},
-                  overwrite=True) as rec:
+    tmp, rec = _part_recorder(out_dir, intr, spec, name)
+    with rec:
         for i in range(n):
-            tt = i / spec.fps
-            ldir, inten = _light_at(spec, tt, light0)
-            ldir = -ldir / np.linalg.norm(ldir)
-            light = np.append(ldir, inten)
+            light = _light_at(spec, i / spec.fps, light0)
             layers = [_working_layer(renderer, mesh, poses[i], intr, sens), back.layer]
             for occ in occ_events:
                 T_occ = occ.pose(i, poses[i], diameter)
@@ -761,14 +770,3 @@ def open_source(spec: str, **options):
     """devices.open_source with the synthetic resolver injected."""
     from devices import open_source as _open
     return _open(spec, resolvers={"synthetic": resolve}, **options)
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("spec", help="synthetic SPEC, e.g. object=ycb:006_mustard_bottle,frames=300,profile=mixed")
-    p.add_argument("--out", required=True, help="recording directory to write")
-
-
-def run(args) -> int:
-    out = generate(SimSpec.parse(args.spec), args.out)
-    print(out)
-    return 0

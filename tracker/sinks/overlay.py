@@ -5,7 +5,6 @@ Images are RGB uint8; colours below are RGB. BGR appears only at the OpenCV writ
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,19 +15,20 @@ import numpy as np
 import trimesh
 
 from devices.frame import Intrinsics
-from tracker.geometry import project, transform_points
+from tracker.core.geometry import project, transform_points
+from tracker.sinks.writer import BackgroundWriter
 from tracker.stage.render import Renderer, default_renderer
-from tracker.types import PoseEstimate, TrackState
+from tracker.core.types import PoseEstimate, TrackState
 
 log = logging.getLogger(__name__)
 
-AXIS_COLORS = ((255, 0, 0), (0, 255, 0), (0, 0, 255))  # x red, y green, z blue
-CONTOUR_COLOR = (255, 255, 0)
-CONTOUR_COLOR_UNSURE = (255, 140, 0)  # INIT / LOST: the pose shown is not one the tracker believes
-BOX_COLOR = (0, 255, 255)
-# several objects: each its own contour, box and text colour (the unsure contour stays CONTOUR_COLOR_UNSURE)
+AXIS_COLOURS = ((255, 0, 0), (0, 255, 0), (0, 0, 255))  # x red, y green, z blue
+CONTOUR_COLOUR = (255, 255, 0)
+CONTOUR_COLOUR_UNSURE = (255, 140, 0)  # INIT / LOST: the pose shown is not one the tracker believes
+BOX_COLOUR = (0, 255, 255)
+# several objects: each its own contour, box and text colour (the unsure contour stays CONTOUR_COLOUR_UNSURE)
 OBJECT_COLOURS = ((255, 255, 0), (255, 0, 255), (0, 255, 255), (120, 255, 120), (255, 255, 255), (150, 120, 255))
-TEXT_COLOR = (255, 255, 255)
+TEXT_COLOUR = (255, 255, 255)
 TEXT_BG = (20, 20, 20)
 AXIS_LENGTH = 0.5  # times the model diameter
 NEAR_M = 1e-3
@@ -51,14 +51,14 @@ def _box_corners(mesh: trimesh.Trimesh) -> np.ndarray:
                      for i in range(8)])
 
 
-def _segment(img: np.ndarray, p: np.ndarray, q: np.ndarray, color, thickness: int, arrow: bool = False) -> None:
+def _segment(img: np.ndarray, p: np.ndarray, q: np.ndarray, colour, thickness: int, arrow: bool = False) -> None:
     if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))) or max(np.abs(p).max(), np.abs(q).max()) > MAX_PIXEL:
         return
     a, b = tuple(int(round(v)) for v in p), tuple(int(round(v)) for v in q)
     if arrow:
-        cv2.arrowedLine(img, a, b, color, thickness, cv2.LINE_AA, tipLength=0.15)
+        cv2.arrowedLine(img, a, b, colour, thickness, cv2.LINE_AA, tipLength=0.15)
     else:
-        cv2.line(img, a, b, color, thickness, cv2.LINE_AA)
+        cv2.line(img, a, b, colour, thickness, cv2.LINE_AA)
 
 
 def object_window(model, T_cam_obj: np.ndarray, K: np.ndarray, width: int, height: int,
@@ -133,7 +133,7 @@ def status_text(state=None, fps=None, confidence=None, label=None) -> str:
     return "  ".join(parts)
 
 
-def _draw_text(img: np.ndarray, text: str, row: int = 0, colour=TEXT_COLOR) -> None:
+def _draw_text(img: np.ndarray, text: str, row: int = 0, colour=TEXT_COLOUR) -> None:
     if not text:
         return
     scale = max(0.35, min(img.shape[0], img.shape[1]) / 900.0)
@@ -160,9 +160,9 @@ def draw_overlay_into(img: np.ndarray, model, T_cam_obj, K, state=None, fps=None
         uv = project(c, Kmat)
         for i, j in BOX_EDGES:
             if c[i, 2] > NEAR_M and c[j, 2] > NEAR_M:
-                _segment(img, uv[i], uv[j], colour or BOX_COLOR, max(1, lw // 2))
+                _segment(img, uv[i], uv[j], colour or BOX_COLOUR, max(1, lw // 2))
         # contour
-        edge = (colour or CONTOUR_COLOR) if believed else CONTOUR_COLOR_UNSURE
+        edge = (colour or CONTOUR_COLOUR) if believed else CONTOUR_COLOUR_UNSURE
         for pts, closed in _contours(model, T, intr, Kmat, (h, w), mask, renderer):
             cv2.polylines(img, [pts.reshape(-1, 1, 2)], closed, edge, lw + 1, cv2.LINE_AA)
         # axes, farthest first so the nearer ones stay visible
@@ -172,8 +172,8 @@ def draw_overlay_into(img: np.ndarray, model, T_cam_obj, K, state=None, fps=None
             puv = project(pts, Kmat)
             for a in sorted(range(3), key=lambda a: -pts[a + 1, 2]):
                 if pts[a + 1, 2] > NEAR_M:
-                    _segment(img, puv[0], puv[a + 1], AXIS_COLORS[a], lw + 1, arrow=True)
-    _draw_text(img, status_text(state, fps, confidence, label), text_row, colour or TEXT_COLOR)
+                    _segment(img, puv[0], puv[a + 1], AXIS_COLOURS[a], lw + 1, arrow=True)
+    _draw_text(img, status_text(state, fps, confidence, label), text_row, colour or TEXT_COLOUR)
     return img
 
 
@@ -238,7 +238,6 @@ class OverlayVideoSink:
         self.seen = 0
         self.queued = 0
         self.written = 0
-        self.dropped = 0
         self.errors = 0
         self._models: dict[str, Any] = {}
         self._axis_len: dict[str, float] = {}
@@ -258,9 +257,7 @@ class OverlayVideoSink:
         self._warned: set[str] = set()
         self._closed = False
         self._lock = threading.Lock()
-        self._queue: queue.Queue = queue.Queue(maxsize=max(1, queue_size))
-        self._thread = threading.Thread(target=self._run, name="overlay-video", daemon=True)
-        self._thread.start()
+        self._worker = BackgroundWriter(self._draw_and_encode, "overlay-video", queue_size, keep="oldest")
 
     def set_model(self, model, name: str | None = None) -> None:
         """Register (or replace) the ObjectModel drawn for estimates of `name` (default model.name)."""
@@ -301,8 +298,7 @@ class OverlayVideoSink:
                 return
             self._flush_pending(block=True)
             self._closed = True
-        self._queue.put(None)  # blocking: the worker drains everything queued before the sentinel
-        self._thread.join()
+        self._worker.close()  # drains everything queued so far
         if self._writer is not None:
             self._writer.release()
             self._writer = None
@@ -318,6 +314,11 @@ class OverlayVideoSink:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+    @property
+    def dropped(self) -> int:
+        """Frames dropped because the encoder was behind."""
+        return self._worker.dropped
 
     def stats(self) -> dict[str, Any]:
         return {"seen": self.seen, "queued": self.queued, "written": self.written, "dropped": self.dropped,
@@ -335,28 +336,21 @@ class OverlayVideoSink:
         p, self._pending = self._pending, None
         if p is None:
             return
-        try:
-            self._queue.put(p, block=block)
+        if self._worker.put(p, block=block):
             self.queued += 1
-        except queue.Full:
-            self.dropped += 1
-            if self.dropped == 1 or self.dropped % 100 == 0:
-                log.warning("overlay video %s: encoder behind, %d frames dropped so far", self.path, self.dropped)
+        elif self.dropped == 1 or self.dropped % 100 == 0:
+            log.warning("overlay video %s: encoder behind, %d frames dropped so far", self.path, self.dropped)
 
     # -- worker side ---------------------------------------------------------------------------
-    def _run(self) -> None:
-        while True:
-            p = self._queue.get()
-            if p is None:
-                return
-            try:
-                self._encode(self._draw(p))
-                self.written += 1
-            except Exception as e:  # one bad frame must not stop the video
-                self.errors += 1
-                if self.errors == 1 or self.errors % 100 == 0:
-                    log.error("overlay video %s: frame %d failed (%d so far): %s: %s", self.path, p.index,
-                              self.errors, type(e).__name__, e)
+    def _draw_and_encode(self, p: _Pending) -> None:
+        try:
+            self._encode(self._draw(p))
+            self.written += 1
+        except Exception as e:  # one bad frame must not stop the video
+            self.errors += 1
+            if self.errors == 1 or self.errors % 100 == 0:
+                log.error("overlay video %s: frame %d failed (%d so far): %s: %s", self.path, p.index,
+                          self.errors, type(e).__name__, e)
 
     def _draw(self, p: _Pending) -> np.ndarray:
         if self._renderer is None:

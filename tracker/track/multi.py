@@ -35,7 +35,7 @@ import numpy as np
 from devices.frame import Frame
 from tracker.stage.occlusion import occluder_masks
 from tracker.track.tracker import Tracker, TrackerConfig, TrackerStats
-from tracker.types import PoseEstimate, TrackState
+from tracker.core.types import PoseEstimate, TrackState
 
 
 @dataclass
@@ -58,7 +58,7 @@ class MultiTracker:
         slots = threading.Semaphore(recovery_slots) if recovery_slots > 0 else None
         for tr in self.trackers.values():
             tr.recovery_slots = slots
-        self._renderer = next(iter(self.trackers.values())).renderer
+        self._renderer = next(iter(self.trackers.values())).stage.renderer
         self._stats = MultiStats()
         self._closed = False
 

@@ -8,6 +8,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from devices.rotation import mat_to_quat_xyzw as _quat_xyzw
+
 
 def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     T = np.eye(4)
@@ -47,7 +49,8 @@ def mat_to_rotvec(R: np.ndarray) -> np.ndarray:
 
 
 def mat_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
-    return Rotation.from_matrix(R).as_quat()  # scipy is xyzw
+    """Unit quaternion (x, y, z, w) with w >= 0 (devices/rotation.py, the one conversion)."""
+    return np.asarray(_quat_xyzw(R))
 
 
 def quat_xyzw_to_mat(q: np.ndarray) -> np.ndarray:
@@ -57,13 +60,6 @@ def quat_xyzw_to_mat(q: np.ndarray) -> np.ndarray:
 def rotation_error_deg(R1: np.ndarray, R2: np.ndarray) -> float:
     c = (np.trace(R1.T @ R2) - 1.0) / 2.0
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
-
-
-def orthonormalize(R: np.ndarray) -> np.ndarray:
-    U, _, Vt = np.linalg.svd(R)
-    D = np.eye(3)
-    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
-    return U @ D @ Vt
 
 
 def project(pts_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -105,10 +101,36 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0,
     return np.stack([x, y, z], axis=0)
 
 
-def se3_log(T: np.ndarray) -> np.ndarray:
-    """Rotation vector and translation (6,) of a relative transform (a first-order twist)."""
-    return np.concatenate([mat_to_rotvec(T[:3, :3]), T[:3, 3]])
+def viewpoint_rotations(n: int, inplane: int) -> list[np.ndarray]:
+    """Rotations R_cam_obj covering the sphere: n Fibonacci viewpoints x `inplane` turns."""
+    out = []
+    k = np.arange(n) + 0.5
+    phi = np.arccos(1 - 2 * k / n)
+    theta = np.pi * (1 + 5 ** 0.5) * k
+    dirs = np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], 1)
+    for d in dirs:
+        R_co = look_at(d, np.zeros(3))   # camera at d looking at the origin: rows are camera axes in obj frame
+        for a in np.linspace(0, 2 * np.pi, inplane, endpoint=False):
+            out.append(rotvec_to_mat([0, 0, a]) @ R_co)
+    return out
 
 
-def se3_exp(xi: np.ndarray) -> np.ndarray:
-    return make_T(rotvec_to_mat(xi[:3]), xi[3:])
+def fit_plane(pts: np.ndarray, rng: np.random.Generator, iters: int = 200, tol: float = 0.008):
+    """RANSAC plane (n, d) with n.p + d = 0, or None when there are too few points."""
+    if len(pts) < 50:
+        return None
+    best, best_n = None, 0
+    for _ in range(iters):
+        a, b, c = pts[rng.choice(len(pts), 3, replace=False)]
+        n = np.cross(b - a, c - a)
+        nn = np.linalg.norm(n)
+        if nn < 1e-9:
+            continue
+        n /= nn
+        d = -n @ a
+        cnt = int((np.abs(pts @ n + d) < tol).sum())
+        if cnt > best_n:
+            best, best_n = (n, d), cnt
+    if best is None or best_n < 0.2 * len(pts):
+        return None
+    return best

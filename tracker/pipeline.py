@@ -110,7 +110,8 @@ def object_list(raw, where: str = "config") -> tuple[ObjectSpec, ...]:
         if not o.name:
             raise config.ConfigError(f"{where}: objects[{i}]: needs a name")
         if not o.model and not o.shape:
-            raise config.ConfigError(f"{where}: object {o.name!r}: give a model (a registered model directory) or a shape")
+            raise config.ConfigError(f"{where}: object {o.name!r}: give a model (a registered model directory) "
+                                     "or a shape")
         if sum(v is not None for v in (o.mask, o.bbox, o.click)) > 1:
             raise config.ConfigError(f"{where}: object {o.name!r}: give one of mask, bbox and click")
         if o.label is not None and o.mask in (None, "recording"):

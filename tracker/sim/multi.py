@@ -29,8 +29,9 @@ import numpy as np
 from devices.frame import Frame
 from devices.recorder import Recorder
 from tracker.core.geometry import make_T, rotvec_to_mat
-from tracker.sim.synthetic import (SIM_VERSION, SimSpec, _backdrop, _light_at, _same_recording, _unit_rays,
-                                   _working_layer, cache_dir, cached, composite, object_mesh, relight)
+from tracker.sim.synthetic import (SIM_VERSION, SimSpec, _backdrop, _light_at, _unit_rays,
+                                   _working_layer, cache_dir, cached, composite, object_mesh, place_recording,
+                                   relight)
 from tracker.stage.render import Renderer
 
 log = logging.getLogger(__name__)
@@ -204,14 +205,7 @@ def generate(spec: MultiSpec, out_dir: str | Path, renderer: Renderer | None = N
     meta["effects"] = {**b.effects(), "clutter": back.info.get("clutter", 0), "hand": 0, "gripper": 0}
     meta["scene"] = {**back.info, "lanes_m": [float(poses[j, 0, 2, 3]) for j in range(len(names))]}
     (tmp / "meta.json").write_text(json.dumps(meta, indent=2))
-    out = Path(out_dir)
-    if _same_recording(out, meta):   # another process made this very recording meanwhile: keep it
-        shutil.rmtree(tmp, ignore_errors=True)
-        return out
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(tmp, out)
-    return out
+    return place_recording(tmp, meta, out_dir)
 
 
 def _runs(frames: list[int]) -> list[list[int]]:

@@ -426,9 +426,14 @@ def _generate_easy(spec: SimSpec, out_dir: str | Path, renderer: Renderer | None
 
 
 def _finish(tmp: Path, meta: dict, mesh, out_dir) -> Path:
-    import shutil
     (tmp / "meta.json").write_text(json.dumps(meta, indent=2))
     mesh.export(str(tmp / "object.glb"))
+    return place_recording(tmp, meta, out_dir)
+
+
+def place_recording(tmp: Path, meta: dict, out_dir) -> Path:
+    """Rename a finished part folder into place at out_dir."""
+    import shutil
     out = Path(out_dir)
     if _same_recording(out, meta):   # another process made this very recording meanwhile: keep it, it may be read
         shutil.rmtree(tmp, ignore_errors=True)

@@ -267,3 +267,27 @@ def rotations_at(c: np.ndarray, R_last: np.ndarray, views: list[np.ndarray], tur
         if turns else []
     out += [make_T(R, c) for R in views]
     return out
+
+
+def depth_screen(vs, H: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float, points: int = 48) -> np.ndarray:
+    """A cheap plausibility per pose of H (N x 4 x 4), vectorised over all of them: on `points` of the
+    closest view's surface points, the share that meets the observed depth within tau (against those
+    the sensor sees behind the surface), times how much of the silhouette that covers. Loose by design
+    (tau wide enough for a centre a fraction of the diameter off): it only ranks hypotheses for the polish."""
+    R, t = H[:, :3, :3], H[:, :3, 3]
+    c = np.einsum("nij,j->ni", R, vs.centre) + t
+    to_cam = -np.einsum("nji,nj->ni", R, c)                          # camera direction in the object frame
+    view = np.argmax(to_cam @ vs.dirs.T, axis=1)
+    step = max(1, vs.pts.shape[1] // points)
+    p = np.einsum("nij,nkj->nki", R, vs.pts[view, ::step]) + t[:, None]   # N x m x 3, camera frame
+    z = p[..., 2]
+    zs = np.maximum(z, 1e-6)
+    u = np.rint(K[0, 0] * p[..., 0] / zs + K[0, 2]).astype(np.int64)
+    v = np.rint(K[1, 1] * p[..., 1] / zs + K[1, 2]).astype(np.int64)
+    h, w = depth.shape
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h) & (z > 0)
+    d = depth[np.clip(v, 0, h - 1), np.clip(u, 0, w - 1)]
+    seen = inside & (d > 0)
+    con = (seen & (np.abs(d - z) < tau)).sum(1)
+    contra = (seen & (d - z >= tau)).sum(1)
+    return con / (con + contra + 1.0) * np.minimum(1.0, con / (0.5 * np.maximum(inside.sum(1), 1)))

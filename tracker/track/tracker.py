@@ -26,7 +26,8 @@ from devices.frame import Frame
 from tracker.stage.crop import crop_windows
 from tracker.core.geometry import inv_T, make_T, random_rotation, rotvec_to_mat, mat_to_rotvec, viewpoint_rotations
 from tracker.model.object_model import ObjectModel
-from tracker.track.recovery import Appearance, Job, RecoveryWorker, Result, hypothesis_centres, rotations_at
+from tracker.track.recovery import (Appearance, Job, RecoveryWorker, Result, depth_screen, hypothesis_centres,
+                                    rotations_at)
 from tracker.stage.refiner import Refiner
 from tracker.stage.render import Renderer
 from tracker.stage.sparse import SparseConfig, view_sphere
@@ -70,7 +71,9 @@ class TrackerConfig:
     # "worker": search off the frame loop, which never waits; "wait": the same worker, but each LOST frame
     # waits for its search (offline evaluation of recordings); "inline": search on the loop's thread
     recovery: str = "worker"
-    recovery_hypotheses: int = 64  # polished and scored per search, before the refiner sees the best few
+    recovery_hypotheses: int = 24  # polished and scored per search (the best of the screened pool), before
+    recovery_dense_centres: int = 2  # ...the refiner sees the best few; found centres with the dense rotations
+    recovery_dense_views: int = 40   # viewpoints x 6 turns about the ray at those centres
     recovery_refine_top: int = 3
 
     def stage(self) -> StageConfig:
@@ -139,6 +142,7 @@ class Tracker:
         self._worker: RecoveryWorker | None = None
         self._closed = False
         self._search_views = viewpoint_rotations(cfg.global_viewpoints, 2)
+        self._dense_views = viewpoint_rotations(cfg.recovery_dense_views, 6) if cfg.recovery_dense_views else []
         if self.stage.refiner is not None:
             self.stage.refiner.warm_up()   # the first inference allocates: keep it off the first retry frame
 
@@ -414,7 +418,11 @@ class Tracker:
             n_pred = 1 + (job.velocity is not None)   # the last position and its velocity extrapolation
             for c in centres[n_pred:] + centres[:n_pred]:
                 hyps += rotations_at(c, R, self._search_views, turns=0)
-        hyps = hyps[:cfg.recovery_hypotheses]
+            # the found centres again with a dense rotation set, turned anew each search, so that searches
+            # on successive frames cover different rotations (the object kept turning while hidden)
+            Q = random_rotation(rng, np.pi)
+            for c in centres[n_pred:n_pred + cfg.recovery_dense_centres]:
+                hyps += [make_T(V @ Q, c) for V in self._dense_views]
         if stop is not None and stop.is_set():
             return None
         H = np.stack(hyps)
@@ -422,6 +430,11 @@ class Tracker:
         H = H[vis]
         if len(H) == 0:
             return Result(job.generation, job.T_last, 0.0, job.stamp_ns, job.index, 0, 0.0)
+        pool = len(H)
+        H = self._screen(obs, H, cfg.recovery_hypotheses, stop)
+        if H is None:
+            return None
+        st["screen"] = (time.perf_counter() - t0) * 1e3
         # triage: a quick sparse polish and the sparse score (hypotheses tens of degrees off all score
         # near zero unpolished)
         polished, sc = [], []
@@ -437,7 +450,7 @@ class Tracker:
         st["triage"] = (time.perf_counter() - t0) * 1e3
         top = H[np.argsort(-sc)[:cfg.recovery_refine_top]]
         if float(sc.max()) < cfg.hard_conf * 0.5 or (stop is not None and stop.is_set()):
-            return Result(job.generation, job.T_last, float(sc.max()), job.stamp_ns, job.index, len(H),
+            return Result(job.generation, job.T_last, float(sc.max()), job.stamp_ns, job.index, pool,
                           (time.perf_counter() - t0) * 1e3)
         res = stage.run(obs, top, score="dense", ms=st)
         top, sc = res.poses, res.scores
@@ -477,7 +490,24 @@ class Tracker:
                 if conf < cfg.soft_conf:
                     break
         log.debug("search: %s", {k: round(v, 1) for k, v in st.items()})
-        return Result(job.generation, T, conf, job.stamp_ns, job.index, len(H), (time.perf_counter() - t0) * 1e3)
+        return Result(job.generation, T, conf, job.stamp_ns, job.index, pool, (time.perf_counter() - t0) * 1e3)
+
+    def _screen(self, obs: Observation, H: np.ndarray, keep: int, stop) -> np.ndarray | None:
+        """The `keep` hypotheses of H with the best unpolished sparse score (~0.3 ms each, a tenth of the
+        quick polish) among the 2 x keep best by `depth_screen`, in their order; None when stopped."""
+        if len(H) <= keep:
+            return H
+        if len(H) > 2 * keep:   # a vectorised depth check first (~1 ms for hundreds), then the sparse score
+            loose = depth_screen(self.views, H, obs.depth, obs.K, 0.1 * self.model.diameter)
+            H = H[np.sort(np.argsort(-loose, kind="stable")[:2 * keep])]
+        sc = np.empty(len(H))
+        for i in range(0, len(H), 32):
+            if stop is not None and stop.is_set():
+                return None
+            sc[i:i + 32] = self.stage.score(obs, H[i:i + 32], dense=False)
+            if stop is not None:
+                time.sleep(0)   # on the worker: hand the GIL to the frame loop between batches
+        return H[np.sort(np.argsort(-sc, kind="stable")[:keep])]
 
     def _in_image(self, T: np.ndarray, K: np.ndarray, shape) -> float:
         """Fraction of the object's projected box that lies inside the image (of this shape)."""

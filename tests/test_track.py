@@ -236,3 +236,20 @@ def test_sparse_polish_and_score_on_a_frame(box_sequence):
     bad = sparse_score(model, f.rgb, f.depth, K, far, vs=vs).confidence
     dense_good = score_poses(model, f.rgb, f.depth, K, T)[0].confidence
     assert good > 0.5 and bad < 0.15 and abs(good - dense_good) < 0.15
+
+
+def test_depth_screen_ranks_the_true_pose_among_many_rotations(box_sequence):
+    from tracker.core.geometry import make_T, viewpoint_rotations
+    from tracker.stage.sparse import view_sphere
+    from tracker.track.recovery import depth_screen
+    name, model = _model(box_sequence)
+    with open_source(f"replay:{box_sequence}:5:6") as src:
+        f = next(iter(src))
+    gt = f.gt[name]
+    H = np.stack([gt] + [make_T(R, gt[:3, 3]) for R in viewpoint_rotations(20, 4)] +
+                 [make_T(gt[:3, :3], gt[:3, 3] + [0.0, 0.0, 0.5]), make_T(gt[:3, :3], [5.0, 0.0, 1.0])])
+    s = depth_screen(view_sphere(model), H, f.depth, f.intrinsics.K, 0.1 * model.diameter)
+    assert s.shape == (len(H),) and np.all((s >= 0) & (s <= 1))
+    assert s[0] > 0.8 and np.sum(s > s[0]) <= 4     # the truth is near the top of 81 rotations...
+    assert s[-2] < 0.2 and s[-1] == 0               # ...a pose in free space and one outside the image are not
+

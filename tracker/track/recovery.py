@@ -8,7 +8,9 @@ Hypotheses come from where the object can be (`hypothesis_centres`):
 - the last believed position, and where the last velocity would have carried it;
 - object-sized depth segments (support plane removed, split at depth jumps), nearest those first;
 - image regions whose colour histogram matches the model's rendered appearance (back-projection).
-At each centre: the last rotation, turns of it about the viewing ray, and a set of viewpoints.
+At each centre: the last rotation, turns of it about the viewing ray, and a set of viewpoints; the
+tracker adds a dense rotation set at the found centres and ranks the pool with `depth_screen` (vectorised,
+no rendering) before anything is polished.
 """
 from __future__ import annotations
 

@@ -253,3 +253,18 @@ def test_depth_screen_ranks_the_true_pose_among_many_rotations(box_sequence):
     assert s[0] > 0.8 and np.sum(s > s[0]) <= 4     # the truth is near the top of 81 rotations...
     assert s[-2] < 0.2 and s[-1] == 0               # ...a pose in free space and one outside the image are not
 
+
+
+def test_reacquisition_colour_check_tells_the_model_from_a_surface_of_other_colours(box_sequence):
+    from tracker.stage.sparse import view_sphere
+    from tracker.track.recovery import chroma_agreement
+    name, model = _model(box_sequence)
+    with open_source(f"replay:{box_sequence}:5:6") as src:
+        f = next(iter(src))
+    gt, K, vs, tau = f.gt[name], f.intrinsics.K, view_sphere(model), 0.05 * model.diameter
+    right = chroma_agreement(vs, gt, f.rgb, f.depth, K, tau)
+    darker = chroma_agreement(vs, gt, (f.rgb * 0.6).astype(np.uint8), f.depth, K, tau)   # exposure drift
+    recoloured = chroma_agreement(vs, gt, np.ascontiguousarray(f.rgb[..., ::-1]), f.depth, K, tau)
+    hidden = chroma_agreement(vs, gt, f.rgb, np.where(f.depth > 0, f.depth - 0.1, 0).astype(np.float32), K, tau)
+    assert right > 0.35 and darker > 0.35   # the default threshold is 0.25
+    assert recoloured < 0.5 * right and hidden == 0.0   # other colours; nothing where the depth puts the surface

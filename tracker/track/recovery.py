@@ -293,3 +293,31 @@ def depth_screen(vs, H: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float
     con = (seen & (np.abs(d - z) < tau)).sum(1)
     contra = (seen & (d - z >= tau)).sum(1)
     return con / (con + contra + 1.0) * np.minimum(1.0, con / (0.5 * np.maximum(inside.sum(1), 1)))
+
+
+def chroma_agreement(vs, T: np.ndarray, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float,
+                     tol: float = 0.05) -> float:
+    """Of the closest view's surface points at pose T that meet the observed depth within tau (an
+    occluder in front does not count), the share whose observed chromaticity (r, g over r + g + b: blind
+    to shading, exposure and vignetting) lies within tol of the model's albedo there; 0 with fewer than
+    10 such points. The score's grey-level correlation can be fooled by a striped plane that takes a box
+    face; hue is not as easily."""
+    c = T[:3, :3] @ vs.centre + T[:3, 3]
+    v = -(T[:3, :3].T @ c)
+    view = int(np.argmax(vs.dirs @ (v / max(np.linalg.norm(v), 1e-12))))
+    p = vs.pts[view] @ T[:3, :3].T + T[:3, 3]
+    z = np.maximum(p[:, 2], 1e-6)
+    u = np.rint(K[0, 0] * p[:, 0] / z + K[0, 2]).astype(np.int64)
+    w = np.rint(K[1, 1] * p[:, 1] / z + K[1, 2]).astype(np.int64)
+    h, wd = depth.shape
+    inside = (u >= 0) & (u < wd) & (w >= 0) & (w < h) & (p[:, 2] > 0)
+    u, w = np.clip(u, 0, wd - 1), np.clip(w, 0, h - 1)
+    met = inside & (depth[w, u] > 0) & (np.abs(depth[w, u] - p[:, 2]) < tau)
+    if met.sum() < 10:
+        return 0.0
+    obs = rgb[w[met], u[met]].astype(np.float64)
+    ref = vs.rgb[view][met].astype(np.float64)
+
+    def chroma(x):
+        return x[:, :2] / np.maximum(x.sum(1, keepdims=True), 1.0)
+    return float(np.mean(np.linalg.norm(chroma(obs) - chroma(ref), axis=1) < tol))

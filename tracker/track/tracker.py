@@ -26,8 +26,8 @@ from devices.frame import Frame
 from tracker.stage.crop import crop_windows
 from tracker.core.geometry import inv_T, make_T, random_rotation, rotvec_to_mat, mat_to_rotvec, viewpoint_rotations
 from tracker.model.object_model import ObjectModel
-from tracker.track.recovery import (Appearance, Job, RecoveryWorker, Result, depth_screen, hypothesis_centres,
-                                    rotations_at)
+from tracker.track.recovery import (Appearance, Job, RecoveryWorker, Result, chroma_agreement, depth_screen,
+                                    hypothesis_centres, rotations_at)
 from tracker.stage.refiner import Refiner
 from tracker.stage.render import Renderer
 from tracker.stage.sparse import SparseConfig, view_sphere
@@ -53,6 +53,9 @@ class TrackerConfig:
     hard_conf: float = 0.15        # below once -> LOST
     lost_frames: int = 3           # M
     reacquire_conf: float = 0.75   # refined recovery hypotheses score higher: 0.7 let a wrong one in
+    # ...and of the surface the depth confirms, at least this share has the model's colours (a striped plane
+    # under a box face scored 0.93 with none; right poses >= 30% visible have 0.47 and more; 0: off)
+    reacquire_chroma: float = 0.25
     local_search_conf: float = 0.35  # below re-acquisition but above this: a colour-aware rotation search
     min_visible_in_image: float = 0.25
     local_hypotheses: int = 10
@@ -71,9 +74,9 @@ class TrackerConfig:
     # "worker": search off the frame loop, which never waits; "wait": the same worker, but each LOST frame
     # waits for its search (offline evaluation of recordings); "inline": search on the loop's thread
     recovery: str = "worker"
-    recovery_hypotheses: int = 24  # polished and scored per search (the best of the screened pool), before
-    recovery_dense_centres: int = 2  # ...the refiner sees the best few; found centres with the dense rotations
-    recovery_dense_views: int = 40   # viewpoints x 6 turns about the ray at those centres
+    recovery_hypotheses: int = 32  # polished and scored per search (the best of the screened pool), before
+    recovery_dense_centres: int = 1  # ...the refiner sees the best few; found centres with the dense rotations
+    recovery_dense_views: int = 80   # viewpoints x 6 turns about the ray at those centres
     recovery_refine_top: int = 3
 
     def stage(self) -> StageConfig:
@@ -362,11 +365,12 @@ class Tracker:
         t = time.perf_counter()
         v = self._run(obs, res.T, stages, net=False, dense=True)
         T, conf = v.poses[0], float(v.scores[0])
+        chroma = self._chroma(obs, T) if conf >= cfg.reacquire_conf else 1.0
         stages["verify"] = (time.perf_counter() - t) * 1e3
-        if conf < cfg.reacquire_conf:
+        if conf < cfg.reacquire_conf or chroma < cfg.reacquire_chroma:
             self.stats.rejected_recoveries += 1
-            log.info("frame %d: recovery pose from frame %d rejected on re-verification (%.2f)", frame.index,
-                     res.index, conf)
+            log.info("frame %d: recovery pose from frame %d rejected on re-verification (%.2f, colours %.2f)",
+                     frame.index, res.index, conf, chroma)
             if self._worker is not None:
                 self._worker.submit(self._job(obs, frame))
             return self.T, conf
@@ -508,6 +512,12 @@ class Tracker:
             if stop is not None:
                 time.sleep(0)   # on the worker: hand the GIL to the frame loop between batches
         return H[np.sort(np.argsort(-sc, kind="stable")[:keep])]
+
+    def _chroma(self, obs: Observation, T: np.ndarray) -> float:
+        """How much of the surface the depth confirms at T has the model's colours (1 for a grey model)."""
+        if not self._appearance.usable:
+            return 1.0
+        return chroma_agreement(self.views, T, obs.rgb, obs.depth, obs.K, 0.05 * self.model.diameter)
 
     def _in_image(self, T: np.ndarray, K: np.ndarray, shape) -> float:
         """Fraction of the object's projected box that lies inside the image (of this shape)."""

@@ -268,3 +268,32 @@ def test_reacquisition_colour_check_tells_the_model_from_a_surface_of_other_colo
     hidden = chroma_agreement(vs, gt, f.rgb, np.where(f.depth > 0, f.depth - 0.1, 0).astype(np.float32), K, tau)
     assert right > 0.35 and darker > 0.35   # the default threshold is 0.25
     assert recoloured < 0.5 * right and hidden == 0.0   # other colours; nothing where the depth puts the surface
+
+
+def test_cancel_stops_the_running_search():
+    """A re-acquisition cancels the worker: a search still running must give up, not take the CPU on."""
+    import threading
+    from tracker.core.types import Observation
+    from tracker.track.recovery import Job, RecoveryWorker, Result
+    started, gave_up = threading.Event(), threading.Event()
+
+    def search(job, stop, newer=None):
+        started.set()
+        if stop.wait(10):
+            gave_up.set()
+            return None
+        return Result(job.generation, job.T_last, 0.9, job.stamp_ns, job.index, 1, 0.0)
+    w = RecoveryWorker(search)
+    obs = Observation(np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.float32), np.eye(3))
+    w.submit(Job(1, obs, 0, 3, np.eye(4), None, 0.0, 1))
+    assert started.wait(10)
+    t = time.perf_counter()
+    w.cancel()
+    assert gave_up.wait(5) and time.perf_counter() - t < 1.0 and w.wait_idle(5)
+    assert w.poll(1) is None
+    started.clear()
+    gave_up.clear()
+    w.submit(Job(2, obs, 0, 4, np.eye(4), None, 0.0, 1))   # the next search runs with the stop flag clear
+    assert started.wait(10) and not gave_up.wait(0.2)
+    w.close()
+    assert not w.alive and gave_up.is_set()

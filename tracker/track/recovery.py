@@ -57,8 +57,9 @@ class Result:
 
 class RecoveryWorker:
     """A thread that runs `search(job, stop_event, newer=take) -> Result | None` on the newest submitted
-    job; `take()` hands the search the job submitted since (or None), so a search that found the object
-    can follow it to the newest frame before it reports.
+    job (stop_event: set when the search should give up, on cancel or close); `take()` hands the search
+    the job submitted since (or None), so a search that found the object can follow it to the newest
+    frame before it reports.
 
     `submit` never blocks (a pending job is replaced by the newer one); `poll(generation)` returns the
     latest result of that generation once. `close()` stops the thread and joins it."""
@@ -69,6 +70,7 @@ class RecoveryWorker:
         self._job: Job | None = None
         self._result: Result | None = None
         self._stop = threading.Event()
+        self._abort = threading.Event()   # set by cancel() and close(): the running search gives up
         self._busy = False
         self.searches = 0
         self.errors = 0
@@ -96,10 +98,12 @@ class RecoveryWorker:
             return job
 
     def cancel(self) -> None:
-        """Drop the pending job and any result (the tracker is tracking again, or was re-initialised)."""
+        """Drop the pending job and any result, and stop the running search (the tracker is tracking again,
+        or was re-initialised: a search left running would take CPU from the frame loop)."""
         with self._cv:
             self._job = None
             self._result = None
+            self._abort.set()
 
     def idle(self) -> bool:
         with self._cv:
@@ -118,6 +122,7 @@ class RecoveryWorker:
         self._stop.set()
         with self._cv:
             self._job = None
+            self._abort.set()
             self._cv.notify_all()
         if self._thread.is_alive() and threading.current_thread() is not self._thread:
             self._thread.join(timeout)
@@ -136,8 +141,9 @@ class RecoveryWorker:
                     break
                 job, self._job = self._job, None
                 self._busy = True
+                self._abort.clear()
             try:
-                res = self._search(job, self._stop, newer=self._take)
+                res = self._search(job, self._abort, newer=self._take)
             except Exception:  # a failed search must not kill recovery for the rest of the stream
                 self.errors += 1
                 log.exception("recovery search failed on frame %d", job.index)
@@ -145,7 +151,7 @@ class RecoveryWorker:
             with self._cv:
                 self._busy = False
                 self.searches += 1
-                if res is not None and not self._stop.is_set():
+                if res is not None and not self._abort.is_set():
                     self._result = res
                 self._cv.notify_all()
 

@@ -236,3 +236,64 @@ def test_sparse_polish_and_score_on_a_frame(box_sequence):
     bad = sparse_score(model, f.rgb, f.depth, K, far, vs=vs).confidence
     dense_good = score_poses(model, f.rgb, f.depth, K, T)[0].confidence
     assert good > 0.5 and bad < 0.15 and abs(good - dense_good) < 0.15
+
+
+def test_depth_screen_ranks_the_true_pose_among_many_rotations(box_sequence):
+    from tracker.core.geometry import make_T, viewpoint_rotations
+    from tracker.stage.sparse import view_sphere
+    from tracker.track.recovery import depth_screen
+    name, model = _model(box_sequence)
+    with open_source(f"replay:{box_sequence}:5:6") as src:
+        f = next(iter(src))
+    gt = f.gt[name]
+    H = np.stack([gt] + [make_T(R, gt[:3, 3]) for R in viewpoint_rotations(20, 4)] +
+                 [make_T(gt[:3, :3], gt[:3, 3] + [0.0, 0.0, 0.5]), make_T(gt[:3, :3], [5.0, 0.0, 1.0])])
+    s = depth_screen(view_sphere(model), H, f.depth, f.intrinsics.K, 0.1 * model.diameter)
+    assert s.shape == (len(H),) and np.all((s >= 0) & (s <= 1))
+    assert s[0] > 0.8 and np.sum(s > s[0]) <= 4     # the truth is near the top of 81 rotations...
+    assert s[-2] < 0.2 and s[-1] == 0               # ...a pose in free space and one outside the image are not
+
+
+
+def test_reacquisition_colour_check_tells_the_model_from_a_surface_of_other_colours(box_sequence):
+    from tracker.stage.sparse import view_sphere
+    from tracker.track.recovery import chroma_agreement
+    name, model = _model(box_sequence)
+    with open_source(f"replay:{box_sequence}:5:6") as src:
+        f = next(iter(src))
+    gt, K, vs, tau = f.gt[name], f.intrinsics.K, view_sphere(model), 0.05 * model.diameter
+    right = chroma_agreement(vs, gt, f.rgb, f.depth, K, tau)
+    darker = chroma_agreement(vs, gt, (f.rgb * 0.6).astype(np.uint8), f.depth, K, tau)   # exposure drift
+    recoloured = chroma_agreement(vs, gt, np.ascontiguousarray(f.rgb[..., ::-1]), f.depth, K, tau)
+    hidden = chroma_agreement(vs, gt, f.rgb, np.where(f.depth > 0, f.depth - 0.1, 0).astype(np.float32), K, tau)
+    assert right > 0.35 and darker > 0.35   # the default threshold is 0.25
+    assert recoloured < 0.5 * right and hidden == 0.0   # other colours; nothing where the depth puts the surface
+
+
+def test_cancel_stops_the_running_search():
+    """A re-acquisition cancels the worker: a search still running must give up, not take the CPU on."""
+    import threading
+    from tracker.core.types import Observation
+    from tracker.track.recovery import Job, RecoveryWorker, Result
+    started, gave_up = threading.Event(), threading.Event()
+
+    def search(job, stop, newer=None):
+        started.set()
+        if stop.wait(10):
+            gave_up.set()
+            return None
+        return Result(job.generation, job.T_last, 0.9, job.stamp_ns, job.index, 1, 0.0)
+    w = RecoveryWorker(search)
+    obs = Observation(np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.float32), np.eye(3))
+    w.submit(Job(1, obs, 0, 3, np.eye(4), None, 0.0, 1))
+    assert started.wait(10)
+    t = time.perf_counter()
+    w.cancel()
+    assert gave_up.wait(5) and time.perf_counter() - t < 1.0 and w.wait_idle(5)
+    assert w.poll(1) is None
+    started.clear()
+    gave_up.clear()
+    w.submit(Job(2, obs, 0, 4, np.eye(4), None, 0.0, 1))   # the next search runs with the stop flag clear
+    assert started.wait(10) and not gave_up.wait(0.2)
+    w.close()
+    assert not w.alive and gave_up.is_set()

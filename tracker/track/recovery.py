@@ -8,7 +8,9 @@ Hypotheses come from where the object can be (`hypothesis_centres`):
 - the last believed position, and where the last velocity would have carried it;
 - object-sized depth segments (support plane removed, split at depth jumps), nearest those first;
 - image regions whose colour histogram matches the model's rendered appearance (back-projection).
-At each centre: the last rotation, turns of it about the viewing ray, and a set of viewpoints.
+At each centre: the last rotation, turns of it about the viewing ray, and a set of viewpoints; the
+tracker adds a dense rotation set at the found centres and ranks the pool with `depth_screen` (vectorised,
+no rendering) before anything is polished.
 """
 from __future__ import annotations
 
@@ -56,8 +58,9 @@ class Result:
 
 class RecoveryWorker:
     """A thread that runs `search(job, stop_event, newer=take) -> Result | None` on the newest submitted
-    job; `take()` hands the search the job submitted since (or None), so a search that found the object
-    can follow it to the newest frame before it reports.
+    job (stop_event: set when the search should give up, on cancel or close); `take()` hands the search
+    the job submitted since (or None), so a search that found the object can follow it to the newest
+    frame before it reports.
 
     `submit` never blocks (a pending job is replaced by the newer one); `poll(generation)` returns the
     latest result of that generation once. `close()` stops the thread and joins it. Workers given one
@@ -70,6 +73,7 @@ class RecoveryWorker:
         self._job: Job | None = None
         self._result: Result | None = None
         self._stop = threading.Event()
+        self._abort = threading.Event()   # set by cancel() and close(): the running search gives up
         self._busy = False
         self.searches = 0
         self.errors = 0
@@ -97,10 +101,12 @@ class RecoveryWorker:
             return job
 
     def cancel(self) -> None:
-        """Drop the pending job and any result (the tracker is tracking again, or was re-initialised)."""
+        """Drop the pending job and any result, and stop the running search (the tracker is tracking again,
+        or was re-initialised: a search left running would take CPU from the frame loop)."""
         with self._cv:
             self._job = None
             self._result = None
+            self._abort.set()
 
     def idle(self) -> bool:
         with self._cv:
@@ -119,6 +125,7 @@ class RecoveryWorker:
         self._stop.set()
         with self._cv:
             self._job = None
+            self._abort.set()
             self._cv.notify_all()
         if self._thread.is_alive() and threading.current_thread() is not self._thread:
             self._thread.join(timeout)
@@ -137,12 +144,13 @@ class RecoveryWorker:
                     break
                 job, self._job = self._job, None
                 self._busy = True
+                self._abort.clear()
             try:
                 if self._slots is None:
-                    res = self._search(job, self._stop, newer=self._take)
+                    res = self._search(job, self._abort, newer=self._take)
                 else:
                     with self._slots:
-                        res = None if self._stop.is_set() else self._search(job, self._stop, newer=self._take)
+                        res = None if self._abort.is_set() else self._search(job, self._abort, newer=self._take)
             except Exception:  # a failed search must not kill recovery for the rest of the stream
                 self.errors += 1
                 log.exception("recovery search failed on frame %d", job.index)
@@ -150,7 +158,7 @@ class RecoveryWorker:
             with self._cv:
                 self._busy = False
                 self.searches += 1
-                if res is not None and not self._stop.is_set():
+                if res is not None and not self._abort.is_set():
                     self._result = res
                 self._cv.notify_all()
 
@@ -276,3 +284,55 @@ def rotations_at(c: np.ndarray, R_last: np.ndarray, views: list[np.ndarray], tur
         if turns else []
     out += [make_T(R, c) for R in views]
     return out
+
+
+def depth_screen(vs, H: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float, points: int = 48) -> np.ndarray:
+    """A cheap plausibility per pose of H (N x 4 x 4), vectorised over all of them: on `points` of the
+    closest view's surface points, the share that meets the observed depth within tau (against those
+    the sensor sees behind the surface), times how much of the silhouette that covers. Loose by design
+    (tau wide enough for a centre a fraction of the diameter off): it only ranks hypotheses for the polish."""
+    R, t = H[:, :3, :3], H[:, :3, 3]
+    c = np.einsum("nij,j->ni", R, vs.centre) + t
+    to_cam = -np.einsum("nji,nj->ni", R, c)                          # camera direction in the object frame
+    view = np.argmax(to_cam @ vs.dirs.T, axis=1)
+    step = max(1, vs.pts.shape[1] // points)
+    p = np.einsum("nij,nkj->nki", R, vs.pts[view, ::step]) + t[:, None]   # N x m x 3, camera frame
+    z = p[..., 2]
+    zs = np.maximum(z, 1e-6)
+    u = np.rint(K[0, 0] * p[..., 0] / zs + K[0, 2]).astype(np.int64)
+    v = np.rint(K[1, 1] * p[..., 1] / zs + K[1, 2]).astype(np.int64)
+    h, w = depth.shape
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h) & (z > 0)
+    d = depth[np.clip(v, 0, h - 1), np.clip(u, 0, w - 1)]
+    seen = inside & (d > 0)
+    con = (seen & (np.abs(d - z) < tau)).sum(1)
+    contra = (seen & (d - z >= tau)).sum(1)
+    return con / (con + contra + 1.0) * np.minimum(1.0, con / (0.5 * np.maximum(inside.sum(1), 1)))
+
+
+def chroma_agreement(vs, T: np.ndarray, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float,
+                     tol: float = 0.05) -> float:
+    """Of the closest view's surface points at pose T that meet the observed depth within tau (an
+    occluder in front does not count), the share whose observed chromaticity (r, g over r + g + b: blind
+    to shading, exposure and vignetting) lies within tol of the model's albedo there; 0 with fewer than
+    10 such points. The score's grey-level correlation can be fooled by a striped plane that takes a box
+    face; hue is not as easily."""
+    c = T[:3, :3] @ vs.centre + T[:3, 3]
+    v = -(T[:3, :3].T @ c)
+    view = int(np.argmax(vs.dirs @ (v / max(np.linalg.norm(v), 1e-12))))
+    p = vs.pts[view] @ T[:3, :3].T + T[:3, 3]
+    z = np.maximum(p[:, 2], 1e-6)
+    u = np.rint(K[0, 0] * p[:, 0] / z + K[0, 2]).astype(np.int64)
+    w = np.rint(K[1, 1] * p[:, 1] / z + K[1, 2]).astype(np.int64)
+    h, wd = depth.shape
+    inside = (u >= 0) & (u < wd) & (w >= 0) & (w < h) & (p[:, 2] > 0)
+    u, w = np.clip(u, 0, wd - 1), np.clip(w, 0, h - 1)
+    met = inside & (depth[w, u] > 0) & (np.abs(depth[w, u] - p[:, 2]) < tau)
+    if met.sum() < 10:
+        return 0.0
+    obs = rgb[w[met], u[met]].astype(np.float64)
+    ref = vs.rgb[view][met].astype(np.float64)
+
+    def chroma(x):
+        return x[:, :2] / np.maximum(x.sum(1, keepdims=True), 1.0)
+    return float(np.mean(np.linalg.norm(chroma(obs) - chroma(ref), axis=1) < tol))

@@ -27,7 +27,8 @@ from tracker.stage.crop import crop_windows
 from tracker.core.geometry import inv_T, make_T, random_rotation, rotvec_to_mat, mat_to_rotvec, viewpoint_rotations
 from tracker.stage.occlusion import mark_occluders
 from tracker.model.object_model import ObjectModel
-from tracker.track.recovery import Appearance, Job, RecoveryWorker, Result, hypothesis_centres, rotations_at
+from tracker.track.recovery import (Appearance, Job, RecoveryWorker, Result, chroma_agreement, depth_screen,
+                                    hypothesis_centres, rotations_at)
 from tracker.stage.refiner import Refiner
 from tracker.stage.render import Renderer
 from tracker.stage.sparse import SparseConfig, view_sphere
@@ -53,6 +54,9 @@ class TrackerConfig:
     hard_conf: float = 0.15        # below once -> LOST
     lost_frames: int = 3           # M
     reacquire_conf: float = 0.75   # refined recovery hypotheses score higher: 0.7 let a wrong one in
+    # ...and of the surface the depth confirms, at least this share has the model's colours (a striped plane
+    # under a box face scored 0.93 with none; right poses >= 30% visible have 0.47 and more; 0: off)
+    reacquire_chroma: float = 0.25
     local_search_conf: float = 0.35  # below re-acquisition but above this: a colour-aware rotation search
     min_visible_in_image: float = 0.25
     local_hypotheses: int = 10
@@ -71,7 +75,9 @@ class TrackerConfig:
     # "worker": search off the frame loop, which never waits; "wait": the same worker, but each LOST frame
     # waits for its search (offline evaluation of recordings); "inline": search on the loop's thread
     recovery: str = "worker"
-    recovery_hypotheses: int = 64  # polished and scored per search, before the refiner sees the best few
+    recovery_hypotheses: int = 32  # polished and scored per search (the best of the screened pool), before
+    recovery_dense_centres: int = 1  # ...the refiner sees the best few; found centres with the dense rotations
+    recovery_dense_views: int = 80   # viewpoints x 6 turns about the ray at those centres
     recovery_refine_top: int = 3
 
     @property
@@ -146,6 +152,7 @@ class Tracker:
         self.recovery_slots = None   # a threading.Semaphore several trackers' recovery workers share, or None
         self._closed = False
         self._search_views = viewpoint_rotations(cfg.global_viewpoints, 2)
+        self._dense_views = viewpoint_rotations(cfg.recovery_dense_views, 6) if cfg.recovery_dense_views else []
         if self.stage.refiner is not None:
             self.stage.refiner.warm_up()   # the first inference allocates: keep it off the first retry frame
 
@@ -370,11 +377,12 @@ class Tracker:
         t = time.perf_counter()
         v = self._run(obs, res.T, stages, net=False, dense=True)
         T, conf = v.poses[0], float(v.scores[0])
+        chroma = self._chroma(obs, T) if conf >= cfg.reacquire_conf else 1.0
         stages["verify"] = (time.perf_counter() - t) * 1e3
-        if conf < cfg.reacquire_conf:
+        if conf < cfg.reacquire_conf or chroma < cfg.reacquire_chroma:
             self.stats.rejected_recoveries += 1
-            log.info("frame %d: recovery pose from frame %d rejected on re-verification (%.2f)", frame.index,
-                     res.index, conf)
+            log.info("frame %d: recovery pose from frame %d rejected on re-verification (%.2f, colours %.2f)",
+                     frame.index, res.index, conf, chroma)
             if self._worker is not None:
                 self._worker.submit(self._job(obs, frame))
             return self.T, conf
@@ -426,7 +434,11 @@ class Tracker:
             n_pred = 1 + (job.velocity is not None)   # the last position and its velocity extrapolation
             for c in centres[n_pred:] + centres[:n_pred]:
                 hyps += rotations_at(c, R, self._search_views, turns=0)
-        hyps = hyps[:cfg.recovery_hypotheses]
+            # the found centres again with a dense rotation set, turned anew each search, so that searches
+            # on successive frames cover different rotations (the object kept turning while hidden)
+            Q = random_rotation(rng, np.pi)
+            for c in centres[n_pred:n_pred + cfg.recovery_dense_centres]:
+                hyps += [make_T(V @ Q, c) for V in self._dense_views]
         if stop is not None and stop.is_set():
             return None
         H = np.stack(hyps)
@@ -434,6 +446,11 @@ class Tracker:
         H = H[vis]
         if len(H) == 0:
             return Result(job.generation, job.T_last, 0.0, job.stamp_ns, job.index, 0, 0.0)
+        pool = len(H)
+        H = self._screen(obs, H, cfg.recovery_hypotheses, stop)
+        if H is None:
+            return None
+        st["screen"] = (time.perf_counter() - t0) * 1e3
         # triage: a quick sparse polish and the sparse score (hypotheses tens of degrees off all score
         # near zero unpolished)
         polished, sc = [], []
@@ -449,7 +466,7 @@ class Tracker:
         st["triage"] = (time.perf_counter() - t0) * 1e3
         top = H[np.argsort(-sc)[:cfg.recovery_refine_top]]
         if float(sc.max()) < cfg.hard_conf * 0.5 or (stop is not None and stop.is_set()):
-            return Result(job.generation, job.T_last, float(sc.max()), job.stamp_ns, job.index, len(H),
+            return Result(job.generation, job.T_last, float(sc.max()), job.stamp_ns, job.index, pool,
                           (time.perf_counter() - t0) * 1e3)
         res = stage.run(obs, top, score="dense", ms=st)
         top, sc = res.poses, res.scores
@@ -489,7 +506,30 @@ class Tracker:
                 if conf < cfg.soft_conf:
                     break
         log.debug("search: %s", {k: round(v, 1) for k, v in st.items()})
-        return Result(job.generation, T, conf, job.stamp_ns, job.index, len(H), (time.perf_counter() - t0) * 1e3)
+        return Result(job.generation, T, conf, job.stamp_ns, job.index, pool, (time.perf_counter() - t0) * 1e3)
+
+    def _screen(self, obs: Observation, H: np.ndarray, keep: int, stop) -> np.ndarray | None:
+        """The `keep` hypotheses of H with the best unpolished sparse score (~0.3 ms each, a tenth of the
+        quick polish) among the 2 x keep best by `depth_screen`, in their order; None when stopped."""
+        if len(H) <= keep:
+            return H
+        if len(H) > 2 * keep:   # a vectorised depth check first (~1 ms for hundreds), then the sparse score
+            loose = depth_screen(self.views, H, obs.depth, obs.K, 0.1 * self.model.diameter)
+            H = H[np.sort(np.argsort(-loose, kind="stable")[:2 * keep])]
+        sc = np.empty(len(H))
+        for i in range(0, len(H), 32):
+            if stop is not None and stop.is_set():
+                return None
+            sc[i:i + 32] = self.stage.score(obs, H[i:i + 32], dense=False)
+            if stop is not None:
+                time.sleep(0)   # on the worker: hand the GIL to the frame loop between batches
+        return H[np.sort(np.argsort(-sc, kind="stable")[:keep])]
+
+    def _chroma(self, obs: Observation, T: np.ndarray) -> float:
+        """How much of the surface the depth confirms at T has the model's colours (1 for a grey model)."""
+        if not self._appearance.usable:
+            return 1.0
+        return chroma_agreement(self.views, T, obs.rgb, obs.depth, obs.K, 0.05 * self.model.diameter)
 
     def _in_image(self, T: np.ndarray, K: np.ndarray, shape) -> float:
         """Fraction of the object's projected box that lies inside the image (of this shape)."""

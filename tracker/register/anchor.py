@@ -230,7 +230,7 @@ def local_search(stage: Stage, obs: Observation, T: np.ndarray, s: float, steps_
         axes = rng.normal(size=(n, 3))
         axes /= np.linalg.norm(axes, axis=1, keepdims=True)
         H = np.stack([make_T(rotvec_to_mat(a * np.radians(step)) @ T[:3, :3], T[:3, 3]) for a in axes])
-        r = stage.run(obs, H, refine_iters=0, colour=True)
+        r = stage.run(obs, H, refine_iters=0, colour=False)
         k = int(np.argmax(r.scores))
         if r.scores[k] > s:
             T, s = r.poses[k], float(r.scores[k])
@@ -430,9 +430,11 @@ def register(obs: Observation, shape_source: ShapeSource, refiner: Refiner | Non
         t_c = cands[0][2]
         hyps += [make_T(R, t_c) for R in viewpoint_rotations(cfg.viewpoints, cfg.viewpoint_inplane)]
     t0 = time.perf_counter()
-    # with the twin stage on, its appearance search does the fine steps
+    # with the twin stage on, its appearance search does the fine steps. The fine stage's polishes fit the
+    # depth alone: with the texture in them, real LM-O objects 5 and 6 ended turned 170-180 deg (3 of 7 right
+    # against 5 of 7 without); the twin stage's polishes keep the texture, where it decides between twins.
     T, conf, _ = best(stage, obs, np.stack(hyps), cfg.refine_iters, cfg.top_polish, cfg.triage,
-                      (20.0, 8.0) if cfg.use_twins else (20.0, 8.0, 3.0), photometric=True)
+                      (20.0, 8.0) if cfg.use_twins else (20.0, 8.0, 3.0))
     times["fine"] = time.perf_counter() - t0
     scale = np.full(3, s0)
     if not shape.metric and cfg.use_size_refinement:
@@ -444,7 +446,7 @@ def register(obs: Observation, shape_source: ShapeSource, refiner: Refiner | Non
         stage = stage.with_model(model)
         prov["scale_axes"] = np.round(R_size, 6).tolist()
         times["size"] = time.perf_counter() - t0
-    r = stage.run(obs, T[None], refine_iters=2, colour=True)
+    r = stage.run(obs, T[None], refine_iters=2, colour=False)
     T, conf = r.poses[0], float(r.scores[0])
     ambiguous, twin_poses, twin_scores = False, None, None
     if cfg.use_twins:

@@ -43,6 +43,7 @@ class Job:
     velocity: np.ndarray | None   # 6-vector per second (rotation vector, translation) or None
     lost_s: float
     round: int
+    seed: np.ndarray | None = None   # the best plausible pose an earlier search of this loss found, or None
 
 
 @dataclass(frozen=True)
@@ -132,6 +133,12 @@ class RecoveryWorker:
             if self._thread.is_alive():
                 log.error("recovery worker did not stop within %.0f s", timeout)
 
+    def _keeps(self, res: Result) -> bool:
+        """Whether res replaces the result not yet polled: a quick search that ends right after a wide one
+        must not hide the wide one's better pose before the frame loop has seen it."""
+        r = self._result
+        return r is None or r.generation != res.generation or res.confidence >= r.confidence
+
     def _loop(self) -> None:
         try:  # Linux: nice is per thread; under contention the frame loop goes first
             os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WORKER_NICE)
@@ -158,7 +165,7 @@ class RecoveryWorker:
             with self._cv:
                 self._busy = False
                 self.searches += 1
-                if res is not None and not self._abort.is_set():
+                if res is not None and not self._abort.is_set() and self._keeps(res):
                     self._result = res
                 self._cv.notify_all()
 
@@ -286,28 +293,81 @@ def rotations_at(c: np.ndarray, R_last: np.ndarray, views: list[np.ndarray], tur
     return out
 
 
-def depth_screen(vs, H: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float, points: int = 48) -> np.ndarray:
-    """A cheap plausibility per pose of H (N x 4 x 4), vectorised over all of them: on `points` of the
-    closest view's surface points, the share that meets the observed depth within tau (against those
-    the sensor sees behind the surface), times how much of the silhouette that covers. Loose by design
-    (tau wide enough for a centre a fraction of the diameter off): it only ranks hypotheses for the polish."""
+def _view_points(vs, H: np.ndarray, points: int):
+    """Per pose of H (N x 4 x 4): `points` of the closest view's surface points in the camera frame (N x m x 3),
+    their pixels (rounded), whether they fall inside an image of `shape`, and the box centres (N x 3)."""
     R, t = H[:, :3, :3], H[:, :3, 3]
     c = np.einsum("nij,j->ni", R, vs.centre) + t
     to_cam = -np.einsum("nji,nj->ni", R, c)                          # camera direction in the object frame
     view = np.argmax(to_cam @ vs.dirs.T, axis=1)
     step = max(1, vs.pts.shape[1] // points)
-    p = np.einsum("nij,nkj->nki", R, vs.pts[view, ::step]) + t[:, None]   # N x m x 3, camera frame
+    return np.einsum("nij,nkj->nki", R, vs.pts[view, ::step]) + t[:, None], c
+
+
+def _observed_at(p: np.ndarray, depth: np.ndarray, K: np.ndarray):
+    """(model depth z, observed depth d at the points' pixels, inside the image) for camera points N x m x 3."""
     z = p[..., 2]
     zs = np.maximum(z, 1e-6)
     u = np.rint(K[0, 0] * p[..., 0] / zs + K[0, 2]).astype(np.int64)
     v = np.rint(K[1, 1] * p[..., 1] / zs + K[1, 2]).astype(np.int64)
     h, w = depth.shape
     inside = (u >= 0) & (u < w) & (v >= 0) & (v < h) & (z > 0)
-    d = depth[np.clip(v, 0, h - 1), np.clip(u, 0, w - 1)]
+    return z, depth[np.clip(v, 0, h - 1), np.clip(u, 0, w - 1)], inside
+
+
+def depth_screen(vs, H: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float, points: int = 48) -> np.ndarray:
+    """A cheap plausibility per pose of H (N x 4 x 4), vectorised over all of them: on `points` of the
+    closest view's surface points, the share that meets the observed depth within tau (against those
+    the sensor sees behind the surface), times how much of the silhouette that covers. Loose by design
+    (tau wide enough for a centre a fraction of the diameter off): it only ranks hypotheses for the polish."""
+    z, d, inside = _observed_at(_view_points(vs, H, points)[0], depth, K)
     seen = inside & (d > 0)
     con = (seen & (np.abs(d - z) < tau)).sum(1)
     contra = (seen & (d - z >= tau)).sum(1)
     return con / (con + contra + 1.0) * np.minimum(1.0, con / (0.5 * np.maximum(inside.sum(1), 1)))
+
+
+def depth_snap(vs, H: np.ndarray, depth: np.ndarray, K: np.ndarray, gate: float, points: int = 48,
+               rounds: int = 2) -> np.ndarray:
+    """H (N x 4 x 4) with each pose slid along its viewing ray until its closest view's surface points meet
+    the observed depth (the median offset of the points within `gate` of it), vectorised. A centre guessed
+    from a front surface is off along the ray by how far the object reaches towards the camera, which
+    depends on its rotation (a bottle seen end-on: half its length); the polish only pulls ~0.1 d."""
+    H = H.copy()
+    for _ in range(rounds):
+        p, c = _view_points(vs, H, points)
+        z, d, inside = _observed_at(p, depth, K)
+        r = np.where(inside & (d > 0) & (np.abs(d - z) < gate), d - z, np.nan)
+        enough = np.sum(np.isfinite(r), axis=1) >= max(5, points // 8)
+        shift = np.zeros(len(H))
+        if enough.any():
+            shift[enough] = np.nanmedian(r[enough], axis=1)
+        ray = c / np.maximum(np.linalg.norm(c, axis=1, keepdims=True), 1e-9)
+        H[:, :3, 3] += ray * (shift / np.maximum(ray[:, 2], 1e-3))[:, None]
+    return H
+
+
+def align_translation(vs, H: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float, step: float,
+                      rounds: int = 2) -> np.ndarray:
+    """H (N x 4 x 4) with each pose moved across its viewing ray to the best of a 3 x 3 grid of offsets
+    `step` apart (halving each round), by `depth_screen`, and slid along the ray by `depth_snap`: a centre
+    from a colour region or a depth segment is a few centimetres off, more than the polish pulls."""
+    H = depth_snap(vs, H, depth, K, 6 * tau)
+    g = np.array([(a, b) for a in (-1, 0, 1) for b in (-1, 0, 1)], float)
+    for _ in range(rounds):
+        c = H[:, :3, 3]
+        ray = c / np.maximum(np.linalg.norm(c, axis=1, keepdims=True), 1e-9)
+        e1 = np.cross(ray, [0.0, 1.0, 0.0])
+        e1 /= np.maximum(np.linalg.norm(e1, axis=1, keepdims=True), 1e-9)
+        e2 = np.cross(ray, e1)
+        off = step * (g[None, :, :1] * e1[:, None] + g[None, :, 1:] * e2[:, None])     # N x 9 x 3
+        C = np.repeat(H[:, None], len(g), axis=1)
+        C[..., :3, 3] += off
+        C = depth_snap(vs, C.reshape(-1, 4, 4), depth, K, 3 * tau, rounds=1)
+        s = depth_screen(vs, C, depth, K, tau).reshape(len(H), len(g))
+        H = C.reshape(len(H), len(g), 4, 4)[np.arange(len(H)), np.argmax(s, axis=1)]
+        step *= 0.5
+    return H
 
 
 def chroma_agreement(vs, T: np.ndarray, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float,

@@ -27,8 +27,8 @@ from tracker.stage.crop import crop_windows
 from tracker.core.geometry import inv_T, make_T, random_rotation, rotvec_to_mat, mat_to_rotvec, viewpoint_rotations
 from tracker.stage.occlusion import mark_occluders
 from tracker.model.object_model import ObjectModel
-from tracker.track.recovery import (Appearance, Job, RecoveryWorker, Result, chroma_agreement, depth_screen,
-                                    hypothesis_centres, rotations_at)
+from tracker.track.recovery import (Appearance, Job, RecoveryWorker, Result, align_translation, chroma_agreement,
+                                    depth_screen, depth_snap, hypothesis_centres, rotations_at)
 from tracker.stage.refiner import Refiner
 from tracker.stage.render import Renderer
 from tracker.stage.sparse import SparseConfig, view_sphere
@@ -36,6 +36,8 @@ from tracker.stage.stage import Stage, StageConfig, StageResult
 from tracker.core.types import Observation, PoseEstimate, TrackState
 
 log = logging.getLogger(__name__)
+
+LOST_VELOCITY_MAX_AGE_NS = 500_000_000   # a confident frame's velocity older than this says nothing of the loss
 
 
 @dataclass(frozen=True)
@@ -61,6 +63,7 @@ class TrackerConfig:
     min_visible_in_image: float = 0.25
     local_hypotheses: int = 10
     local_rot_deg: float = 40.0
+    seed_rot_deg: float = 15.0     # moves of a plausible pose an earlier search found (the next searches follow it)
     local_trans_frac: float = 0.5
     global_every: int = 2          # every this many recovery searches, one is wide (the others stay local)
     global_viewpoints: int = 8
@@ -141,6 +144,8 @@ class Tracker:
         self._lost_since: int | None = None
         self._generation = 0
         self._searches = 0
+        self._seed: np.ndarray | None = None       # the best plausible pose recovery has found for this loss
+        self._good_velocity = None                 # (velocity, stamp) of the last confidently tracked frame
         self.stats = TrackerStats()
         self._rng = np.random.default_rng(cfg.seed)
         self.stage.views   # built once per mesh (~1 s), here rather than on the first frame
@@ -268,6 +273,8 @@ class Tracker:
         if self.cfg.twin_every:
             T, conf = self._check_twins(obs, frame, T, conf, stages)
         self._accept(T, frame.stamp_ns)
+        if conf >= self.cfg.retry_conf:
+            self._good_velocity = (self.velocity, frame.stamp_ns)
         return T, conf
 
     def _check_twins(self, obs: Observation, frame, T: np.ndarray, conf: float, stages):
@@ -328,7 +335,11 @@ class Tracker:
             self.stats.losses += 1
             self._lost_for = 0
             self._lost_since = frame.stamp_ns
-            self._lost_velocity = self.velocity
+            # the motion of the last confident frames: an occluder that drags the pose on the way to the loss
+            # would hand the search a wrong spin and direction
+            v, at = self._good_velocity or (None, None)
+            self._lost_velocity = v if at is not None and 0 <= frame.stamp_ns - at < LOST_VELOCITY_MAX_AGE_NS \
+                else None
             self._new_generation()
             self._set_state(TrackState.LOST, f"frame {frame.index}: {why}")
         self.T_prev = None  # the velocity is stale once the object is lost
@@ -337,13 +348,14 @@ class Tracker:
     def _new_generation(self) -> None:
         """A new loss (or init): results of searches for an earlier one can never be applied."""
         self._generation += 1
+        self._seed = None
         if self._worker is not None:
             self._worker.cancel()
 
     def _job(self, obs: Observation, frame) -> Job:
         lost_s = (frame.stamp_ns - self._lost_since) * 1e-9 if self._lost_since is not None else 0.0
         return Job(self._generation, obs, frame.stamp_ns, frame.index, self.T.copy(),
-                   getattr(self, "_lost_velocity", None), max(lost_s, 0.0), self._lost_for)
+                   getattr(self, "_lost_velocity", None), max(lost_s, 0.0), self._lost_for, seed=self._seed)
 
     def _recover(self, obs: Observation, frame, stages, hint_mask):
         self._lost_for += 1
@@ -370,6 +382,9 @@ class Tracker:
         if res.generation != self._generation:
             self.stats.stale_results += 1
             return self.T, 0.0
+        # a plausible pose (e.g. the object half behind a gripper) seeds the next searches, which follow it
+        # onto newer frames until it clears the re-acquisition bar or fails
+        self._seed = res.T.copy() if res.confidence >= cfg.local_search_conf else None
         if res.confidence < cfg.reacquire_conf:
             return self.T, res.confidence
         # re-verify on this frame: the object may have moved since the worker's frame (no velocity is
@@ -381,6 +396,7 @@ class Tracker:
         stages["verify"] = (time.perf_counter() - t) * 1e3
         if conf < cfg.reacquire_conf or chroma < cfg.reacquire_chroma:
             self.stats.rejected_recoveries += 1
+            self._seed = T.copy() if conf >= cfg.local_search_conf and chroma >= cfg.reacquire_chroma else None
             log.info("frame %d: recovery pose from frame %d rejected on re-verification (%.2f, colours %.2f)",
                      frame.index, res.index, conf, chroma)
             if self._worker is not None:
@@ -409,6 +425,12 @@ class Tracker:
         hyps = []
         if hint_mask is not None:
             hyps += self._mask_hypotheses(obs.depth, obs.K, hint_mask)
+        if job.seed is not None:   # an earlier search's plausible pose, and small moves of it
+            rng_s = np.random.default_rng(job.round + cfg.seed + 7)
+            hyps.append(job.seed)
+            for _ in range(cfg.local_hypotheses):
+                dT = make_T(random_rotation(rng_s, np.radians(cfg.seed_rot_deg)), rng_s.normal(size=3) * d / 10)
+                hyps.append(make_T(dT[:3, :3] @ job.seed[:3, :3], job.seed[:3, 3] + dT[:3, 3]))
         # every search: the last pose and small perturbations of it; every global_every-th (the first
         # included): the wide search over depth segments, colour regions and viewpoints
         self._searches += 1
@@ -510,12 +532,18 @@ class Tracker:
 
     def _screen(self, obs: Observation, H: np.ndarray, keep: int, stop) -> np.ndarray | None:
         """The `keep` hypotheses of H with the best unpolished sparse score (~0.3 ms each, a tenth of the
-        quick polish) among the 2 x keep best by `depth_screen`, in their order; None when stopped."""
+        quick polish) among the 2 x keep best by `depth_screen`, in their order, each aligned in translation
+        to the observed depth first; None when stopped."""
+        tau = 0.1 * self.model.diameter
+        # vectorised depth checks first (~1 ms for hundreds): each pose slid along its ray onto the observed
+        # surface, the best 2 x keep moved across it too (align_translation), then the sparse score
+        H = depth_snap(self.views, H, obs.depth, obs.K, 6 * tau)
+        if len(H) > 2 * keep:
+            loose = depth_screen(self.views, H, obs.depth, obs.K, tau)
+            H = H[np.sort(np.argsort(-loose, kind="stable")[:2 * keep])]
+        H = align_translation(self.views, H, obs.depth, obs.K, tau, step=tau)
         if len(H) <= keep:
             return H
-        if len(H) > 2 * keep:   # a vectorised depth check first (~1 ms for hundreds), then the sparse score
-            loose = depth_screen(self.views, H, obs.depth, obs.K, 0.1 * self.model.diameter)
-            H = H[np.sort(np.argsort(-loose, kind="stable")[:2 * keep])]
         sc = np.empty(len(H))
         for i in range(0, len(H), 32):
             if stop is not None and stop.is_set():

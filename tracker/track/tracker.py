@@ -522,13 +522,24 @@ class Tracker:
             # catch up: the search took frames; follow the pose over the newest frame handed over since,
             # so the frame loop verifies a pose for (nearly) its own frame
             while (nj := newer()) is not None and nj.generation == job.generation:
-                T = stage.polish(nj.obs, T[None], kind="sparse", colour=True, iterations=8)[0]
-                conf = stage.score(nj.obs, T, dense=False)[0]
+                T, conf = self._follow(nj.obs, T)
                 job = nj
                 if conf < cfg.soft_conf:
                     break
         log.debug("search: %s", {k: round(v, 1) for k, v in st.items()})
         return Result(job.generation, T, conf, job.stamp_ns, job.index, pool, (time.perf_counter() - t0) * 1e3)
+
+    def _follow(self, obs: Observation, T: np.ndarray) -> tuple[np.ndarray, float]:
+        """A found pose followed onto a newer frame, with its sparse score: the object moved while the search
+        ran (at 0.2 m/s, ~7 cm over 10 frames: beyond the polish's pull), so the pose aligned in translation
+        to the new depth is polished beside the pose itself, and the better one kept."""
+        d = self.model.diameter
+        H = np.stack([T, align_translation(self.views, T[None], obs.depth, obs.K, 0.1 * d, step=0.15 * d,
+                                           rounds=3)[0]])
+        H = self.stage.polish(obs, H, kind="sparse", colour=True, iterations=8)
+        sc = self.stage.score(obs, H, dense=False)
+        k = int(np.argmax(sc))
+        return H[k], float(sc[k])
 
     def _screen(self, obs: Observation, H: np.ndarray, keep: int, stop) -> np.ndarray | None:
         """The `keep` hypotheses of H with the best unpolished sparse score (~0.3 ms each, a tenth of the

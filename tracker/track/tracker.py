@@ -59,11 +59,11 @@ class TrackerConfig:
     # ...and of the surface the depth confirms, at least this share has the model's colours (a striped plane
     # under a box face scored 0.93 with none; right poses >= 30% visible have 0.47 and more; 0: off)
     reacquire_chroma: float = 0.25
-    local_search_conf: float = 0.35  # below re-acquisition but above this: a colour-aware rotation search
     min_visible_in_image: float = 0.25
     local_hypotheses: int = 10
     local_rot_deg: float = 40.0
-    seed_rot_deg: float = 15.0     # moves of a plausible pose an earlier search found (the next searches follow it)
+    seed_conf: float = 0.35        # a search's best pose at least this plausible seeds the next searches...
+    seed_rot_deg: float = 15.0     # ...which try it and small moves of it (they follow it onto newer frames)
     local_trans_frac: float = 0.5
     global_every: int = 2          # every this many recovery searches, one is wide (the others stay local)
     global_viewpoints: int = 8
@@ -384,7 +384,7 @@ class Tracker:
             return self.T, 0.0
         # a plausible pose (e.g. the object half behind a gripper) seeds the next searches, which follow it
         # onto newer frames until it clears the re-acquisition bar or fails
-        self._seed = res.T.copy() if res.confidence >= cfg.local_search_conf else None
+        self._seed = res.T.copy() if res.confidence >= cfg.seed_conf else None
         if res.confidence < cfg.reacquire_conf:
             return self.T, res.confidence
         # re-verify on this frame: the object may have moved since the worker's frame (no velocity is
@@ -396,7 +396,7 @@ class Tracker:
         stages["verify"] = (time.perf_counter() - t) * 1e3
         if conf < cfg.reacquire_conf or chroma < cfg.reacquire_chroma:
             self.stats.rejected_recoveries += 1
-            self._seed = T.copy() if conf >= cfg.local_search_conf and chroma >= cfg.reacquire_chroma else None
+            self._seed = T.copy() if conf >= cfg.seed_conf and chroma >= cfg.reacquire_chroma else None
             log.info("frame %d: recovery pose from frame %d rejected on re-verification (%.2f, colours %.2f)",
                      frame.index, res.index, conf, chroma)
             if self._worker is not None:
@@ -415,7 +415,7 @@ class Tracker:
     def _search(self, job: Job, stop, hint_mask=None, newer=None) -> Result | None:
         """One recovery search on one frame (what the worker runs): hypotheses from where the object can
         be, a quick polish and the sparse score for all, the refiner and the polish for the best few, the
-        dense score for the survivors, and a colour-aware local search when the best is plausible only."""
+        dense score for the survivors; a plausible best (seed_conf) seeds the next search."""
         t0 = time.perf_counter()
         cfg = self.cfg
         obs, stage = job.obs, self.stage
@@ -495,28 +495,6 @@ class Tracker:
         st["refined"] = (time.perf_counter() - t0) * 1e3
         k = int(np.argmax(sc))
         T, conf = top[k], float(sc[k])
-        if cfg.reacquire_conf > conf >= cfg.local_search_conf and cfg.use_icp:
-            # plausible but not convincing (e.g. a can turned about its axis): let colour decide among
-            # turns about the object centre, coarse to fine, on the sparse points; dense score at the end
-            T0 = T
-            s_best = stage.score(obs, T, dense=False)[0]
-            for step in (20.0, 8.0, 3.0):
-                axes = rng.normal(size=(8, 3))
-                for a in axes / np.linalg.norm(axes, axis=1, keepdims=True):
-                    if stop is not None and stop.is_set():
-                        return None
-                    c = T[:3, :3] @ self.views.centre + T[:3, 3]
-                    dR = rotvec_to_mat(a * np.radians(step))
-                    h = make_T(dR @ T[:3, :3], dR @ (T[:3, 3] - c) + c)
-                    h = stage.polish(obs, h[None], kind="sparse", colour=True, quick=True)[0]
-                    sh = stage.score(obs, h, dense=False)[0]
-                    if sh > s_best:
-                        T, s_best = h, sh
-                    if stop is not None:
-                        time.sleep(0)
-            if T is not T0:
-                conf2 = float(stage.score(obs, T, ms=st)[0])
-                T, conf = (T, conf2) if conf2 > conf else (T0, conf)
         st["found"] = (time.perf_counter() - t0) * 1e3
         if conf >= cfg.reacquire_conf and newer is not None:
             # catch up: the search took frames; follow the pose over the newest frame handed over since,
@@ -542,26 +520,22 @@ class Tracker:
         return H[k], float(sc[k])
 
     def _screen(self, obs: Observation, H: np.ndarray, keep: int, stop) -> np.ndarray | None:
-        """The `keep` hypotheses of H with the best unpolished sparse score (~0.3 ms each, a tenth of the
-        quick polish) among the 2 x keep best by `depth_screen`, in their order, each aligned in translation
-        to the observed depth first; None when stopped."""
+        """The `keep` hypotheses of H that best meet the observed depth, in their order, each aligned in
+        translation to it first (all vectorised, no rendering: ~10 ms for hundreds); None when stopped."""
         tau = 0.1 * self.model.diameter
-        # vectorised depth checks first (~1 ms for hundreds): each pose slid along its ray onto the observed
-        # surface, the best 2 x keep moved across it too (align_translation), then the sparse score
+        # each pose slid along its ray onto the observed surface; the best 2 x keep by a loose depth check moved
+        # across it too (align_translation) and ranked again on more points with half the tolerance (as good
+        # as the sparse score for this cut, at a tenth of its cost)
         H = depth_snap(self.views, H, obs.depth, obs.K, 6 * tau)
         if len(H) > 2 * keep:
             loose = depth_screen(self.views, H, obs.depth, obs.K, tau)
             H = H[np.sort(np.argsort(-loose, kind="stable")[:2 * keep])]
+        if stop is not None and stop.is_set():
+            return None
         H = align_translation(self.views, H, obs.depth, obs.K, tau, step=tau)
         if len(H) <= keep:
             return H
-        sc = np.empty(len(H))
-        for i in range(0, len(H), 32):
-            if stop is not None and stop.is_set():
-                return None
-            sc[i:i + 32] = self.stage.score(obs, H[i:i + 32], dense=False)
-            if stop is not None:
-                time.sleep(0)   # on the worker: hand the GIL to the frame loop between batches
+        sc = depth_screen(self.views, H, obs.depth, obs.K, 0.5 * tau, points=96)
         return H[np.sort(np.argsort(-sc, kind="stable")[:keep])]
 
     def _chroma(self, obs: Observation, T: np.ndarray) -> float:

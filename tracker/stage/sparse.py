@@ -209,11 +209,12 @@ def _lookup(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, 
 
 def _nearest_observed(depth, K, p, u, v, stride: int, grid: int):
     """For each model point (camera frame, projected at u, v) the nearest observed 3D point among the
-    pixels of a grid x grid window with the given stride around its projection (ICG-style search)."""
-    off = (np.arange(grid) - grid // 2) * stride
+    pixels of a grid x grid window with the given stride (or one per point) around its projection (ICG-style)."""
+    off = np.arange(grid) - grid // 2
     du, dv = np.meshgrid(off, off)
-    uu = (u[:, None] + du.ravel()[None]).ravel()
-    vv = (v[:, None] + dv.ravel()[None]).ravel()
+    s = np.reshape(stride, (-1, 1)) if np.ndim(stride) else stride   # one stride, or one per point
+    uu = (u[:, None] + du.ravel()[None] * s).ravel()
+    vv = (v[:, None] + dv.ravel()[None] * s).ravel()
     d, ok = _lookup(depth, uu, vv)
     ui, vi = np.floor(uu + 0.5), np.floor(vv + 0.5)
     d = d.astype(np.float64)
@@ -228,11 +229,11 @@ def _nearest_observed(depth, K, p, u, v, stride: int, grid: int):
 class _Texture:
     """The observed image on the model's colour axis, blurred, with gradients, in a box around the object."""
 
-    def __init__(self, rgb: np.ndarray, axis: np.ndarray, box):
+    def __init__(self, rgb: np.ndarray, axis: np.ndarray, box, object_px: float | None = None):
         x0, y0, x1, y1 = box
         crop = rgb[y0:y1, x0:x1]
         # big silhouettes: half resolution is still finer than the points are spaced
-        self.f = 0.5 if min(x1 - x0, y1 - y0) > 160 else 1.0
+        self.f = 0.5 if (min(x1 - x0, y1 - y0) if object_px is None else object_px) > 160 else 1.0
         if self.f != 1.0:
             crop = cv2.resize(crop, None, fx=self.f, fy=self.f, interpolation=cv2.INTER_AREA)
         img = cv2.transform(crop.astype(np.float32), axis.astype(np.float32)[None])
@@ -401,6 +402,79 @@ def sparse_polish(model, depth: np.ndarray, K: np.ndarray, T_init: np.ndarray, c
         if np.linalg.norm(xi[:3]) < 2e-4 and np.linalg.norm(xi[3:]) < 1e-4:
             break
     return SparseResult(T, view, it, inl)
+
+
+def sparse_polish_many(model, depth: np.ndarray, K: np.ndarray, T_init: np.ndarray, cfg: SparseConfig = SparseConfig(),
+                       rgb: np.ndarray | None = None, vs: ViewSphere | None = None, iterations: int = 3,
+                       points: int = 100) -> np.ndarray:
+    """`sparse_polish` of many poses N x 4 x 4 at once on `points` of each closest view's points, depth and
+    photometric rows (no contour, as for one pose with `points`): the triage of recovery hypotheses, where
+    a loop over poses spends most of its time in numpy's per-call overhead. Returns N x 4 x 4."""
+    vs = vs or view_sphere(model, cfg)
+    T = np.array(T_init, dtype=np.float64, copy=True).reshape(-1, 4, 4)
+    n, m = len(T), min(points, vs.pts.shape[1])
+    if n == 0:
+        return T
+    diam = model.diameter
+    h, w = depth.shape
+    gate = max(cfg.gate_frac * diam, cfg.gate_min_m)
+    side_px = diam * K[0, 0] / np.maximum(T[:, 2, 3], 1e-3)
+    stride = np.maximum(1, np.rint(side_px * cfg.search_frac / max(cfg.search_grid // 2, 1))).astype(np.int64)
+    prior = cfg.tikhonov * np.array([(0.5 * diam) ** 2] * 3 + [1.0] * 3)
+    live = np.ones(n, bool)
+    tex = None
+    for _ in range(iterations):
+        R, t = T[:, :3, :3], T[:, :3, 3]
+        c = np.einsum("nij,j->ni", R, vs.centre) + t
+        view = np.argmax(-np.einsum("nji,nj->ni", R, c) @ vs.dirs.T, axis=1)
+        p = np.einsum("nij,nkj->nki", R, vs.pts[view, :m]) + t[:, None]
+        nrm = np.einsum("nij,nkj->nki", R, vs.nrm[view, :m])
+        P, Nr, C = p.reshape(-1, 3), nrm.reshape(-1, 3), np.repeat(c, m, axis=0)
+        u, v, z = _project(P, K)
+        facing = np.einsum("ij,ij->i", Nr, P) < -cfg.facing * np.linalg.norm(P, axis=1)
+        q, ok = _nearest_observed(depth, K, P, u, v, np.repeat(stride, m), cfg.search_grid)
+        ok &= facing & (np.linalg.norm(q - P, axis=1) < gate) & np.repeat(live, m)
+        r = np.where(ok, np.einsum("ij,ij->i", q - P, Nr), 0.0)
+        wd = np.where(ok, np.where(np.abs(r) < cfg.huber_m, 1.0, cfg.huber_m / np.maximum(np.abs(r), 1e-12)), 0.0)
+        J = np.concatenate([_cross(P - C, Nr), Nr], axis=1)
+        Jn, Jwn = J.reshape(n, m, 6), (J * wd[:, None]).reshape(n, m, 6)
+        wsum = wd.reshape(n, m).sum(1)
+        H = np.einsum("nki,nkj->nij", Jwn, Jn) + wsum[:, None, None] * np.diag(prior)[None]
+        g = np.einsum("nki,nk->ni", Jwn, r.reshape(n, m))
+        if rgb is not None and vs.textured and cfg.colour_weight > 0:
+            if tex is None:
+                tex = _Texture(rgb, vs.axis, _box(u, v, w, h, 12), object_px=float(np.median(side_px)))
+            I, gx, gy, okp = tex.sample(u, v)
+            sel = (ok & okp).reshape(n, m)
+            cnt = sel.sum(1)
+            use = cnt >= 15
+            if use.any():
+                ref = vs.colour[view, :m]
+                Ii = I.reshape(n, m)
+                mean = lambda a: (a * sel).sum(1, keepdims=True) / np.maximum(cnt, 1)[:, None]   # noqa: E731
+                rc_, ic_ = (ref - mean(ref)) * sel, (Ii - mean(Ii)) * sel
+                gain = (rc_ * ic_).sum(1) / np.maximum((rc_ * rc_).sum(1), 1e-9)
+                sd = np.sqrt((ic_ * ic_).sum(1) / np.maximum(cnt, 1)) + 1e-6
+                rp = (gain[:, None] * rc_ - ic_) / sd[:, None]
+                sdp = np.repeat(sd, m)
+                Jp = _image_rows(P, z, K, gx / sdp, gy / sdp, C).reshape(n, m, 6) * cfg.photo_scale_m
+                wp = np.where(np.abs(rp) < cfg.photo_huber, 1.0, cfg.photo_huber / np.maximum(np.abs(rp), 1e-9))
+                wp = wp * sel * use[:, None]
+                wp = wp * (cfg.colour_weight * wsum / np.maximum(wp.sum(1), 1e-9))[:, None]
+                Jpw = Jp * wp[..., None]
+                H += np.einsum("nki,nkj->nij", Jpw, Jp)
+                g += np.einsum("nki,nk->ni", Jpw, rp * cfg.photo_scale_m)
+        live &= ok.reshape(n, m).sum(1) >= 15   # as for one pose: too few correspondences ends its polish
+        if not live.any():
+            break
+        xi = np.zeros((n, 6))
+        xi[live] = np.linalg.solve(H[live], g[live][..., None])[..., 0]
+        for i in np.nonzero(live)[0]:
+            T[i] = _update(T[i], xi[i], c[i])
+        live &= ~((np.linalg.norm(xi[:, :3], axis=1) < 2e-4) & (np.linalg.norm(xi[:, 3:], axis=1) < 1e-4))
+        gate = max(gate * 0.6, cfg.gate_min_m)
+        stride = np.maximum(1, stride // 2)
+    return T
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,8 @@ from tracker.stage.icp import IcpConfig, icp
 from tracker.stage.refiner import Refiner
 from tracker.stage.render import Renderer, default_renderer
 from tracker.stage.score import ScoreConfig, score_poses
-from tracker.stage.sparse import SparseConfig, ViewSphere, sparse_polish, sparse_score, view_sphere
+from tracker.stage.sparse import (SparseConfig, ViewSphere, sparse_polish, sparse_polish_many, sparse_score,
+                                   view_sphere)
 from tracker.core.types import Observation
 
 # a quick (triage) polish: many hypotheses a few degrees off each need only a few steps to rank alike
@@ -126,8 +127,12 @@ class Stage:
         rgb = obs.rgb if (self.cfg.use_colour if colour is None else colour) else None
         if (kind or self.cfg.polish) == "sparse":
             its = QUICK_SPARSE_ITERATIONS if quick and iterations is None else iterations
-            out = np.stack([sparse_polish(self.model, obs.depth, obs.K, h, self.sparse_cfg, rgb=rgb, vs=self.views,
-                                          iterations=its, points=points).T for h in T])
+            if points is not None and len(T) > 1:   # a triage of many poses on few points: all at once
+                out = sparse_polish_many(self.model, obs.depth, obs.K, T, self.sparse_cfg, rgb=rgb, vs=self.views,
+                                         iterations=its or self.sparse_cfg.iterations, points=points)
+            else:
+                out = np.stack([sparse_polish(self.model, obs.depth, obs.K, h, self.sparse_cfg, rgb=rgb,
+                                              vs=self.views, iterations=its, points=points).T for h in T])
         else:
             icp_cfg = QUICK_ICP if quick else IcpConfig(iterations=self.cfg.icp_iterations)
             icp_cfg = replace(icp_cfg, point_weight=self.cfg.point_weight)

@@ -475,16 +475,10 @@ class Tracker:
         st["screen"] = (time.perf_counter() - t0) * 1e3
         # triage: a quick sparse polish and the sparse score (hypotheses tens of degrees off all score
         # near zero unpolished)
-        polished, sc = [], []
-        for h in H:
-            if stop is not None and stop.is_set():
-                return None
-            h = stage.polish(obs, h[None], kind="sparse", colour=True, quick=True, points=100)
-            polished.append(h[0])
-            sc.append(stage.score(obs, h, dense=False)[0])
-            if stop is not None:
-                time.sleep(0)   # on the worker: hand the GIL to the frame loop between hypotheses
-        H, sc = np.stack(polished), np.array(sc)
+        H = stage.polish(obs, H, kind="sparse", colour=True, quick=True, points=100)   # all at once (~15 ms)
+        if stop is not None and stop.is_set():
+            return None
+        sc = stage.score(obs, H, dense=False)
         st["triage"] = (time.perf_counter() - t0) * 1e3
         top = H[np.argsort(-sc)[:cfg.recovery_refine_top]]
         if float(sc.max()) < cfg.hard_conf * 0.5 or (stop is not None and stop.is_set()):

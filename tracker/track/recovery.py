@@ -273,7 +273,7 @@ def hypothesis_centres(job: Job, diameter: float, hull_radius: float, app: Appea
             win = win[(win > 0) & ~known_occluded(win)]
             if len(win):
                 coloured.append(_ray_point(K, u, v, float(np.median(win)) + hull_radius * 0.5))
-    for u, v, z in depth_segments(depth, K, diameter, seed=job.round):
+    for u, v, z in depth_segments(depth, K, diameter, seed=job.round, step=4):
         segments.append(_ray_point(K, u, v, z + hull_radius * 0.5))
     segments.sort(key=dist)
     found = coloured + segments
@@ -301,7 +301,7 @@ def _view_points(vs, H: np.ndarray, points: int):
     to_cam = -np.einsum("nji,nj->ni", R, c)                          # camera direction in the object frame
     view = np.argmax(to_cam @ vs.dirs.T, axis=1)
     step = max(1, vs.pts.shape[1] // points)
-    return np.einsum("nij,nkj->nki", R, vs.pts[view, ::step]) + t[:, None], c
+    return vs.pts[view, ::step] @ R.transpose(0, 2, 1) + t[:, None], c
 
 
 def _observed_at(p: np.ndarray, depth: np.ndarray, K: np.ndarray):

@@ -464,8 +464,7 @@ class Tracker:
         if stop is not None and stop.is_set():
             return None
         H = np.stack(hyps)
-        vis = np.array([self._in_image(h, obs.K, obs.depth.shape) >= cfg.min_visible_in_image for h in H])
-        H = H[vis]
+        H = H[self._in_image(H, obs.K, obs.depth.shape) >= cfg.min_visible_in_image]
         if len(H) == 0:
             return Result(job.generation, job.T_last, 0.0, job.stamp_ns, job.index, 0, 0.0)
         pool = len(H)
@@ -538,13 +537,16 @@ class Tracker:
             return 1.0
         return chroma_agreement(self.views, T, obs.rgb, obs.depth, obs.K, 0.05 * self.model.diameter)
 
-    def _in_image(self, T: np.ndarray, K: np.ndarray, shape) -> float:
-        """Fraction of the object's projected box that lies inside the image (of this shape)."""
-        win = crop_windows(T[None], K, self.model.diameter, 0.8)[0]
-        x0, y0, w, h = win
-        ix = max(0.0, min(x0 + w, shape[1]) - max(x0, 0.0))
-        iy = max(0.0, min(y0 + h, shape[0]) - max(y0, 0.0))
-        return float(ix * iy / max(w * h, 1e-9)) if T[2, 3] > 0 else 0.0
+    def _in_image(self, T: np.ndarray, K: np.ndarray, shape):
+        """Fraction of the object's projected box that lies inside the image (of this shape): a float for one
+        pose 4 x 4, an array for poses N x 4 x 4."""
+        one = T.ndim == 2
+        T = T.reshape(-1, 4, 4)
+        x0, y0, w, h = crop_windows(T, K, self.model.diameter, 0.8).T
+        ix = np.maximum(0.0, np.minimum(x0 + w, shape[1]) - np.maximum(x0, 0.0))
+        iy = np.maximum(0.0, np.minimum(y0 + h, shape[0]) - np.maximum(y0, 0.0))
+        frac = np.where(T[:, 2, 3] > 0, ix * iy / np.maximum(w * h, 1e-9), 0.0)
+        return float(frac[0]) if one else frac
 
     def _mask_hypotheses(self, depth, K, mask) -> list[np.ndarray]:
         m = mask & (depth > 0)

@@ -81,7 +81,7 @@ class TrackerConfig:
     recovery_hypotheses: int = 32  # polished and scored per search (the best of the screened pool), before
     recovery_dense_centres: int = 1  # ...the refiner sees the best few; found centres with the dense rotations
     recovery_dense_views: int = 80   # viewpoints x 6 turns about the ray at those centres
-    recovery_refine_top: int = 3
+    recovery_refine_top: int = 2
 
     @property
     def thresholds(self) -> tuple[float, ...]:

@@ -327,6 +327,16 @@ def depth_screen(vs, H: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float
     return con / (con + contra + 1.0) * np.minimum(1.0, con / (0.5 * np.maximum(inside.sum(1), 1)))
 
 
+def depth_evidence(vs, T: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float, points: int = 96) -> float:
+    """The share of the closest view's surface points at pose T, of those inside the image, whose observed
+    depth can confirm or contradict the pose: at the surface (within tau) or behind it. Depth in front is an
+    occluder, no depth says nothing: near 0 (a stereo shadow cast by a near occluder blanks the object's
+    depth while its image stays in view, a hand covers it) a low score is no evidence against the pose."""
+    z, d, inside = _observed_at(_view_points(vs, T[None], points)[0], depth, K)
+    n = int(inside.sum())
+    return float((inside & (d > 0) & (d > z - tau)).sum() / n) if n else 0.0
+
+
 def depth_snap(vs, H: np.ndarray, depth: np.ndarray, K: np.ndarray, gate: float, points: int = 48,
                rounds: int = 2) -> np.ndarray:
     """H (N x 4 x 4) with each pose slid along its viewing ray until its closest view's surface points meet

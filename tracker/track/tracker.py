@@ -28,7 +28,7 @@ from tracker.core.geometry import inv_T, make_T, random_rotation, rotvec_to_mat,
 from tracker.stage.occlusion import mark_occluders
 from tracker.model.object_model import ObjectModel
 from tracker.track.recovery import (Appearance, Job, RecoveryWorker, Result, align_translation, chroma_agreement,
-                                    depth_screen, depth_snap, hypothesis_centres, rotations_at)
+                                    depth_evidence, depth_screen, depth_snap, hypothesis_centres, rotations_at)
 from tracker.stage.refiner import Refiner
 from tracker.stage.render import Renderer
 from tracker.stage.sparse import SparseConfig, view_sphere
@@ -60,6 +60,7 @@ class TrackerConfig:
     # under a box face scored 0.93 with none; right poses >= 30% visible have 0.47 and more; 0: off)
     reacquire_chroma: float = 0.25
     min_visible_in_image: float = 0.25
+    min_depth_evidence: float = 0.2   # below this share of the predicted surface with depth to judge it: hold
     local_hypotheses: int = 10
     local_rot_deg: float = 40.0
     seed_conf: float = 0.35        # a search's best pose at least this plausible seeds the next searches...
@@ -252,6 +253,12 @@ class Tracker:
         if self._in_image(T_pred, obs.K, obs.depth.shape) < self.cfg.min_visible_in_image:
             self._go_lost(frame, "object left the image")
             return T_pred, 0.0
+        tau = max(0.03 * self.model.diameter, 0.006)   # the score's depth tolerance
+        if depth_evidence(self.views, T_pred, obs.depth, obs.K, tau) < self.cfg.min_depth_evidence:
+            # no depth that could judge the predicted pose (none, or only an occluder's): hold the prediction (the
+            # velocity carries on) rather than call it wrong; M such frames in a row still mean LOST
+            self._low_confidence(frame, f"no depth to judge the pose for {self.cfg.lost_frames} frames")
+            return (T_pred if self.state == TrackState.TRACKING else self.T), 0.0
         res = self._run(obs, T_pred, stages, net=self.cfg.refiner_every_frame)
         T, conf = res.poses[0], float(res.scores[0])
         if self.stage.refiner is not None and not self.cfg.refiner_every_frame and conf < self.cfg.retry_conf:

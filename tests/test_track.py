@@ -81,7 +81,9 @@ def test_loss_is_detected_and_recovered(occlusion_sequence, caplog):
             # live loop never waits; the bench measures that at the camera rate)
             tr.wait_recovery()
     tr.close()
-    hidden = [i for i in range(occ_start + 4, occ_stop - 4)]
+    # the occluder slides in over a few frames; a frame that shows no depth that could judge the pose holds
+    # the prediction, so LOST comes lost_frames frames into the full cover
+    hidden = [i for i in range(occ_start + 2 + tr.cfg.lost_frames, occ_stop - 4)]
     assert all(states[i].state == TrackState.LOST for i in hidden), "a fully hidden object must be LOST"
     visible_again = occ_stop
     back = [i for i in range(visible_again, visible_again + 10) if states[i].state == TrackState.TRACKING]

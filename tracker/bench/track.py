@@ -66,7 +66,7 @@ def track_sequence(rec: Path, tracker_factory, init: str = "register", pace: boo
     pts = model.sample_points(1000)
     renderer = default_renderer()
     ends = [b for _, b in meta.get("full_occlusion", [])]
-    rows, info = [], {}
+    rows, info, silhouettes = [], {}, []
     tr = None
     with open_source(f"replay:{rec}") as src:
         t_wall = s0 = None
@@ -105,7 +105,7 @@ def track_sequence(rec: Path, tracker_factory, init: str = "register", pace: boo
                    "step_cpu_ms": c_step,
                    "stages": dict(est.stages_ms)}
             if any(b - 5 <= f.index <= b + 45 for b in ends):
-                row["full_px"] = _full_silhouette_px(model, gt, f.intrinsics, renderer)
+                silhouettes.append((row, gt, f.intrinsics))   # rendered after the run: not on its clock
             if check_scores is not None and was == "TRACKING":
                 c_chk = time.process_time()
                 from tracker.stage.score import score_poses
@@ -120,6 +120,8 @@ def track_sequence(rec: Path, tracker_factory, init: str = "register", pace: boo
         info["cpu_s"] = time.process_time() - cpu0 - check_cpu if cpu0 is not None else 0.0
     if hasattr(tr, "close"):
         tr.close()
+    for row, gt, intr in silhouettes:
+        row["full_px"] = _full_silhouette_px(model, gt, intr, renderer)
     if hasattr(tr, "stats"):
         info["tracker_stats"] = {k: v for k, v in vars(tr.stats).items() if isinstance(v, (int, float))}
     return model, rows, meta, info

@@ -423,7 +423,7 @@ class Tracker:
         """One recovery search on one frame (what the worker runs): hypotheses from where the object can
         be, a quick polish and the sparse score for all, the refiner and the polish for the best few, the
         dense score for the survivors; a plausible best (seed_conf) seeds the next search."""
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         cfg = self.cfg
         obs, stage = job.obs, self.stage
         d = self.model.diameter
@@ -504,6 +504,7 @@ class Tracker:
                 job = nj
                 if conf < cfg.soft_conf:
                     break
+        st["cpu"] = (time.thread_time() - c0) * 1e3   # this thread's CPU: the rest of found was waiting for a core
         log.debug("search: %s", {k: round(v, 1) for k, v in st.items()})
         return Result(job.generation, T, conf, job.stamp_ns, job.index, pool, (time.perf_counter() - t0) * 1e3)
 

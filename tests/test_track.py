@@ -299,3 +299,79 @@ def test_cancel_stops_the_running_search():
     assert started.wait(10) and not gave_up.wait(0.2)
     w.close()
     assert not w.alive and gave_up.is_set()
+
+
+def _frame(rec, i=5):
+    with open_source(f"replay:{rec}:{i}:{i + 1}") as src:
+        return next(iter(src))
+
+
+def test_hypotheses_off_the_surface_are_aligned_onto_it(box_sequence):
+    """A centre guessed from a front surface is off along the ray and across it: depth_snap slides a pose
+    along its ray onto the observed depth, align_translation also moves it across; both vectorised."""
+    from tracker.stage.sparse import view_sphere
+    from tracker.track.recovery import align_translation, depth_snap
+    name, model = _model(box_sequence)
+    f = _frame(box_sequence)
+    gt, K, vs, d = f.gt[name], f.intrinsics.K, view_sphere(model), model.diameter
+    ray = gt[:3, 3] / np.linalg.norm(gt[:3, 3])
+    side = np.cross(ray, [0.0, 1.0, 0.0])
+    side /= np.linalg.norm(side)
+    along, across = gt.copy(), gt.copy()
+    along[:3, 3] -= 0.3 * d * ray
+    across[:3, 3] += -0.25 * d * ray + 0.12 * d * side
+    err = lambda H: np.linalg.norm(H[:, :3, 3] - gt[:3, 3], axis=1) / d   # noqa: E731
+    snapped = depth_snap(vs, np.stack([along, gt]), f.depth, K, 0.6 * d)
+    assert err(snapped)[0] < 0.06 and err(snapped)[1] < 0.03   # onto the surface; the truth stays put
+    aligned = align_translation(vs, np.stack([across, gt]), f.depth, K, 0.1 * d, step=0.1 * d)
+    assert err(aligned)[0] < 0.06 and err(aligned)[1] < 0.03
+
+
+def test_batched_triage_polish_matches_one_pose_at_a_time(box_sequence):
+    from tracker.core.geometry import make_T, random_rotation
+    from tracker.stage.sparse import SparseConfig, sparse_polish, sparse_polish_many, view_sphere
+    name, model = _model(box_sequence)
+    f = _frame(box_sequence)
+    gt, K, vs, d = f.gt[name], f.intrinsics.K, view_sphere(model), model.diameter
+    rng = np.random.default_rng(3)
+    H = np.stack([make_T(random_rotation(rng, np.radians(8)) @ gt[:3, :3], gt[:3, 3] + rng.normal(size=3) * 0.02 * d)
+                  for _ in range(6)])
+    one = np.stack([sparse_polish(model, f.depth, K, h, SparseConfig(), vs=vs, iterations=3, points=100).T
+                    for h in H])
+    many = sparse_polish_many(model, f.depth, K, H, SparseConfig(), vs=vs, iterations=3, points=100)
+    assert many.shape == H.shape
+    assert np.abs(many[:, :3, 3] - one[:, :3, 3]).max() < 1e-6    # the same Gauss-Newton without texture
+    before = np.linalg.norm(H[:, :3, 3] - gt[:3, 3], axis=1)
+    after = np.linalg.norm(many[:, :3, 3] - gt[:3, 3], axis=1)
+    assert np.median(after) < 0.6 * np.median(before)
+
+
+def test_depth_evidence_tells_an_unjudgeable_frame_from_a_wrong_pose(box_sequence):
+    """A stereo shadow or an occluder leaves no depth that could judge the pose: evidence near 0; a pose in
+    front of the background has evidence (the background seen behind it contradicts it)."""
+    from tracker.stage.sparse import view_sphere
+    from tracker.track.recovery import depth_evidence
+    name, model = _model(box_sequence)
+    f = _frame(box_sequence)
+    gt, K, vs = f.gt[name], f.intrinsics.K, view_sphere(model)
+    tau = 0.03 * model.diameter
+    blank = np.where(f.mask, 0.0, f.depth).astype(np.float32)          # the object's depth shadowed away
+    occluded = np.where(f.mask, 0.2, f.depth).astype(np.float32)       # something close in front of it
+    floating = gt.copy()
+    floating[2, 3] -= 0.3 * model.diameter
+    assert depth_evidence(vs, gt, f.depth, K, tau) > 0.8
+    assert depth_evidence(vs, gt, blank, K, tau) < 0.2 and depth_evidence(vs, gt, occluded, K, tau) < 0.2
+    assert depth_evidence(vs, floating, f.depth, K, tau) > 0.8
+
+
+def test_a_quick_search_does_not_hide_a_wide_ones_better_result():
+    from tracker.core.types import Observation
+    from tracker.track.recovery import Job, RecoveryWorker, Result
+    conf = {1: 0.6, 2: 0.0}
+    w = RecoveryWorker(lambda j, s, newer=None: Result(j.generation, np.eye(4), conf[j.index], 0, j.index, 1, 0.0))
+    obs = Observation(np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.float32), np.eye(3))
+    for i in (1, 2):   # both end before the frame loop polls
+        w.submit(Job(1, obs, 0, i, np.eye(4), None, 0.0, i))
+        assert w.wait_idle(10)
+    assert w.poll(1).index == 1
+    w.close()

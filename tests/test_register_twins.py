@@ -1,5 +1,6 @@
 """Registration that appearance decides (symmetric twins), the CAD frame kept, units, honest refusal,
 and the tracker's twin check. Scenes are made here from procedural textured meshes."""
+import threading
 from dataclasses import replace
 
 import numpy as np
@@ -152,19 +153,40 @@ def test_below_the_floor_raises_and_the_cli_writes_nothing(short_sequence, tmp_p
     assert rc == 2 and not out.exists() and "UnitError" in err and "--units cm" in err
 
 
-def test_tracker_switches_to_the_textured_twin(box_scene, renderer, caplog):
+@pytest.mark.parametrize("recovery", ["worker", "inline"])
+def test_tracker_switches_to_the_textured_twin(box_scene, renderer, caplog, recovery):
+    """On the twin worker (the default) a switch found on one frame turns the next frame's pose; inline
+    (no threads) the frame that checks switches."""
     mesh, sc = box_scene
     model = ObjectModel("box", mesh)
     frame = Frame(sc.rgb, sc.depth, INTR, 0, 0)
     S = box_turns(mesh)[0]
-    tr = Tracker(model, None, TrackerConfig(twin_every=1, twin_min_gap=1), renderer)
-    tr.init(sc.T_gt @ S)                        # started on the wrong twin
     caplog.set_level("INFO", logger="tracker.track.tracker")
-    for i in range(2):
-        est = tr.step(replace(frame, index=i, stamp_ns=i * 33_000_000))
-    assert tr.stats.twin_switches >= 1
-    assert rotation_error_deg(est.T_cam_obj[:3, :3], sc.T_gt[:3, :3]) < 10
+    with Tracker(model, None, TrackerConfig(twin_every=1, twin_min_gap=1, recovery=recovery), renderer) as tr:
+        tr.init(sc.T_gt @ S)                        # started on the wrong twin
+        for i in range(3):
+            est = tr.step(replace(frame, index=i, stamp_ns=i * 33_000_000))
+            assert tr.wait_twins()
+        assert tr.stats.twin_switches >= 1
+        assert est.state.value == "TRACKING"
+        assert rotation_error_deg(est.T_cam_obj[:3, :3], sc.T_gt[:3, :3]) < 10
     assert any("symmetric twin" in r.message for r in caplog.records)
+    assert not [t for t in threading.enumerate() if t.name.startswith("any6d-twins")]
+
+
+def test_tracker_drops_a_twin_switch_for_an_earlier_tracking_run(box_scene, renderer):
+    """A switch the worker found before the tracker was re-initialised is never applied."""
+    mesh, sc = box_scene
+    model = ObjectModel("box", mesh)
+    frame = Frame(sc.rgb, sc.depth, INTR, 0, 0)
+    S = box_turns(mesh)[0]
+    with Tracker(model, None, TrackerConfig(twin_every=1, twin_min_gap=1), renderer) as tr:
+        tr.init(sc.T_gt @ S)
+        tr.step(frame)
+        assert tr.wait_twins() and tr.stats.twin_checks == 1
+        tr.init(sc.T_gt @ S)                    # a new tracking run: the check's result is stale
+        tr.step(replace(frame, index=1, stamp_ns=33_000_000))
+        assert tr.stats.twin_switches == 0
 
 
 def test_run_stops_on_a_cad_mesh_in_the_wrong_unit(short_sequence, tmp_path, capsys):

@@ -68,3 +68,35 @@ def test_sparse_score_is_rechecked_densely_near_a_threshold(scene):
     dense = float(stage.score(obs, sc.T_gt)[0])
     assert float(stage.score(obs, sc.T_gt, dense=False, near=(s,), margin=0.1)[0]) == dense    # near: dense
     assert stage.counts["dense"] == n + 2
+
+
+def test_background_threads_give_way_while_a_frame_loop_steps():
+    """A thread other than the frame loop waits at give_way() until the step ends (or max_s), the loop
+    itself never does, and nothing waits when no step runs."""
+    import threading
+    import time
+    from tracker.stage.threads import LoopGate
+    gate = LoopGate(max_s=2.0)
+    gate.give_way()                                   # no step: returns at once
+    done = []
+
+    def background():
+        gate.give_way()
+        done.append(time.perf_counter())
+
+    with gate.step():
+        with gate.step():                             # reentrant
+            gate.give_way()                           # the loop's own thread goes on
+        th = threading.Thread(target=background)
+        th.start()
+        time.sleep(0.2)
+        assert not done                               # still inside the step: the thread waits
+        t_end = time.perf_counter()
+    th.join(5)
+    assert done and done[0] >= t_end and gate.waited_s >= 0.15
+    short = LoopGate(max_s=0.05)
+    with short.step():
+        th = threading.Thread(target=short.give_way)
+        th.start()
+        th.join(1.0)
+        assert not th.is_alive()                      # a step that runs long never holds a thread for good

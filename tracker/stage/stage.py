@@ -17,6 +17,7 @@ from tracker.stage.refiner import Refiner
 from tracker.stage.render import Renderer, default_renderer
 from tracker.stage.score import ScoreConfig, score_poses
 from tracker.stage.sparse import SparseConfig, ViewSphere, sparse_polish, sparse_score, view_sphere
+from tracker.stage.threads import LOOP_GATE
 from tracker.core.types import Observation
 
 # a quick (triage) polish: many hypotheses a few degrees off each need only a few steps to rank alike
@@ -57,6 +58,12 @@ def mask_iou(model, T: np.ndarray, mask: np.ndarray, K: np.ndarray, renderer: Re
         r = ren.mask[i]
         out[i] = (r & obs).sum() / max((r | obs).sum(), 1)
     return out
+
+
+def _gated(fn):
+    """fn, called after giving way to a frame loop's step when on a background thread (one pose per call)."""
+    LOOP_GATE.give_way()
+    return fn
 
 
 def _add(ms: dict, key: str, t0: float) -> None:
@@ -108,6 +115,7 @@ class Stage:
         if self.refiner is None or iters <= 0:
             return T
         ms = {} if ms is None else ms
+        LOOP_GATE.give_way()
         t = time.perf_counter()
         before = dict(self.refiner.timings)
         T = self.refiner.refine(self.model, obs.rgb, obs.depth, obs.K, T, iterations=iters)
@@ -126,13 +134,13 @@ class Stage:
         rgb = obs.rgb if (self.cfg.use_colour if colour is None else colour) else None
         if (kind or self.cfg.polish) == "sparse":
             its = QUICK_SPARSE_ITERATIONS if quick and iterations is None else iterations
-            out = np.stack([sparse_polish(self.model, obs.depth, obs.K, h, self.sparse_cfg, rgb=rgb, vs=self.views,
-                                          iterations=its, points=points).T for h in T])
+            out = np.stack([_gated(sparse_polish)(self.model, obs.depth, obs.K, h, self.sparse_cfg, rgb=rgb,
+                                                  vs=self.views, iterations=its, points=points).T for h in T])
         else:
             icp_cfg = QUICK_ICP if quick else IcpConfig(iterations=self.cfg.icp_iterations)
             icp_cfg = replace(icp_cfg, point_weight=self.cfg.point_weight)
-            out = np.stack([icp(self.model, obs.depth, obs.K, h, icp_cfg, self.renderer, obs_mask=obs.mask,
-                                rgb=rgb).T for h in T])
+            out = np.stack([_gated(icp)(self.model, obs.depth, obs.K, h, icp_cfg, self.renderer, obs_mask=obs.mask,
+                                        rgb=rgb).T for h in T])
         _add(ms, "icp", t)
         return out
 
@@ -147,8 +155,8 @@ class Stage:
         if dense:
             return self._dense(obs, T, ms)
         t = time.perf_counter()
-        s = np.array([sparse_score(self.model, obs.rgb, obs.depth, obs.K, x, self.sparse_cfg, self.views).confidence
-                      for x in T])
+        s = np.array([_gated(sparse_score)(self.model, obs.rgb, obs.depth, obs.K, x, self.sparse_cfg,
+                                           self.views).confidence for x in T])
         _add(ms, "score", t)
         close = np.array([bool(near) and min(abs(v - th) for th in near) < margin for v in s])
         if close.any():
@@ -156,6 +164,7 @@ class Stage:
         return s
 
     def _dense(self, obs: Observation, T: np.ndarray, ms: dict) -> np.ndarray:
+        LOOP_GATE.give_way()
         t = time.perf_counter()
         s = np.array([x.confidence for x in score_poses(self.model, obs.rgb, obs.depth, obs.K, T, ScoreConfig(),
                                                         self.renderer)])

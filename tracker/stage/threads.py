@@ -5,16 +5,59 @@ that only add context switches. Measured on the 2-core bench machine (README, "T
 with one intra-op thread and no spin-waiting, OpenCV single-threaded, the renderer's batch pool at two
 threads (only batches of poses, in registration and recovery, use it) are the fastest per frame. The
 GIL switch interval drops from 5 ms to 1 ms, so the recovery worker's Python cannot hold the frame loop.
+`LOOP_GATE` goes further: background threads (the recovery search, the twin check) give way at each pose
+they polish or score while a frame loop is inside a step, so the step does not ping-pong the GIL with them.
 """
 from __future__ import annotations
 
 import os
+import threading
+import time
+from contextlib import contextmanager
 
 ORT_THREADS = 1          # intra-op threads of the refiner's onnxruntime session
 ORT_SPINNING = False     # idle onnxruntime threads spin-wait by default, burning the other core
 OPENCV_THREADS = 1
 RENDER_THREADS = 2
 SWITCH_INTERVAL_S = 0.001  # the frame loop waits at most this long for the GIL the recovery worker holds
+GIVE_WAY_MAX_S = 0.05      # a background thread waits at most this long for one step to end
+
+
+class LoopGate:
+    """Frame loops hold it during a step (`with gate.step():`, reentrant per thread); any other thread
+    calling `give_way()` then waits, without the GIL, until no step runs (at most max_s). `waited_s`:
+    the background threads' total wait."""
+
+    def __init__(self, max_s: float = GIVE_WAY_MAX_S):
+        self.max_s = max_s
+        self._cv = threading.Condition()
+        self._owners: dict[int, int] = {}   # thread id -> nesting depth
+        self.waited_s = 0.0
+
+    @contextmanager
+    def step(self):
+        me = threading.get_ident()
+        with self._cv:
+            self._owners[me] = self._owners.get(me, 0) + 1
+        try:
+            yield
+        finally:
+            with self._cv:
+                self._owners[me] -= 1
+                if not self._owners[me]:
+                    del self._owners[me]
+                    self._cv.notify_all()
+
+    def give_way(self) -> None:
+        if not self._owners or threading.get_ident() in self._owners:   # the common case: no lock taken
+            return
+        t = time.perf_counter()
+        with self._cv:
+            self._cv.wait_for(lambda: not self._owners, self.max_s)
+        self.waited_s += time.perf_counter() - t
+
+
+LOOP_GATE = LoopGate()   # one per process: every tracker's frame loop and every background thread
 
 
 def cores() -> int:

@@ -34,6 +34,7 @@ import numpy as np
 
 from devices.frame import Frame
 from tracker.stage.occlusion import occluder_masks
+from tracker.stage.threads import LOOP_GATE
 from tracker.track.tracker import Tracker, TrackerConfig, TrackerStats
 from tracker.core.types import PoseEstimate, TrackState
 
@@ -90,7 +91,14 @@ class MultiTracker:
         self.trackers[name].init(T_cam_obj, stamp_ns)
 
     def step(self, frame: Frame) -> dict[str, PoseEstimate]:
-        """One estimate per object for this frame, in construction order."""
+        """One estimate per object for this frame, in construction order (background threads give way to
+        the whole step, occluders included)."""
+        if any(tr.cfg.recovery != "worker" for tr in self.trackers.values()):   # a step that waits for a search
+            return self._step(frame)
+        with LOOP_GATE.step():
+            return self._step(frame)
+
+    def _step(self, frame: Frame) -> dict[str, PoseEstimate]:
         self._stats.frames += 1
         frame = self._clean(frame)
         masks = self._occluders(frame) if self.occlusion and len(self.trackers) > 1 else {}

@@ -33,6 +33,7 @@ from tracker.stage.refiner import Refiner
 from tracker.stage.render import Renderer
 from tracker.stage.sparse import SparseConfig, view_sphere
 from tracker.stage.stage import Stage, StageConfig, StageResult
+from tracker.stage.threads import LOOP_GATE
 from tracker.core.types import Observation, PoseEstimate, TrackState
 
 log = logging.getLogger(__name__)
@@ -82,8 +83,9 @@ class TrackerConfig:
 
     @property
     def thresholds(self) -> tuple[float, ...]:
-        """The confidences a decision turns on; a sparse score within score_margin of one is re-checked densely."""
-        return (self.hard_conf, self.soft_conf, self.retry_conf, self.reacquire_conf)
+        """The confidences a tracking frame's decision turns on (lost, low, refiner retry); a sparse score
+        within score_margin of one is re-checked densely. Re-acquisition is always decided densely."""
+        return (self.hard_conf, self.soft_conf, self.retry_conf)
 
     def stage(self) -> StageConfig:
         """The stage this tracker runs (refiner on/off, polish kind, colour) from its YAML keys."""
@@ -106,6 +108,38 @@ class TrackerStats:
     twin_checks: int = 0
     twin_switches: int = 0
     state_changes: list = field(default_factory=list)
+
+
+# a twin switch the worker found is dropped when the pose has since turned or moved more than this
+TWIN_STALE_DEG = 15.0
+TWIN_STALE_FRAC = 0.2   # of the diameter
+
+
+@dataclass(frozen=True)
+class TwinJob:
+    """One twin check: the frame, the pose to check, and the tracking run (generation) and stage it serves."""
+
+    generation: int
+    obs: Observation
+    index: int
+    T: np.ndarray
+    stage: Stage
+    turns: list
+    exact: np.ndarray
+
+
+@dataclass(frozen=True)
+class TwinCheck:
+    """What a twin check found: best > 0 is the index of a clearly better twin in P (P[0] is the pose)."""
+
+    generation: int
+    index: int
+    job: TwinJob
+    best: int
+    P: np.ndarray
+    scores: np.ndarray
+    app: np.ndarray
+    ms: float
 
 
 def twin_candidates(model: ObjectModel) -> tuple[list, np.ndarray]:
@@ -149,6 +183,7 @@ class Tracker:
         self._twin_last = -cfg.twin_min_gap     # frame of the last twin check
         self._appearance = Appearance.from_rgb(self.views.rgb)
         self._worker: RecoveryWorker | None = None
+        self._twins: RecoveryWorker | None = None   # the twin check's own worker (started on the first check)
         self.recovery_slots = None   # a threading.Semaphore several trackers' recovery workers share, or None
         self._closed = False
         self._search_views = viewpoint_rotations(cfg.global_viewpoints, 2)
@@ -181,6 +216,9 @@ class Tracker:
         if self._worker is not None:
             self._worker.close()
             self._worker = None
+        if self._twins is not None:
+            self._twins.close()
+            self._twins = None
 
     def __enter__(self):
         return self
@@ -192,13 +230,24 @@ class Tracker:
         """Block until the recovery worker has finished its pending search (offline evaluation, tests)."""
         return self._worker.wait_idle(timeout) if self._worker is not None else True
 
+    def wait_twins(self, timeout: float = 30.0) -> bool:
+        """Block until the twin check's worker has finished its pending check (tests, offline use)."""
+        return self._twins.wait_idle(timeout) if self._twins is not None else True
+
     def predict(self, stamp_ns: int) -> np.ndarray | None:
         """The pose the tracker expects at stamp_ns, or None unless TRACKING (other objects' occluders)."""
         return self._predict(stamp_ns) if self.state == TrackState.TRACKING and self.T is not None else None
 
     def step(self, frame: Frame, hint_mask: np.ndarray | None = None,
              occluders: np.ndarray | None = None) -> PoseEstimate:
-        """occluders: bool HxW, pixels other tracked objects hide this one at (tracker/stage/occlusion.py)."""
+        """occluders: bool HxW, pixels other tracked objects hide this one at (tracker/stage/occlusion.py).
+        With the recovery worker on, its search and the twin check give way while the step runs."""
+        if self.cfg.recovery != "worker":   # "wait" waits in the step for a search that must not give way
+            return self._step(frame, hint_mask, occluders)
+        with LOOP_GATE.step():
+            return self._step(frame, hint_mask, occluders)
+
+    def _step(self, frame: Frame, hint_mask, occluders) -> PoseEstimate:
         t0 = time.perf_counter()
         self.stats.frames += 1
         stages: dict[str, float] = {}
@@ -243,6 +292,7 @@ class Tracker:
                               near=self.cfg.thresholds, margin=self.cfg.score_margin, ms=stages)
 
     def _track(self, obs: Observation, frame, stages):
+        self._take_twin(frame)
         T_pred = self._predict(frame.stamp_ns)
         if self._in_image(T_pred, obs.K, obs.depth.shape) < self.cfg.min_visible_in_image:
             self._go_lost(frame, "object left the image")
@@ -273,10 +323,10 @@ class Tracker:
     def _check_twins(self, obs: Observation, frame, T: np.ndarray, conf: float, stages):
         """Every twin_every frames, or when the confidence drops below twin_drop x its running level,
         score the pose's symmetric twins with the appearance term registration uses (tracker/stage/twins.py)
-        and switch to one that is clearly better in both score and appearance; log the switch."""
-        from tracker.stage.twins import TwinConfig, appearance, twins_of
-        # half the registration's crop resolution: the check runs on the frame loop (8 twins: ~10 ms, not ~45)
-        cfg, tw = self.cfg, TwinConfig(S=48, local_sigma=2.0, blur_sigma=1.0)
+        and switch to one that is clearly better in both score and appearance; log the switch. With the
+        recovery worker on, the check runs on a worker thread of its own (~10 ms, off the frame loop) and a
+        switch it finds is applied to a later frame's prediction (`_take_twin`); else here, on this frame."""
+        cfg = self.cfg
         ref = conf if self._twin_ref is None else self._twin_ref
         self._twin_ref = 0.9 * ref + 0.1 * conf
         n = self.stats.frames
@@ -285,27 +335,70 @@ class Tracker:
         self._twin_last = n
         if self._twin_turns is None:
             self._twin_turns = twin_candidates(self.model)
-        turns, exact = self._twin_turns
-        if not turns:
+        if not self._twin_turns[0]:
+            return T, conf
+        job = TwinJob(self._generation, obs, frame.index, T.copy(), self.stage, *self._twin_turns)
+        if cfg.recovery == "worker" and not self._closed:
+            if self._twins is None:
+                self._twins = RecoveryWorker(self._twin_verdict, name=f"any6d-twins-{self.model.name}")
+            self._twins.submit(job)
             return T, conf
         t = time.perf_counter()
-        P = twins_of(T, turns)
-        # on the frame loop: the sparse polish and score (nothing rendered), not the dense ones
-        moved = np.nonzero(~exact)[0] + 1
+        v = self._twin_verdict(job)
+        stages["twins"] = stages.get("twins", 0.0) + (time.perf_counter() - t) * 1e3
+        if v.best:
+            self._switch_twin(v, frame.index)
+            T, conf = v.P[v.best], float(v.scores[v.best])
+        return T, conf
+
+    def _twin_verdict(self, job: "TwinJob", stop=None, newer=None) -> "TwinCheck":
+        """The twin check on one frame (on the twin worker, or on the loop): polish the twins that do not map
+        the shape onto itself (sparse, quick), score all (sparse) and compare their appearance."""
+        from tracker.stage.twins import TwinConfig, appearance, twins_of
+        # half the registration's crop resolution: the check is per frame (8 twins: ~10 ms, not ~45)
+        tw = TwinConfig(S=48, local_sigma=2.0, blur_sigma=1.0)
+        t = time.perf_counter()
+        stage = job.stage
+        P = twins_of(job.T, job.turns)
+        # the sparse polish and score (nothing rendered), not the dense ones
+        moved = np.nonzero(~job.exact)[0] + 1
         if len(moved):
-            P[moved] = self.stage.polish(obs, P[moved], kind="sparse", colour=False, quick=True)
-        sc = self.stage.score(obs, P, dense=False)
-        app = np.array([a.score for a in appearance(self.model, obs.rgb, obs.K, P, self.stage.renderer, cfg=tw)])
+            P[moved] = stage.polish(job.obs, P[moved], kind="sparse", colour=False, quick=True)
+        sc = stage.score(job.obs, P, dense=False)
+        app = np.array([a.score for a in appearance(stage.model, job.obs.rgb, job.obs.K, P, stage.renderer, cfg=tw)])
         self.stats.twin_checks += 1
         b = int(np.argmax(sc + tw.appearance_weight * np.clip(app, 0, 1)))
-        if b != 0 and sc[b] >= sc[0] + 0.05 and app[b] >= app[0] + tw.decide_margin:
-            self.stats.twin_switches += 1
-            log.info("frame %d: switched to a symmetric twin of the pose (score %.2f -> %.2f, appearance "
-                     "%.2f -> %.2f)", frame.index, sc[0], sc[b], app[0], app[b])
-            self.T = self.T @ turns[b - 1]   # keep the velocity: the previous pose turns with it
-            T, conf = P[b], float(sc[b])
-        stages["twins"] = stages.get("twins", 0.0) + (time.perf_counter() - t) * 1e3
-        return T, conf
+        clear = b != 0 and sc[b] >= sc[0] + 0.05 and app[b] >= app[0] + tw.decide_margin
+        return TwinCheck(job.generation, job.index, job, b if clear else 0, P, sc, app,
+                           (time.perf_counter() - t) * 1e3)
+
+    def _take_twin(self, frame) -> None:
+        """Apply a switch the twin worker found on an earlier frame, before this frame's prediction: only
+        for the same tracking run and model, and when the pose has moved little since that frame (the
+        twin then rides along with that motion)."""
+        v = self._twins.poll(self._generation) if self._twins is not None else None
+        if v is None or not v.best or v.job.stage is not self.stage:
+            return
+        M = self.T @ inv_T(v.job.T)   # camera-frame motion since the checked frame
+        c = v.job.T[:3, :3] @ self.views.centre + v.job.T[:3, 3]
+        moved = np.linalg.norm(M[:3, :3] @ c + M[:3, 3] - c)
+        turned = np.degrees(np.linalg.norm(mat_to_rotvec(M[:3, :3])))
+        if turned > TWIN_STALE_DEG or moved > TWIN_STALE_FRAC * self.model.diameter:
+            log.debug("frame %d: twin switch found on frame %d dropped: the pose moved %.0f deg, %.0f mm since",
+                      frame.index, v.index, turned, moved * 1e3)
+            return
+        self._switch_twin(v, frame.index, M)
+
+    def _switch_twin(self, v: "TwinCheck", index: int, M: np.ndarray | None = None) -> None:
+        b = v.best
+        self.stats.twin_switches += 1
+        log.info("frame %d: switched to a symmetric twin of the pose (score %.2f -> %.2f, appearance "
+                 "%.2f -> %.2f%s)", index, v.scores[0], v.scores[b], v.app[0], v.app[b],
+                 "" if M is None else f", checked on frame {v.index} in {v.ms:.0f} ms")
+        if M is None:
+            self.T = self.T @ v.job.turns[b - 1]   # keep the velocity: the previous pose turns with it
+        else:
+            self.T = M @ v.P[b]   # the polished twin, carried along the camera-frame motion since
 
     def _accept(self, T: np.ndarray, stamp_ns: int, reset: bool = False) -> None:
         dt = (stamp_ns - self.prev_stamp) * 1e-9 if self.prev_stamp is not None else 0.0

@@ -166,7 +166,7 @@ def test_tracker_switches_to_the_textured_twin(box_scene, renderer, caplog, reco
         tr.init(sc.T_gt @ S)                        # started on the wrong twin
         for i in range(3):
             est = tr.step(replace(frame, index=i, stamp_ns=i * 33_000_000))
-            assert tr.wait_twins()
+            assert tr.wait_background()
         assert tr.stats.twin_switches >= 1
         assert est.state.value == "TRACKING"
         assert rotation_error_deg(est.T_cam_obj[:3, :3], sc.T_gt[:3, :3]) < 10
@@ -183,7 +183,7 @@ def test_tracker_drops_a_twin_switch_for_an_earlier_tracking_run(box_scene, rend
     with Tracker(model, None, TrackerConfig(twin_every=1, twin_min_gap=1), renderer) as tr:
         tr.init(sc.T_gt @ S)
         tr.step(frame)
-        assert tr.wait_twins() and tr.stats.twin_checks == 1
+        assert tr.wait_background() and tr.stats.twin_checks == 1
         tr.init(sc.T_gt @ S)                    # a new tracking run: the check's result is stale
         tr.step(replace(frame, index=1, stamp_ns=33_000_000))
         assert tr.stats.twin_switches == 0

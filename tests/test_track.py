@@ -123,18 +123,28 @@ def test_point_to_plane_with_extra_rows_recovers_a_known_twist():
     assert np.allclose(xi[:3], w_true, atol=1e-3) and np.allclose(xi[3:], tau, atol=1e-3)
 
 
-def test_refiner_retry_pulls_in_a_coarse_prediction(box_sequence):
+@pytest.mark.parametrize("recovery", ["inline", "worker"])
+def test_refiner_retry_pulls_in_a_coarse_prediction(box_sequence, recovery):
+    """Inline the retry frame keeps the better pose; with the workers on, a retry of a frame that is not
+    lost (scores above hard_conf) runs off the loop and the next frame starts from its pose."""
+    from dataclasses import replace
     from tracker.bench._scenes import perturb
     from tracker.eval.metrics import add
     name, model = _model(box_sequence)
-    tr = Tracker(model, _refiner(), TrackerConfig(use_refiner=True, retry_conf=1.01))  # always retry
+    cfg = TrackerConfig(use_refiner=True, retry_conf=1.01, twin_every=0, recovery=recovery)
     with open_source(f"replay:{box_sequence}:0:2") as src:
         f0, f1 = list(src)
-    rng = np.random.default_rng(3)
-    tr.init(perturb(rng, f1.gt[name], 15.0, 0.1 * model.diameter, exact=True), f0.stamp_ns)
-    est = tr.step(f1)
-    assert tr.stats.refiner_retries == 1
-    assert add(est.T_cam_obj, f1.gt[name], model.sample_points(500)) < 0.05 * model.diameter
+    rng = np.random.default_rng(5)
+    with Tracker(model, _refiner(), cfg) as tr:        # retry_conf > 1: every frame retries
+        # the polish alone leaves this one 0.04 d off (confidence 0.7); the refiner, then the polish: 0.01 d
+        tr.init(perturb(rng, f1.gt[name], 20.0, 0.25 * model.diameter, exact=True), f0.stamp_ns)
+        est = tr.step(f1)
+        if recovery == "worker":
+            assert tr.stats.background_retries == 1 and tr.wait_background()
+            est = tr.step(replace(f1, index=2))      # the same stamp: no motion since, the retry's pose
+            assert tr.stats.retry_corrections >= 1
+        assert tr.stats.refiner_retries >= 1
+        assert add(est.T_cam_obj, f1.gt[name], model.sample_points(500)) < 0.025 * model.diameter
 
 
 def test_lost_frames_never_wait_for_the_recovery_search(occlusion_sequence):

@@ -107,12 +107,15 @@ class TrackerStats:
     model_updates: int = 0
     twin_checks: int = 0
     twin_switches: int = 0
+    background_retries: int = 0    # refiner retries run off the loop (of refiner_retries)...
+    retry_corrections: int = 0     # ...whose better pose a later frame took
     state_changes: list = field(default_factory=list)
 
 
-# a twin switch the worker found is dropped when the pose has since turned or moved more than this
-TWIN_STALE_DEG = 15.0
-TWIN_STALE_FRAC = 0.2   # of the diameter
+# a better pose a background check found for an earlier frame is dropped when the tracked pose has since
+# turned or moved more than this
+STALE_DEG = 15.0
+STALE_FRAC = 0.2   # of the diameter
 
 
 @dataclass(frozen=True)
@@ -129,6 +132,30 @@ class TwinJob:
 
 
 @dataclass(frozen=True)
+class RetryJob:
+    """One refiner retry off the frame loop: the frame, its prediction, the polish's pose and confidence."""
+
+    generation: int
+    obs: Observation
+    index: int
+    T: np.ndarray
+    T_pred: np.ndarray
+    conf: float
+    stage: Stage
+
+
+@dataclass(frozen=True)
+class Retried:
+    """A retry's outcome: T, the refined pose, when it scored higher than the polish's pose (else None)."""
+
+    generation: int
+    index: int
+    job: RetryJob
+    T: np.ndarray | None
+    conf: float
+
+
+@dataclass(frozen=True)
 class TwinCheck:
     """What a twin check found: best > 0 is the index of a clearly better twin in P (P[0] is the pose)."""
 
@@ -140,6 +167,12 @@ class TwinCheck:
     scores: np.ndarray
     app: np.ndarray
     ms: float
+
+
+def _velocity(T_from: np.ndarray, T_to: np.ndarray, dt: float) -> np.ndarray:
+    """The camera-frame motion from one pose to the next per second: (rotation vector, translation)."""
+    delta = T_to @ inv_T(T_from)
+    return np.concatenate([mat_to_rotvec(delta[:3, :3]), delta[:3, 3]]) / dt
 
 
 def twin_candidates(model: ObjectModel) -> tuple[list, np.ndarray]:
@@ -184,6 +217,7 @@ class Tracker:
         self._appearance = Appearance.from_rgb(self.views.rgb)
         self._worker: RecoveryWorker | None = None
         self._twins: RecoveryWorker | None = None   # the twin check's own worker (started on the first check)
+        self._retries: RecoveryWorker | None = None  # ...and the refiner retry's
         self.recovery_slots = None   # a threading.Semaphore several trackers' recovery workers share, or None
         self._closed = False
         self._search_views = viewpoint_rotations(cfg.global_viewpoints, 2)
@@ -216,9 +250,10 @@ class Tracker:
         if self._worker is not None:
             self._worker.close()
             self._worker = None
-        if self._twins is not None:
-            self._twins.close()
-            self._twins = None
+        for w in (self._twins, self._retries):
+            if w is not None:
+                w.close()
+        self._twins = self._retries = None
 
     def __enter__(self):
         return self
@@ -230,9 +265,9 @@ class Tracker:
         """Block until the recovery worker has finished its pending search (offline evaluation, tests)."""
         return self._worker.wait_idle(timeout) if self._worker is not None else True
 
-    def wait_twins(self, timeout: float = 30.0) -> bool:
-        """Block until the twin check's worker has finished its pending check (tests, offline use)."""
-        return self._twins.wait_idle(timeout) if self._twins is not None else True
+    def wait_background(self, timeout: float = 30.0) -> bool:
+        """Block until the twin check's and the refiner retry's workers are idle (tests, offline use)."""
+        return all(w.wait_idle(timeout) for w in (self._twins, self._retries) if w is not None)
 
     def predict(self, stamp_ns: int) -> np.ndarray | None:
         """The pose the tracker expects at stamp_ns, or None unless TRACKING (other objects' occluders)."""
@@ -284,15 +319,16 @@ class Tracker:
         xi = self.velocity * dt * self.cfg.velocity_damping
         return make_T(rotvec_to_mat(xi[:3]), xi[3:]) @ self.T
 
-    def _run(self, obs: Observation, T: np.ndarray, stages, net: bool = True, dense: bool = False) -> StageResult:
-        """The stage on poses: the refiner when `net`, the polish, and the score (sparse, re-checked densely
-        near a decision threshold, unless `dense` or the config says dense)."""
-        return self.stage.run(obs, T, refine_iters=None if net else 0,
+    def _run(self, obs: Observation, T: np.ndarray, stages, net: bool = True, dense: bool = False,
+             stage: Stage | None = None) -> StageResult:
+        """The stage (default this tracker's) on poses: the refiner when `net`, the polish, and the score
+        (sparse, re-checked densely near a decision threshold, unless `dense` or the config says dense)."""
+        return (stage or self.stage).run(obs, T, refine_iters=None if net else 0,
                               score="dense" if dense or self.cfg.score == "dense" else "sparse",
                               near=self.cfg.thresholds, margin=self.cfg.score_margin, ms=stages)
 
     def _track(self, obs: Observation, frame, stages):
-        self._take_twin(frame)
+        self._take_background(frame)
         T_pred = self._predict(frame.stamp_ns)
         if self._in_image(T_pred, obs.K, obs.depth.shape) < self.cfg.min_visible_in_image:
             self._go_lost(frame, "object left the image")
@@ -301,10 +337,19 @@ class Tracker:
         T, conf = res.poses[0], float(res.scores[0])
         if self.stage.refiner is not None and not self.cfg.refiner_every_frame and conf < self.cfg.retry_conf:
             self.stats.refiner_retries += 1
-            res = self._run(obs, T_pred, stages)
-            T2, conf2 = res.poses[0], float(res.scores[0])
-            if conf2 > conf:
-                T, conf = T2, conf2
+            if conf >= self.cfg.hard_conf and self._background():
+                # not lost: this frame keeps the polish's pose (at worst one low frame); a later frame takes
+                # the refined one. Below hard_conf the retry decides whether the object is lost: here.
+                if self._retries is None:
+                    self._retries = RecoveryWorker(self._retry, name=f"any6d-retry-{self.model.name}")
+                self._retries.submit(RetryJob(self._generation, obs, frame.index, T.copy(), T_pred, conf,
+                                              self.stage))
+                self.stats.background_retries += 1
+            else:
+                res = self._run(obs, T_pred, stages)
+                T2, conf2 = res.poses[0], float(res.scores[0])
+                if conf2 > conf:
+                    T, conf = T2, conf2
         if conf < self.cfg.hard_conf:
             self._go_lost(frame, f"confidence {conf:.2f} below {self.cfg.hard_conf}")
             return T, conf
@@ -325,7 +370,7 @@ class Tracker:
         score the pose's symmetric twins with the appearance term registration uses (tracker/stage/twins.py)
         and switch to one that is clearly better in both score and appearance; log the switch. With the
         recovery worker on, the check runs on a worker thread of its own (~10 ms, off the frame loop) and a
-        switch it finds is applied to a later frame's prediction (`_take_twin`); else here, on this frame."""
+        switch it finds is applied to a later frame's prediction (`_take_background`); else here, on this frame."""
         cfg = self.cfg
         ref = conf if self._twin_ref is None else self._twin_ref
         self._twin_ref = 0.9 * ref + 0.1 * conf
@@ -338,7 +383,7 @@ class Tracker:
         if not self._twin_turns[0]:
             return T, conf
         job = TwinJob(self._generation, obs, frame.index, T.copy(), self.stage, *self._twin_turns)
-        if cfg.recovery == "worker" and not self._closed:
+        if self._background():
             if self._twins is None:
                 self._twins = RecoveryWorker(self._twin_verdict, name=f"any6d-twins-{self.model.name}")
             self._twins.submit(job)
@@ -372,43 +417,72 @@ class Tracker:
         return TwinCheck(job.generation, job.index, job, b if clear else 0, P, sc, app,
                            (time.perf_counter() - t) * 1e3)
 
-    def _take_twin(self, frame) -> None:
-        """Apply a switch the twin worker found on an earlier frame, before this frame's prediction: only
-        for the same tracking run and model, and when the pose has moved little since that frame (the
-        twin then rides along with that motion)."""
+    def _background(self) -> bool:
+        """Whether the refiner retry and the twin check run off the loop: with the recovery worker on."""
+        return self.cfg.recovery == "worker" and not self._closed
+
+    def _retry(self, job: RetryJob, stop=None, newer=None) -> Retried:
+        """The refiner retry on its worker: the full stage from the frame's prediction, as on the loop."""
+        res = self._run(job.obs, job.T_pred, {}, stage=job.stage)
+        conf = float(res.scores[0])
+        return Retried(job.generation, job.index, job, res.poses[0] if conf > job.conf else None, conf)
+
+    def _take_background(self, frame) -> None:
+        """Before this frame's prediction, take what the background workers found for earlier frames: the
+        refiner retry's better pose, then a clearly better twin; each carried along the motion since."""
+        r = self._retries.poll(self._generation) if self._retries is not None else None
+        if r is not None and r.T is not None and (T := self._carried(r.job, r.T, frame.index)) is not None:
+            log.debug("frame %d: the refiner retry of frame %d scored %.2f > %.2f: taken", frame.index, r.index,
+                      r.conf, r.job.conf)
+            self.stats.retry_corrections += 1
+            if np.array_equal(r.job.T, self.T):   # found for the last accepted frame: its velocity too
+                self._correct_last(T)
+            else:
+                self.T = T
         v = self._twins.poll(self._generation) if self._twins is not None else None
-        if v is None or not v.best or v.job.stage is not self.stage:
-            return
-        M = self.T @ inv_T(v.job.T)   # camera-frame motion since the checked frame
-        c = v.job.T[:3, :3] @ self.views.centre + v.job.T[:3, 3]
+        if v is not None and v.best and (T := self._carried(v.job, v.P[v.best], frame.index)) is not None:
+            self._switch_twin(v, frame.index, T)
+
+    def _carried(self, job, T: np.ndarray, index: int) -> np.ndarray | None:
+        """T, found for the pose job.T of an earlier frame, moved along the camera-frame motion of the tracked
+        pose since; None when the model changed or the pose has since turned or moved too far."""
+        if job.stage is not self.stage:
+            return None
+        M = self.T @ inv_T(job.T)
+        c = job.T[:3, :3] @ self.views.centre + job.T[:3, 3]
         moved = np.linalg.norm(M[:3, :3] @ c + M[:3, 3] - c)
         turned = np.degrees(np.linalg.norm(mat_to_rotvec(M[:3, :3])))
-        if turned > TWIN_STALE_DEG or moved > TWIN_STALE_FRAC * self.model.diameter:
-            log.debug("frame %d: twin switch found on frame %d dropped: the pose moved %.0f deg, %.0f mm since",
-                      frame.index, v.index, turned, moved * 1e3)
-            return
-        self._switch_twin(v, frame.index, M)
+        if turned > STALE_DEG or moved > STALE_FRAC * self.model.diameter:
+            log.debug("frame %d: a pose found for frame %d dropped: the pose moved %.0f deg, %.0f mm since",
+                      index, job.index, turned, moved * 1e3)
+            return None
+        return M @ T
 
-    def _switch_twin(self, v: "TwinCheck", index: int, M: np.ndarray | None = None) -> None:
+    def _switch_twin(self, v: "TwinCheck", index: int, T: np.ndarray | None = None) -> None:
+        """Turn the last pose to the twin (keeping the velocity: the previous pose turns with it); T: the
+        twin a background check found, carried to the last pose."""
         b = v.best
         self.stats.twin_switches += 1
         log.info("frame %d: switched to a symmetric twin of the pose (score %.2f -> %.2f, appearance "
                  "%.2f -> %.2f%s)", index, v.scores[0], v.scores[b], v.app[0], v.app[b],
-                 "" if M is None else f", checked on frame {v.index} in {v.ms:.0f} ms")
-        if M is None:
-            self.T = self.T @ v.job.turns[b - 1]   # keep the velocity: the previous pose turns with it
-        else:
-            self.T = M @ v.P[b]   # the polished twin, carried along the camera-frame motion since
+                 "" if T is None else f", checked on frame {v.index} in {v.ms:.0f} ms")
+        self.T = self.T @ v.job.turns[b - 1] if T is None else T
 
     def _accept(self, T: np.ndarray, stamp_ns: int, reset: bool = False) -> None:
         dt = (stamp_ns - self.prev_stamp) * 1e-9 if self.prev_stamp is not None else 0.0
         if not reset and self.T is not None and 0 < dt < 1.0:
-            delta = T @ inv_T(self.T)
-            self.velocity = np.concatenate([mat_to_rotvec(delta[:3, :3]), delta[:3, 3]]) / dt
+            self.velocity = _velocity(self.T, T, dt)
         else:
             self.velocity = None
         self.T_prev, self.T = self.T, T
         self.prev_stamp = stamp_ns
+        self._dt = dt if self.velocity is not None else None
+
+    def _correct_last(self, T: np.ndarray) -> None:
+        """Replace the last accepted pose with a better one for the same frame, and its velocity with it."""
+        if self.velocity is not None and self.T_prev is not None:
+            self.velocity = _velocity(self.T_prev, T, self._dt)
+        self.T = T
 
     # ---------------------------------------------------------------- loss and recovery
     def _low_confidence(self, frame: Frame, why: str) -> None:

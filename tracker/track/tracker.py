@@ -48,6 +48,11 @@ class TrackerConfig:
     # always refines the recovery hypotheses
     refiner_every_frame: bool = False
     retry_conf: float = 0.6
+    retry_iters: int = 2           # refiner iterations of that retry
+    # with the recovery worker on, the retry of a frame that is not lost and follows one without a retry runs
+    # off the loop; for refine_hold frames after the refiner won, the full stage runs first
+    background_retry: bool = True
+    refine_hold: int = 3
     use_icp: bool = True
     use_colour: bool = True        # texture-flow correspondences inside the ICP polish
     icp_iterations: int = 8
@@ -204,6 +209,8 @@ class Tracker:
         self.prev_stamp: int | None = None
         self.velocity: np.ndarray | None = None   # (rotation vector, translation) per second of stamp time
         self._low = 0
+        self._hold = 0             # frames left that run the full stage first (_refine)
+        self._retried = False      # the last frame's polish scored below retry_conf
         self._lost_for = 0
         self._lost_since: int | None = None
         self._generation = 0
@@ -320,10 +327,11 @@ class Tracker:
         return make_T(rotvec_to_mat(xi[:3]), xi[3:]) @ self.T
 
     def _run(self, obs: Observation, T: np.ndarray, stages, net: bool = True, dense: bool = False,
-             stage: Stage | None = None) -> StageResult:
-        """The stage (default this tracker's) on poses: the refiner when `net`, the polish, and the score
-        (sparse, re-checked densely near a decision threshold, unless `dense` or the config says dense)."""
-        return (stage or self.stage).run(obs, T, refine_iters=None if net else 0,
+             stage: Stage | None = None, iters: int | None = None) -> StageResult:
+        """The stage (default this tracker's) on poses: the refiner when `net` (iters: default the config's),
+        the polish, and the score (sparse, re-checked densely near a decision threshold, unless `dense` or
+        the config says dense)."""
+        return (stage or self.stage).run(obs, T, refine_iters=iters if net else 0,
                               score="dense" if dense or self.cfg.score == "dense" else "sparse",
                               near=self.cfg.thresholds, margin=self.cfg.score_margin, ms=stages)
 
@@ -333,23 +341,7 @@ class Tracker:
         if self._in_image(T_pred, obs.K, obs.depth.shape) < self.cfg.min_visible_in_image:
             self._go_lost(frame, "object left the image")
             return T_pred, 0.0
-        res = self._run(obs, T_pred, stages, net=self.cfg.refiner_every_frame)
-        T, conf = res.poses[0], float(res.scores[0])
-        if self.stage.refiner is not None and not self.cfg.refiner_every_frame and conf < self.cfg.retry_conf:
-            self.stats.refiner_retries += 1
-            if conf >= self.cfg.hard_conf and self._background():
-                # not lost: this frame keeps the polish's pose (at worst one low frame); a later frame takes
-                # the refined one. Below hard_conf the retry decides whether the object is lost: here.
-                if self._retries is None:
-                    self._retries = RecoveryWorker(self._retry, name=f"any6d-retry-{self.model.name}")
-                self._retries.submit(RetryJob(self._generation, obs, frame.index, T.copy(), T_pred, conf,
-                                              self.stage))
-                self.stats.background_retries += 1
-            else:
-                res = self._run(obs, T_pred, stages)
-                T2, conf2 = res.poses[0], float(res.scores[0])
-                if conf2 > conf:
-                    T, conf = T2, conf2
+        T, conf = self._refine(obs, frame, T_pred, stages)
         if conf < self.cfg.hard_conf:
             self._go_lost(frame, f"confidence {conf:.2f} below {self.cfg.hard_conf}")
             return T, conf
@@ -364,6 +356,36 @@ class Tracker:
             T, conf = self._check_twins(obs, frame, T, conf, stages)
         self._accept(T, frame.stamp_ns)
         return T, conf
+
+    def _refine(self, obs: Observation, frame, T_pred: np.ndarray, stages) -> tuple[np.ndarray, float]:
+        """The frame's pose from the prediction: the polish alone, and the full stage (refiner, then the polish)
+        when that scores below retry_conf, keeping the better. The retry of a frame that is not lost (above
+        hard_conf) and follows one that needed none runs off the loop (`_retry`; a later frame takes its
+        pose); the others run here. For refine_hold frames after the refiner won, the full stage runs
+        first (the motion is beyond the polish's reach) and the polish alone only when it scores low."""
+        cfg = self.cfg
+        net = self.stage.refiner is not None
+        first = cfg.refiner_every_frame or (net and self._hold > 0)
+        res = self._run(obs, T_pred, stages, net=first, iters=None if cfg.refiner_every_frame else cfg.retry_iters)
+        T, conf = res.poses[0], float(res.scores[0])
+        self._hold = max(self._hold - 1, 0)
+        streak, self._retried = self._retried, False
+        if cfg.refiner_every_frame or not net or conf >= cfg.retry_conf:
+            return T, conf
+        self._retried = True
+        self.stats.refiner_retries += 1
+        if not first and not streak and conf >= cfg.hard_conf and cfg.background_retry and self._background():
+            # this frame keeps the polish's pose (at worst one low frame); a later frame takes the refined one
+            if self._retries is None:
+                self._retries = RecoveryWorker(self._retry, name=f"any6d-retry-{self.model.name}")
+            self._retries.submit(RetryJob(self._generation, obs, frame.index, T.copy(), T_pred, conf, self.stage))
+            self.stats.background_retries += 1
+            return T, conf
+        res = self._run(obs, T_pred, stages, net=not first, iters=cfg.retry_iters)
+        T2, conf2 = res.poses[0], float(res.scores[0])
+        if (conf2 > conf) != first:   # the refined pose won
+            self._hold = cfg.refine_hold
+        return (T2, conf2) if conf2 > conf else (T, conf)
 
     def _check_twins(self, obs: Observation, frame, T: np.ndarray, conf: float, stages):
         """Every twin_every frames, or when the confidence drops below twin_drop x its running level,
@@ -423,7 +445,7 @@ class Tracker:
 
     def _retry(self, job: RetryJob, stop=None, newer=None) -> Retried:
         """The refiner retry on its worker: the full stage from the frame's prediction, as on the loop."""
-        res = self._run(job.obs, job.T_pred, {}, stage=job.stage)
+        res = self._run(job.obs, job.T_pred, {}, stage=job.stage, iters=self.cfg.retry_iters)
         conf = float(res.scores[0])
         return Retried(job.generation, job.index, job, res.poses[0] if conf > job.conf else None, conf)
 
@@ -435,6 +457,7 @@ class Tracker:
             log.debug("frame %d: the refiner retry of frame %d scored %.2f > %.2f: taken", frame.index, r.index,
                       r.conf, r.job.conf)
             self.stats.retry_corrections += 1
+            self._hold = self.cfg.refine_hold
             if np.array_equal(r.job.T, self.T):   # found for the last accepted frame: its velocity too
                 self._correct_last(T)
             else:

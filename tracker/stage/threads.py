@@ -20,7 +20,8 @@ ORT_SPINNING = False     # idle onnxruntime threads spin-wait by default, burnin
 OPENCV_THREADS = 1
 RENDER_THREADS = 2
 SWITCH_INTERVAL_S = 0.001  # the frame loop waits at most this long for the GIL the recovery worker holds
-GIVE_WAY_MAX_S = 0.05      # a background thread waits at most this long for one step to end
+GIVE_WAY_MAX_S = 0.004     # a background thread waits at most this long per pose: with several objects the loop
+# steps most of the time, and a search that waited for whole steps would re-acquire frames later
 
 
 class LoopGate:

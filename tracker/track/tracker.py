@@ -5,8 +5,10 @@ shrink the motion), polish with the sparse polish (tracker/stage/sparse.py: a fe
 depth + contour + photometric Gauss-Newton; nothing rendered) and score with the sparse absolute
 confidence on the same points; only a sparse score near a decision threshold is re-checked with the
 dense render-and-compare score. A frame that scores low is rerun as the full stage (K ONNX refiner
-iterations, then the polish) and keeps the better pose. A frame below the hard threshold, or M frames
-below the soft one, or the object leaving the image, means LOST.
+iterations, then the polish) and keeps the better pose; the first such retry of a run, when the frame is not
+lost, runs on a worker thread and a later frame takes its pose. The symmetric-twin check runs on a worker
+thread too. A frame below the hard threshold, or M frames below the soft one, or the object leaving the
+image, means LOST.
 
 A LOST tracker never searches on the frame loop: it hands the newest frame to a recovery worker thread
 (tracker/track/recovery.py) and publishes LOST with the last believed pose at the camera's rate. A pose the

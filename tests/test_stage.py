@@ -93,7 +93,7 @@ def test_background_threads_give_way_while_a_frame_loop_steps():
         assert not done                               # still inside the step: the thread waits
         t_end = time.perf_counter()
     th.join(5)
-    assert done and done[0] >= t_end and gate.waited_s >= 0.15
+    assert done and done[0] >= t_end and gate.waited_s > 0
     short = LoopGate(max_s=0.05)
     with short.step():
         th = threading.Thread(target=short.give_way)

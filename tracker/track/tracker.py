@@ -5,8 +5,10 @@ shrink the motion), polish with the sparse polish (tracker/stage/sparse.py: a fe
 depth + contour + photometric Gauss-Newton; nothing rendered) and score with the sparse absolute
 confidence on the same points; only a sparse score near a decision threshold is re-checked with the
 dense render-and-compare score. A frame that scores low is rerun as the full stage (K ONNX refiner
-iterations, then the polish) and keeps the better pose. A frame below the hard threshold, or M frames
-below the soft one, or the object leaving the image, means LOST.
+iterations, then the polish) and keeps the better pose; the first such retry of a run, when the frame is not
+lost, runs on a worker thread and a later frame takes its pose. The symmetric-twin check runs on a worker
+thread too. A frame below the hard threshold, or M frames below the soft one, or the object leaving the
+image, means LOST.
 
 A LOST tracker never searches on the frame loop: it hands the newest frame to a recovery worker thread
 (tracker/track/recovery.py) and publishes LOST with the last believed pose at the camera's rate. A pose the
@@ -33,6 +35,7 @@ from tracker.stage.refiner import Refiner
 from tracker.stage.render import Renderer
 from tracker.stage.sparse import SparseConfig, view_sphere
 from tracker.stage.stage import Stage, StageConfig, StageResult
+from tracker.stage.threads import LOOP_GATE
 from tracker.core.types import Observation, PoseEstimate, TrackState
 
 log = logging.getLogger(__name__)
@@ -49,6 +52,11 @@ class TrackerConfig:
     # always refines the recovery hypotheses
     refiner_every_frame: bool = False
     retry_conf: float = 0.6
+    retry_iters: int = 2           # refiner iterations of that retry
+    # with the recovery worker on, the retry of a frame that is not lost and follows one without a retry runs
+    # off the loop; for refine_hold frames after the refiner won, the full stage runs first
+    background_retry: bool = True
+    refine_hold: int = 3
     use_icp: bool = True
     use_colour: bool = True        # texture-flow correspondences inside the ICP polish
     icp_iterations: int = 8
@@ -86,8 +94,9 @@ class TrackerConfig:
 
     @property
     def thresholds(self) -> tuple[float, ...]:
-        """The confidences a decision turns on; a sparse score within score_margin of one is re-checked densely."""
-        return (self.hard_conf, self.soft_conf, self.retry_conf, self.reacquire_conf)
+        """The confidences a tracking frame's decision turns on (lost, low, refiner retry); a sparse score
+        within score_margin of one is re-checked densely. Re-acquisition is always decided densely."""
+        return (self.hard_conf, self.soft_conf, self.retry_conf)
 
     def stage(self) -> StageConfig:
         """The stage this tracker runs (refiner on/off, polish kind, colour) from its YAML keys."""
@@ -109,7 +118,72 @@ class TrackerStats:
     model_updates: int = 0
     twin_checks: int = 0
     twin_switches: int = 0
+    background_retries: int = 0    # refiner retries run off the loop (of refiner_retries)...
+    retry_corrections: int = 0     # ...whose better pose a later frame took
     state_changes: list = field(default_factory=list)
+
+
+# a better pose a background check found for an earlier frame is dropped when the tracked pose has since
+# turned or moved more than this
+STALE_DEG = 15.0
+STALE_FRAC = 0.2   # of the diameter
+
+
+@dataclass(frozen=True)
+class TwinJob:
+    """One twin check: the frame, the pose to check, and the tracking run (generation) and stage it serves."""
+
+    generation: int
+    obs: Observation
+    index: int
+    T: np.ndarray
+    stage: Stage
+    turns: list
+    exact: np.ndarray
+
+
+@dataclass(frozen=True)
+class RetryJob:
+    """One refiner retry off the frame loop: the frame, its prediction, the polish's pose and confidence."""
+
+    generation: int
+    obs: Observation
+    index: int
+    T: np.ndarray
+    T_pred: np.ndarray
+    conf: float
+    stage: Stage
+
+
+@dataclass(frozen=True)
+class Retried:
+    """A retry's outcome: T, the refined pose, when it scored higher than the polish's pose (else None)."""
+
+    generation: int
+    index: int
+    job: RetryJob
+    T: np.ndarray | None
+    conf: float
+
+
+@dataclass(frozen=True)
+class TwinCheck:
+    """What a twin check found: best > 0 is the index of a clearly better twin in P (P[0] is the pose)."""
+
+    generation: int
+    index: int
+    job: TwinJob
+    best: int
+    P: np.ndarray
+    scores: np.ndarray
+    app: np.ndarray
+    ms: float
+
+
+def _velocity(T_from: np.ndarray, T_to: np.ndarray, dt: float) -> np.ndarray:
+    """The camera-frame motion from one pose to the next per second: (rotation vector, translation)."""
+    delta = T_to @ inv_T(T_from)
+    return np.concatenate([mat_to_rotvec(delta[:3, :3]), delta[:3, 3]]) / dt
 
 
 def twin_candidates(model: ObjectModel) -> tuple[list, np.ndarray]:
@@ -141,6 +215,8 @@ class Tracker:
         self.prev_stamp: int | None = None
         self.velocity: np.ndarray | None = None   # (rotation vector, translation) per second of stamp time
         self._low = 0
+        self._hold = 0             # frames left that run the full stage first (_refine)
+        self._retried = False      # the last frame's polish scored below retry_conf
         self._lost_for = 0
         self._lost_since: int | None = None
         self._generation = 0
@@ -155,6 +231,8 @@ class Tracker:
         self._twin_last = -cfg.twin_min_gap     # frame of the last twin check
         self._appearance = Appearance.from_rgb(self.views.rgb)
         self._worker: RecoveryWorker | None = None
+        self._twins: RecoveryWorker | None = None   # the twin check's own worker (started on the first check)
+        self._retries: RecoveryWorker | None = None  # ...and the refiner retry's
         self.recovery_slots = None   # a threading.Semaphore several trackers' recovery workers share, or None
         self._closed = False
         self._search_views = viewpoint_rotations(cfg.global_viewpoints, 2)
@@ -187,6 +265,10 @@ class Tracker:
         if self._worker is not None:
             self._worker.close()
             self._worker = None
+        for w in (self._twins, self._retries):
+            if w is not None:
+                w.close()
+        self._twins = self._retries = None
 
     def __enter__(self):
         return self
@@ -198,13 +280,24 @@ class Tracker:
         """Block until the recovery worker has finished its pending search (offline evaluation, tests)."""
         return self._worker.wait_idle(timeout) if self._worker is not None else True
 
+    def wait_background(self, timeout: float = 30.0) -> bool:
+        """Block until the twin check's and the refiner retry's workers are idle (tests, offline use)."""
+        return all(w.wait_idle(timeout) for w in (self._twins, self._retries) if w is not None)
+
     def predict(self, stamp_ns: int) -> np.ndarray | None:
         """The pose the tracker expects at stamp_ns, or None unless TRACKING (other objects' occluders)."""
         return self._predict(stamp_ns) if self.state == TrackState.TRACKING and self.T is not None else None
 
     def step(self, frame: Frame, hint_mask: np.ndarray | None = None,
              occluders: np.ndarray | None = None) -> PoseEstimate:
-        """occluders: bool HxW, pixels other tracked objects hide this one at (tracker/stage/occlusion.py)."""
+        """occluders: bool HxW, pixels other tracked objects hide this one at (tracker/stage/occlusion.py).
+        With the recovery worker on, its search and the twin check give way while the step runs."""
+        if self.cfg.recovery != "worker":   # "wait" waits in the step for a search that must not give way
+            return self._step(frame, hint_mask, occluders)
+        with LOOP_GATE.step():
+            return self._step(frame, hint_mask, occluders)
+
+    def _step(self, frame: Frame, hint_mask, occluders) -> PoseEstimate:
         t0 = time.perf_counter()
         self.stats.frames += 1
         stages: dict[str, float] = {}
@@ -241,14 +334,17 @@ class Tracker:
         xi = self.velocity * dt * self.cfg.velocity_damping
         return make_T(rotvec_to_mat(xi[:3]), xi[3:]) @ self.T
 
-    def _run(self, obs: Observation, T: np.ndarray, stages, net: bool = True, dense: bool = False) -> StageResult:
-        """The stage on poses: the refiner when `net`, the polish, and the score (sparse, re-checked densely
-        near a decision threshold, unless `dense` or the config says dense)."""
-        return self.stage.run(obs, T, refine_iters=None if net else 0,
+    def _run(self, obs: Observation, T: np.ndarray, stages, net: bool = True, dense: bool = False,
+             stage: Stage | None = None, iters: int | None = None) -> StageResult:
+        """The stage (default this tracker's) on poses: the refiner when `net` (iters: default the config's),
+        the polish, and the score (sparse, re-checked densely near a decision threshold, unless `dense` or
+        the config says dense)."""
+        return (stage or self.stage).run(obs, T, refine_iters=iters if net else 0,
                               score="dense" if dense or self.cfg.score == "dense" else "sparse",
                               near=self.cfg.thresholds, margin=self.cfg.score_margin, ms=stages)
 
     def _track(self, obs: Observation, frame, stages):
+        self._take_background(frame)
         T_pred = self._predict(frame.stamp_ns)
         if self._in_image(T_pred, obs.K, obs.depth.shape) < self.cfg.min_visible_in_image:
             self._go_lost(frame, "object left the image")
@@ -259,14 +355,7 @@ class Tracker:
             # velocity carries on) rather than call it wrong; M such frames in a row still mean LOST
             self._low_confidence(frame, f"no depth to judge the pose for {self.cfg.lost_frames} frames")
             return (T_pred if self.state == TrackState.TRACKING else self.T), 0.0
-        res = self._run(obs, T_pred, stages, net=self.cfg.refiner_every_frame)
-        T, conf = res.poses[0], float(res.scores[0])
-        if self.stage.refiner is not None and not self.cfg.refiner_every_frame and conf < self.cfg.retry_conf:
-            self.stats.refiner_retries += 1
-            res = self._run(obs, T_pred, stages)
-            T2, conf2 = res.poses[0], float(res.scores[0])
-            if conf2 > conf:
-                T, conf = T2, conf2
+        T, conf = self._refine(obs, frame, T_pred, stages)
         if conf < self.cfg.hard_conf:
             self._go_lost(frame, f"confidence {conf:.2f} below {self.cfg.hard_conf}")
             return T, conf
@@ -284,13 +373,43 @@ class Tracker:
             self._good_velocity = (self.velocity, frame.stamp_ns)
         return T, conf
 
+    def _refine(self, obs: Observation, frame, T_pred: np.ndarray, stages) -> tuple[np.ndarray, float]:
+        """The frame's pose from the prediction: the polish alone, and the full stage (refiner, then the polish)
+        when that scores below retry_conf, keeping the better. The retry of a frame that is not lost (above
+        hard_conf) and follows one that needed none runs off the loop (`_retry`; a later frame takes its
+        pose); the others run here. For refine_hold frames after the refiner won, the full stage runs
+        first (the motion is beyond the polish's reach) and the polish alone only when it scores low."""
+        cfg = self.cfg
+        net = self.stage.refiner is not None
+        first = cfg.refiner_every_frame or (net and self._hold > 0)
+        res = self._run(obs, T_pred, stages, net=first, iters=None if cfg.refiner_every_frame else cfg.retry_iters)
+        T, conf = res.poses[0], float(res.scores[0])
+        self._hold = max(self._hold - 1, 0)
+        streak, self._retried = self._retried, False
+        if cfg.refiner_every_frame or not net or conf >= cfg.retry_conf:
+            return T, conf
+        self._retried = True
+        self.stats.refiner_retries += 1
+        if not first and not streak and conf >= cfg.hard_conf and cfg.background_retry and self._background():
+            # this frame keeps the polish's pose (at worst one low frame); a later frame takes the refined one
+            if self._retries is None:
+                self._retries = RecoveryWorker(self._retry, name=f"any6d-retry-{self.model.name}")
+            self._retries.submit(RetryJob(self._generation, obs, frame.index, T.copy(), T_pred, conf, self.stage))
+            self.stats.background_retries += 1
+            return T, conf
+        res = self._run(obs, T_pred, stages, net=not first, iters=cfg.retry_iters)
+        T2, conf2 = res.poses[0], float(res.scores[0])
+        if (conf2 > conf) != first:   # the refined pose won
+            self._hold = cfg.refine_hold
+        return (T2, conf2) if conf2 > conf else (T, conf)
+
     def _check_twins(self, obs: Observation, frame, T: np.ndarray, conf: float, stages):
         """Every twin_every frames, or when the confidence drops below twin_drop x its running level,
         score the pose's symmetric twins with the appearance term registration uses (tracker/stage/twins.py)
-        and switch to one that is clearly better in both score and appearance; log the switch."""
-        from tracker.stage.twins import TwinConfig, appearance, twins_of
-        # half the registration's crop resolution: the check runs on the frame loop (8 twins: ~10 ms, not ~45)
-        cfg, tw = self.cfg, TwinConfig(S=48, local_sigma=2.0, blur_sigma=1.0)
+        and switch to one that is clearly better in both score and appearance; log the switch. With the
+        recovery worker on, the check runs on a worker thread of its own (~10 ms, off the frame loop) and a
+        switch it finds is applied to a later frame's prediction (`_take_background`); else here, on this frame."""
+        cfg = self.cfg
         ref = conf if self._twin_ref is None else self._twin_ref
         self._twin_ref = 0.9 * ref + 0.1 * conf
         n = self.stats.frames
@@ -299,37 +418,110 @@ class Tracker:
         self._twin_last = n
         if self._twin_turns is None:
             self._twin_turns = twin_candidates(self.model)
-        turns, exact = self._twin_turns
-        if not turns:
+        if not self._twin_turns[0]:
+            return T, conf
+        job = TwinJob(self._generation, obs, frame.index, T.copy(), self.stage, *self._twin_turns)
+        if self._background():
+            if self._twins is None:
+                self._twins = RecoveryWorker(self._twin_verdict, name=f"any6d-twins-{self.model.name}")
+            self._twins.submit(job)
             return T, conf
         t = time.perf_counter()
-        P = twins_of(T, turns)
-        # on the frame loop: the sparse polish and score (nothing rendered), not the dense ones
-        moved = np.nonzero(~exact)[0] + 1
+        v = self._twin_verdict(job)
+        stages["twins"] = stages.get("twins", 0.0) + (time.perf_counter() - t) * 1e3
+        if v.best:
+            self._switch_twin(v, frame.index)
+            T, conf = v.P[v.best], float(v.scores[v.best])
+        return T, conf
+
+    def _twin_verdict(self, job: "TwinJob", stop=None, newer=None) -> "TwinCheck":
+        """The twin check on one frame (on the twin worker, or on the loop): polish the twins that do not map
+        the shape onto itself (sparse, quick), score all (sparse) and compare their appearance."""
+        from tracker.stage.twins import TwinConfig, appearance, twins_of
+        # half the registration's crop resolution: the check is per frame (8 twins: ~10 ms, not ~45)
+        tw = TwinConfig(S=48, local_sigma=2.0, blur_sigma=1.0)
+        t = time.perf_counter()
+        stage = job.stage
+        P = twins_of(job.T, job.turns)
+        # the sparse polish and score (nothing rendered), not the dense ones
+        moved = np.nonzero(~job.exact)[0] + 1
         if len(moved):
-            P[moved] = self.stage.polish(obs, P[moved], kind="sparse", colour=False, quick=True)
-        sc = self.stage.score(obs, P, dense=False)
-        app = np.array([a.score for a in appearance(self.model, obs.rgb, obs.K, P, self.stage.renderer, cfg=tw)])
+            P[moved] = stage.polish(job.obs, P[moved], kind="sparse", colour=False, quick=True)
+        sc = stage.score(job.obs, P, dense=False)
+        app = np.array([a.score for a in appearance(stage.model, job.obs.rgb, job.obs.K, P, stage.renderer, cfg=tw)])
         self.stats.twin_checks += 1
         b = int(np.argmax(sc + tw.appearance_weight * np.clip(app, 0, 1)))
-        if b != 0 and sc[b] >= sc[0] + 0.05 and app[b] >= app[0] + tw.decide_margin:
-            self.stats.twin_switches += 1
-            log.info("frame %d: switched to a symmetric twin of the pose (score %.2f -> %.2f, appearance "
-                     "%.2f -> %.2f)", frame.index, sc[0], sc[b], app[0], app[b])
-            self.T = self.T @ turns[b - 1]   # keep the velocity: the previous pose turns with it
-            T, conf = P[b], float(sc[b])
-        stages["twins"] = stages.get("twins", 0.0) + (time.perf_counter() - t) * 1e3
-        return T, conf
+        clear = b != 0 and sc[b] >= sc[0] + 0.05 and app[b] >= app[0] + tw.decide_margin
+        return TwinCheck(job.generation, job.index, job, b if clear else 0, P, sc, app,
+                           (time.perf_counter() - t) * 1e3)
+
+    def _background(self) -> bool:
+        """Whether the refiner retry and the twin check run off the loop: with the recovery worker on."""
+        return self.cfg.recovery == "worker" and not self._closed
+
+    def _retry(self, job: RetryJob, stop=None, newer=None) -> Retried:
+        """The refiner retry on its worker: the full stage from the frame's prediction, as on the loop."""
+        res = self._run(job.obs, job.T_pred, {}, stage=job.stage, iters=self.cfg.retry_iters)
+        conf = float(res.scores[0])
+        return Retried(job.generation, job.index, job, res.poses[0] if conf > job.conf else None, conf)
+
+    def _take_background(self, frame) -> None:
+        """Before this frame's prediction, take what the background workers found for earlier frames: the
+        refiner retry's better pose, then a clearly better twin; each carried along the motion since."""
+        r = self._retries.poll(self._generation) if self._retries is not None else None
+        if r is not None and r.T is not None and (T := self._carried(r.job, r.T, frame.index)) is not None:
+            log.debug("frame %d: the refiner retry of frame %d scored %.2f > %.2f: taken", frame.index, r.index,
+                      r.conf, r.job.conf)
+            self.stats.retry_corrections += 1
+            self._hold = self.cfg.refine_hold
+            if np.array_equal(r.job.T, self.T):   # found for the last accepted frame: its velocity too
+                self._correct_last(T)
+            else:
+                self.T = T
+        v = self._twins.poll(self._generation) if self._twins is not None else None
+        if v is not None and v.best and (T := self._carried(v.job, v.P[v.best], frame.index)) is not None:
+            self._switch_twin(v, frame.index, T)
+
+    def _carried(self, job, T: np.ndarray, index: int) -> np.ndarray | None:
+        """T, found for the pose job.T of an earlier frame, moved along the camera-frame motion of the tracked
+        pose since; None when the model changed or the pose has since turned or moved too far."""
+        if job.stage is not self.stage:
+            return None
+        M = self.T @ inv_T(job.T)
+        c = job.T[:3, :3] @ self.views.centre + job.T[:3, 3]
+        moved = np.linalg.norm(M[:3, :3] @ c + M[:3, 3] - c)
+        turned = np.degrees(np.linalg.norm(mat_to_rotvec(M[:3, :3])))
+        if turned > STALE_DEG or moved > STALE_FRAC * self.model.diameter:
+            log.debug("frame %d: a pose found for frame %d dropped: the pose moved %.0f deg, %.0f mm since",
+                      index, job.index, turned, moved * 1e3)
+            return None
+        return M @ T
+
+    def _switch_twin(self, v: "TwinCheck", index: int, T: np.ndarray | None = None) -> None:
+        """Turn the last pose to the twin (keeping the velocity: the previous pose turns with it); T: the
+        twin a background check found, carried to the last pose."""
+        b = v.best
+        self.stats.twin_switches += 1
+        log.info("frame %d: switched to a symmetric twin of the pose (score %.2f -> %.2f, appearance "
+                 "%.2f -> %.2f%s)", index, v.scores[0], v.scores[b], v.app[0], v.app[b],
+                 "" if T is None else f", checked on frame {v.index} in {v.ms:.0f} ms")
+        self.T = self.T @ v.job.turns[b - 1] if T is None else T
 
     def _accept(self, T: np.ndarray, stamp_ns: int, reset: bool = False) -> None:
         dt = (stamp_ns - self.prev_stamp) * 1e-9 if self.prev_stamp is not None else 0.0
         if not reset and self.T is not None and 0 < dt < 1.0:
-            delta = T @ inv_T(self.T)
-            self.velocity = np.concatenate([mat_to_rotvec(delta[:3, :3]), delta[:3, 3]]) / dt
+            self.velocity = _velocity(self.T, T, dt)
         else:
             self.velocity = None
         self.T_prev, self.T = self.T, T
         self.prev_stamp = stamp_ns
+        self._dt = dt if self.velocity is not None else None
+
+    def _correct_last(self, T: np.ndarray) -> None:
+        """Replace the last accepted pose with a better one for the same frame, and its velocity with it."""
+        if self.velocity is not None and self.T_prev is not None:
+            self.velocity = _velocity(self.T_prev, T, self._dt)
+        self.T = T
 
     # ---------------------------------------------------------------- loss and recovery
     def _low_confidence(self, frame: Frame, why: str) -> None:

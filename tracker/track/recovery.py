@@ -28,6 +28,8 @@ from tracker.stage.occlusion import known_occluded
 
 log = logging.getLogger(__name__)
 
+SCREEN_DEPTH_SHARE = 0.3   # of the screen's plausibility a textured model earns on depth alone; its print the rest
+_GREY = np.array([0.299, 0.587, 0.114])
 WORKER_NICE = 2   # a little behind the frame loop; more starves the search on a busy machine
 
 
@@ -293,7 +295,7 @@ def rotations_at(c: np.ndarray, R_last: np.ndarray, views: list[np.ndarray], tur
     return out
 
 
-def _view_points(vs, H: np.ndarray, points: int):
+def _view_points(vs, H: np.ndarray, points: int, colour: bool = False):
     """Per pose of H (N x 4 x 4): `points` of the closest view's surface points in the camera frame (N x m x 3),
     their pixels (rounded), whether they fall inside an image of `shape`, and the box centres (N x 3)."""
     R, t = H[:, :3, :3], H[:, :3, 3]
@@ -301,7 +303,8 @@ def _view_points(vs, H: np.ndarray, points: int):
     to_cam = -np.einsum("nji,nj->ni", R, c)                          # camera direction in the object frame
     view = np.argmax(to_cam @ vs.dirs.T, axis=1)
     step = max(1, vs.pts.shape[1] // points)
-    return vs.pts[view, ::step] @ R.transpose(0, 2, 1) + t[:, None], c
+    p = vs.pts[view, ::step] @ R.transpose(0, 2, 1) + t[:, None]
+    return (p, c, vs.albedo[view, ::step]) if colour else (p, c)
 
 
 def _observed_at(p: np.ndarray, depth: np.ndarray, K: np.ndarray):
@@ -315,16 +318,33 @@ def _observed_at(p: np.ndarray, depth: np.ndarray, K: np.ndarray):
     return z, depth[np.clip(v, 0, h - 1), np.clip(u, 0, w - 1)], inside
 
 
-def depth_screen(vs, H: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float, points: int = 48) -> np.ndarray:
+def depth_screen(vs, H: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float, points: int = 48,
+                 rgb: np.ndarray | None = None) -> np.ndarray:
     """A cheap plausibility per pose of H (N x 4 x 4), vectorised over all of them: on `points` of the
     closest view's surface points, the share that meets the observed depth within tau (against those
     the sensor sees behind the surface), times how much of the silhouette that covers. Loose by design
-    (tau wide enough for a centre a fraction of the diameter off): it only ranks hypotheses for the polish."""
-    z, d, inside = _observed_at(_view_points(vs, H, points)[0], depth, K)
+    (tau wide enough for a centre a fraction of the diameter off): it only ranks hypotheses for the polish.
+    With `rgb` (and a textured model) also times how the observed grey level on the consistent points
+    correlates with the model's albedo there: the depth of a box fits four turns of it alike, its print not."""
+    p, c, albedo = _view_points(vs, H, points, colour=True)
+    z, d, inside = _observed_at(p, depth, K)
     seen = inside & (d > 0)
-    con = (seen & (np.abs(d - z) < tau)).sum(1)
+    ok = seen & (np.abs(d - z) < tau)
+    con = ok.sum(1)
     contra = (seen & (d - z >= tau)).sum(1)
-    return con / (con + contra + 1.0) * np.minimum(1.0, con / (0.5 * np.maximum(inside.sum(1), 1)))
+    s = con / (con + contra + 1.0) * np.minimum(1.0, con / (0.5 * np.maximum(inside.sum(1), 1)))
+    if rgb is None or not vs.textured:
+        return s
+    zs = np.maximum(p[..., 2], 1e-6)
+    h, w = depth.shape
+    u = np.clip(np.rint(K[0, 0] * p[..., 0] / zs + K[0, 2]).astype(np.int64), 0, w - 1)
+    v = np.clip(np.rint(K[1, 1] * p[..., 1] / zs + K[1, 2]).astype(np.int64), 0, h - 1)
+    g = rgb[v, u].astype(np.float64) @ _GREY
+    n = np.maximum(con, 1)
+    a = np.where(ok, g - (g * ok).sum(1, keepdims=True) / n[:, None], 0.0)
+    b = np.where(ok, albedo - (albedo * ok).sum(1, keepdims=True) / n[:, None], 0.0)
+    ncc = (a * b).sum(1) / np.maximum(np.sqrt((a * a).sum(1) * (b * b).sum(1)), 1e-9)
+    return s * (SCREEN_DEPTH_SHARE + (1 - SCREEN_DEPTH_SHARE) * np.clip(ncc, 0.0, 1.0) * (con >= 8))
 
 
 def depth_evidence(vs, T: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float, points: int = 96) -> float:

@@ -67,6 +67,8 @@ class TrackerConfig:
     # ...and of the surface the depth confirms, at least this share has the model's colours (a striped plane
     # under a box face scored 0.93 with none; right poses >= 30% visible have 0.47 and more; 0: off)
     reacquire_chroma: float = 0.25
+    reacquire_settle_frac: float = 0.02   # ...and a second polish moves it at most this x the diameter...
+    reacquire_settle_deg: float = 3.0     # ...and turns it at most this much
     min_visible_in_image: float = 0.25
     min_depth_evidence: float = 0.2   # below this share of the predicted surface with depth to judge it: hold
     local_hypotheses: int = 10
@@ -89,7 +91,8 @@ class TrackerConfig:
     recovery: str = "worker"
     recovery_hypotheses: int = 32  # polished and scored per search (the best of the screened pool), before
     recovery_dense_centres: int = 1  # ...the refiner sees the best few; found centres with the dense rotations
-    recovery_dense_views: int = 80   # viewpoints x 6 turns about the ray at those centres
+    recovery_dense_views: int = 80   # viewpoints x recovery_dense_turns turns about the ray at those centres
+    recovery_dense_turns: int = 6
     recovery_refine_top: int = 2
 
     @property
@@ -236,7 +239,8 @@ class Tracker:
         self.recovery_slots = None   # a threading.Semaphore several trackers' recovery workers share, or None
         self._closed = False
         self._search_views = viewpoint_rotations(cfg.global_viewpoints, 2)
-        self._dense_views = viewpoint_rotations(cfg.recovery_dense_views, 6) if cfg.recovery_dense_views else []
+        self._dense_views = viewpoint_rotations(cfg.recovery_dense_views, cfg.recovery_dense_turns) \
+            if cfg.recovery_dense_views else []
         if self.stage.refiner is not None:
             self.stage.refiner.warm_up()   # the first inference allocates: keep it off the first retry frame
 
@@ -592,12 +596,21 @@ class Tracker:
         v = self._run(obs, res.T, stages, net=False, dense=True)
         T, conf = v.poses[0], float(v.scores[0])
         chroma = self._chroma(obs, T) if conf >= cfg.reacquire_conf else 1.0
+        settled = True
+        if conf >= cfg.reacquire_conf and chroma >= cfg.reacquire_chroma:
+            # a pose the polish still pulls (a partly visible object coming out from behind a hand) is not yet
+            # the object's: polish once more and accept only when that moves it little; else the next frame
+            T2 = self.stage.polish(obs, T[None], kind="sparse", colour=True)[0]
+            moved = np.linalg.norm(T2[:3, 3] - T[:3, 3]) / self.model.diameter
+            turned = np.degrees(np.linalg.norm(mat_to_rotvec(T2[:3, :3] @ T[:3, :3].T)))
+            settled = moved <= cfg.reacquire_settle_frac and turned <= cfg.reacquire_settle_deg
+            T = T2
         stages["verify"] = (time.perf_counter() - t) * 1e3
-        if conf < cfg.reacquire_conf or chroma < cfg.reacquire_chroma:
+        if conf < cfg.reacquire_conf or chroma < cfg.reacquire_chroma or not settled:
             self.stats.rejected_recoveries += 1
             self._seed = T.copy() if conf >= cfg.seed_conf and chroma >= cfg.reacquire_chroma else None
-            log.info("frame %d: recovery pose from frame %d rejected on re-verification (%.2f, colours %.2f)",
-                     frame.index, res.index, conf, chroma)
+            log.info("frame %d: recovery pose from frame %d rejected on re-verification (%.2f, colours %.2f%s)",
+                     frame.index, res.index, conf, chroma, "" if settled else ", still moving under the polish")
             if self._worker is not None:
                 self._worker.submit(self._job(obs, frame))
             return self.T, conf
@@ -677,6 +690,14 @@ class Tracker:
         if stop is not None and stop.is_set():
             return None
         sc = stage.score(obs, H, dense=False)
+        turns = self._twin_turns[0] if self._twin_turns else []
+        if len(turns):
+            # the best few's symmetric twins (a box's depth fits four turns alike; the screen ranked on depth only):
+            # polished and scored with the texture, so the right one of a twin set reaches the refiner
+            best = H[np.argsort(-sc)[:cfg.recovery_refine_top]]
+            tw = stage.polish(obs, np.stack([b @ turn for b in best for turn in turns]), kind="sparse", colour=True,
+                              quick=True, points=100)
+            H, sc = np.concatenate([H, tw]), np.concatenate([sc, stage.score(obs, tw, dense=False)])
         st["triage"] = (time.perf_counter() - t0) * 1e3
         top = H[np.argsort(-sc)[:cfg.recovery_refine_top]]
         if float(sc.max()) < cfg.hard_conf * 0.5 or (stop is not None and stop.is_set()):
@@ -721,14 +742,14 @@ class Tracker:
         # as the sparse score for this cut, at a tenth of its cost)
         H = depth_snap(self.views, H, obs.depth, obs.K, 6 * tau)
         if len(H) > 2 * keep:
-            loose = depth_screen(self.views, H, obs.depth, obs.K, tau)
+            loose = depth_screen(self.views, H, obs.depth, obs.K, tau, rgb=obs.rgb)
             H = H[np.sort(np.argsort(-loose, kind="stable")[:2 * keep])]
         if stop is not None and stop.is_set():
             return None
         H = align_translation(self.views, H, obs.depth, obs.K, tau, step=tau)
         if len(H) <= keep:
             return H
-        sc = depth_screen(self.views, H, obs.depth, obs.K, 0.5 * tau, points=96)
+        sc = depth_screen(self.views, H, obs.depth, obs.K, 0.5 * tau, points=96, rgb=obs.rgb)
         return H[np.sort(np.argsort(-sc, kind="stable")[:keep])]
 
     def _chroma(self, obs: Observation, T: np.ndarray) -> float:

@@ -107,6 +107,19 @@ def test_depth_prior_of_a_face_on_box_is_not_paper_thin():
     assert sorted(shape.mesh.extents)[0] >= 0.4 * 0.1 * 0.9
 
 
+def test_depth_prior_reaches_the_silhouette_outline():
+    # the front is cut from an eroded mask on a grid; its rim is moved back out to the outline
+    renderer = Renderer(threads=1)
+    box = trimesh.creation.box((0.1, 0.14, 0.04))
+    for rv in ([0.0, 0.0, 0.0], [0.0, 0.0, 0.6]):
+        T = make_T(rotvec_to_mat(rv), [0.0, 0.0, 0.5])
+        r = renderer.render(box, T, INTR)
+        shape = DepthShape().build(r.rgb[0], r.depth[0], INTR.K, r.mask[0])
+        A = np.linalg.inv(T) @ shape.T_cam_obj                # model frame -> box frame
+        v = shape.mesh.vertices @ A[:3, :3].T + A[:3, 3]
+        assert np.all(np.abs((v.max(0) - v.min(0))[:2] / box.extents[:2] - 1) < 0.04), rv
+
+
 def test_depth_prior_closes_down_to_the_table():
     renderer = Renderer(threads=1)
     box = trimesh.creation.box((0.08, 0.06, 0.12))

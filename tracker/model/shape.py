@@ -4,8 +4,8 @@
 - `cad:PATH[@UNIT]`  a metric model (UNIT m, cm or mm; default: guessed from its size); size estimation
                is skipped; poses and the saved model stay in the file's frame.
 - `depth`      a closed, coloured mesh built from the anchor frame alone: the masked depth as a front
-               surface, the hidden side mirrored through a plane at the silhouette depth, side walls
-               stitched along the mask outline. Limits: the back is a guess (a mirror of the front), so
+               surface, the hidden side reflected through the centre of the silhouette rim, side walls
+               stitched along the mask outline. Limits: the back is a guess (the front turned about its centre), so
                thin, concave or strongly asymmetric objects come out wrong behind; the model covers only
                what the anchor sees; depth noise becomes geometry.
 New sources (a local image-to-3D model, say) implement the ShapeSource protocol.
@@ -112,7 +112,7 @@ class DepthShape:
 
     step: int = 2
     name: str = "object"
-    min_thickness: float = 0.5   # the mirrored depth is at least this x the silhouette's narrow width...
+    min_thickness: float = 0.5   # the reflected depth is at least this x the silhouette's narrow width...
     max_thickness: float = 1.2   # ...and at most this x its wide width
     support_tol_m: float = 0.015  # the object's lowest points within this of a plane: it stands on it
 
@@ -146,7 +146,14 @@ class DepthShape:
             raise MeshError("depth shape: the masked depth is too sparse to triangulate")
         surf = trimesh.Trimesh(front, tris, process=False)
         be = surf.edges[trimesh.grouping.group_rows(surf.edges_sorted, require_count=1)]
-        back = _mirror_back(front, be, _silhouette_widths(mask, front, K), self.min_thickness, self.max_thickness)
+        gy, gx = np.nonzero(grid)
+        back = _reflected_back(front, be, np.stack([gy, gx], 1), s, K, _silhouette_widths(mask, front, K),
+                               self.min_thickness, self.max_thickness)
+        px = np.stack([gy, gx], 1) * s
+        rim = np.unique(be.ravel())
+        rim = rim[cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 5)[px[rim, 0], px[rim, 1]] < 3 + 1.5 * s]
+        _out_to_silhouette(front, rim, px, mask, K)
+        _out_to_silhouette(back, rim, px, mask, K)
         plane = _support_plane(front, depth, K, mask, self.support_tol_m)
         if plane is not None:
             mesh = _stand_on(front, back, col, plane)
@@ -175,23 +182,71 @@ def _silhouette_widths(mask: np.ndarray, front: np.ndarray, K: np.ndarray) -> tu
     return min(w, h) * z / K[0, 0], max(w, h) * z / K[0, 0]
 
 
-def _mirror_back(front: np.ndarray, boundary_edges: np.ndarray, widths: tuple[float, float],
-                 min_thickness: float, max_thickness: float) -> np.ndarray:
-    """The hidden side mirrored through a plane perpendicular to the view ray at the silhouette rim's
-    depth, with a thickness bounded by the silhouette: a flat face seen head-on is not made paper-thin."""
+def _reflected_back(front: np.ndarray, boundary_edges: np.ndarray, cells: np.ndarray, step: int, K: np.ndarray,
+                    widths: tuple[float, float], min_thickness: float, max_thickness: float) -> np.ndarray:
+    """The hidden side as the front reflected through the object's centre (the rim's centroid, at the rim's
+    depth), which completes a box, a cylinder or a bottle seen obliquely where a mirror through the rim
+    plane gives a wedge; each front vertex gets, along the view, the reflected surface's depth on its grid
+    cell, with a thickness bounded by the silhouette: a flat face seen head-on is not made paper-thin."""
     centre = front.mean(axis=0)
     v = centre / np.linalg.norm(centre)
     along = front @ v
     rim = np.unique(boundary_edges.ravel())
     plane = float(np.median(along[rim])) if len(rim) else float(np.percentile(along, 90))
     plane = max(plane, float(np.percentile(along, 60)))
-    mirrored = 2 * np.maximum(plane - along, 0.0)
-    deepest = float(mirrored.max())
+    c = front[rim].mean(axis=0) if len(rim) else centre
+    c = c + (plane - float(c @ v)) * v
+    refl = 2 * c - front
+    uv = refl @ K.T
+    cell = np.rint(uv[:, 1::-1] / uv[:, 2:] / step).astype(np.int64)     # (row, col) on the front's grid
+    shape = tuple(cells.max(axis=0) + 1)
+    inb = np.all((cell >= 0) & (cell < shape), axis=1)
+    total, count = np.zeros(shape, np.float32), np.zeros(shape, np.float32)
+    np.add.at(total, (cell[inb, 0], cell[inb, 1]), refl[inb] @ v)
+    np.add.at(count, (cell[inb, 0], cell[inb, 1]), 1.0)
+    # the mean reflected depth on each cell, a median over its neighbours against stray rim pixels
+    far = np.where(count > 0, total / np.maximum(count, 1.0), np.nan)
+    back = _nan_median3(far)[cells[:, 0], cells[:, 1]]
+    hit = np.isfinite(back)
+    if hit.sum() < 0.3 * len(front):   # the reflection misses the silhouette (a very asymmetric view): the mirror
+        thick = 2 * np.maximum(plane - along, 0.0)
+    else:
+        if not hit.all():
+            _, j = cKDTree(cells[hit]).query(cells[~hit], k=1)
+            back[~hit] = back[hit][j]
+        # no deeper than the reflection's bulk: stray pixels behind the front (depth edges) stay inside
+        thick = np.maximum(np.minimum(back, np.percentile(back, 98)) - along, 0.0)
+    deepest = float(thick.max())
     lo, hi = min_thickness * widths[0], max_thickness * widths[1]
     if deepest > hi:
-        mirrored *= hi / deepest
-    extra = max(lo - deepest, 0.0)   # a uniform extrusion where the mirror is thinner than the silhouette allows
-    return front + (mirrored + extra + 1e-3)[:, None] * v
+        thick *= hi / deepest
+    extra = max(lo - deepest, 0.0)   # a uniform extrusion where the reflection is thinner than the silhouette allows
+    return front + (thick + extra + 1e-3)[:, None] * v
+
+
+def _nan_median3(a: np.ndarray) -> np.ndarray:
+    """3 x 3 median of a grid, ignoring NaN cells (NaN where a cell and all its neighbours are)."""
+    p = np.pad(a, 1, constant_values=np.nan)
+    h, w = a.shape
+    stack = np.stack([p[i:i + h, j:j + w] for i in range(3) for j in range(3)])
+    out = np.full(a.shape, np.nan, a.dtype)
+    some = np.isfinite(stack).any(axis=0)
+    out[some] = np.nanmedian(stack[:, some], axis=0)
+    return out
+
+
+def _out_to_silhouette(pts: np.ndarray, rim: np.ndarray, px: np.ndarray, mask: np.ndarray, K: np.ndarray) -> None:
+    """Move the rim vertices (in place) sideways out to the mask's outline: the front was cut from an eroded
+    mask on a grid, which would leave the model a few pixels smaller than the object all round."""
+    inside = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 5)
+    g = cv2.GaussianBlur(inside, (0, 0), 2.0)
+    gy, gx = np.gradient(g)
+    y, x = px[rim, 0], px[rim, 1]
+    d = np.stack([-gx[y, x], -gy[y, x]], 1)
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+    shift = np.maximum(inside[y, x] - 0.5, 0.0)[:, None] * d       # pixels to the outline
+    z = pts[rim, 2:3]
+    pts[rim, :2] += shift * z / np.array([K[0, 0], K[1, 1]])
 
 
 def _support_plane(front: np.ndarray, depth: np.ndarray, K: np.ndarray, mask: np.ndarray, tol: float):

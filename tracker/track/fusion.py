@@ -36,7 +36,7 @@ class FusionConfig:
     voxels: int = 72               # cells along each side of the cubic grid: 72^3 x 36 B = 13 MB per object
     pad: float = 0.6               # the cube spans (1 + pad) x the prior's longest side: a prior a third too small still fits
     trunc_vox: float = 2.0         # truncation band, in cells
-    prior_weight: float = 1.0      # the first agreeing observations outvote the prior
+    prior_weight: float = 0.3      # the first observation outvotes the prior (1.0 left the surface halfway between)
     max_weight: float = 40.0       # caps the running average so a late correction still moves the surface
     min_confidence: float = 0.6    # fuse only frames the tracker firmly believes
     novelty_deg: float = 5.0       # a keyframe needs a viewing direction this far from every earlier one

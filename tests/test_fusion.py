@@ -159,3 +159,21 @@ def test_a_model_free_run_saves_the_fused_model(short_sequence, tmp_path):
     assert info["version"] >= 1 and info["provenance"]["shape_source"] == "depth"
     assert ObjectModel.load(tmp_path / "model").version == info["version"]
     assert {t for t in threading.enumerate() if t.name.startswith("fusion")} - before == set()
+
+
+def test_a_depth_priors_unseen_side_is_plain_not_a_copy_of_the_front():
+    renderer = Renderer(threads=1)
+    true = trimesh.creation.box((0.06, 0.1, 0.14))
+    true.visual = trimesh.visual.ColorVisuals(true, vertex_colors=np.tile([40, 200, 40, 255], (len(true.vertices), 1)))
+    prior = trimesh.creation.box((0.06, 0.1, 0.14)).subdivide().subdivide()
+    stripes = np.where((prior.vertices[:, 1] > 0)[:, None], [255, 0, 0, 255], [0, 0, 255, 255])
+    prior.visual = trimesh.visual.ColorVisuals(prior, vertex_colors=stripes.astype(np.uint8))
+    T = make_T(np.eye(3), [0.0, 0.0, 0.45])                      # the camera sees the -z face only
+    depth, rgb = _observe(renderer, true, T)
+    kept, plain = TsdfMap(prior), TsdfMap(prior, prior_colours=False)
+    for tsdf in (kept, plain):
+        tsdf.integrate(depth, rgb, INTR.K, T, depth > 0)
+    far = lambda m: np.asarray(m.visual.vertex_colors)[m.vertices[:, 2] > 0.05, :3].astype(float)
+    assert np.ptp(far(kept.mesh()), axis=0).max() > 100             # the prior's stripes stay
+    hidden = far(plain.mesh())
+    assert np.ptp(hidden, axis=0).max() < 1 and hidden[0, 1] > hidden[0, 0]   # one plain colour, the observed green

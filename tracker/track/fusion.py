@@ -89,7 +89,8 @@ def _signed_distance(mesh: trimesh.Trimesh, origin: np.ndarray, voxel: float, n:
 def _vertex_colours(mesh: trimesh.Trimesh) -> np.ndarray:
     """V x 3 float32 colours of a mesh (texture sampled at the vertices), mid-grey when it has none."""
     try:
-        vc = mesh.visual.to_color().vertex_colors
+        vis = mesh.visual.to_color() if mesh.visual.kind == "texture" else mesh.visual
+        vc = vis.vertex_colors
         if vc is not None and len(vc) == len(mesh.vertices):
             return np.asarray(vc)[:, :3].astype(np.float32)
     except Exception:  # a visual that cannot be converted: no colour to keep
@@ -100,8 +101,12 @@ def _vertex_colours(mesh: trimesh.Trimesh) -> np.ndarray:
 class TsdfMap:
     """The fused shape: TSDF, weights and colour on a cube of voxels in the object frame."""
 
-    def __init__(self, prior: trimesh.Trimesh, cfg: FusionConfig = FusionConfig()):
+    def __init__(self, prior: trimesh.Trimesh, cfg: FusionConfig = FusionConfig(), prior_colours: bool = True):
+        """prior_colours: unseen parts keep the prior's colours (a `mesh:` shape's texture); False for a prior
+        whose hidden side only copies the front (`depth`): there a plain colour, which the score treats as
+        saying nothing, rather than a wrong texture that argues against the right pose."""
         self.cfg = cfg
+        self.prior_colours = prior_colours
         lo, hi = prior.bounds
         side = float(np.max(hi - lo)) * (1.0 + cfg.pad)
         n = cfg.voxels
@@ -183,13 +188,16 @@ class TsdfMap:
         return m
 
     def _colours(self, verts: np.ndarray) -> np.ndarray:
-        """Observed colour of the nearest cell where there is one, else the prior's nearest colour."""
+        """Observed colour of the nearest cell where there is one, else the prior's nearest colour (or the
+        mean observed colour, plain, without prior_colours)."""
         n = self.cfg.voxels
         ijk = np.clip(np.rint((verts - self.origin) / self.voxel).astype(np.int64), 0, n - 1)
         flat = (ijk[:, 0] * n + ijk[:, 1]) * n + ijk[:, 2]
         col = self.colour[flat].copy()
         seen = self.colour_w[flat] > 0
-        if (~seen).any():
+        if not self.prior_colours:
+            col[~seen] = col[seen].mean(axis=0) if seen.any() else 128.0
+        elif (~seen).any():
             _, i = cKDTree(self._prior_pts).query(verts[~seen], k=1, workers=1)
             col[~seen] = self._prior_col[i]
         return np.c_[np.clip(col, 0, 255), np.full(len(col), 255)].astype(np.uint8)
@@ -328,7 +336,8 @@ class ModelFusion:
                 kind, payload = item
                 if kind == "frame":
                     if self._map is None:
-                        self._map = TsdfMap(self._base.mesh, self.cfg)
+                        self._map = TsdfMap(self._base.mesh, self.cfg,
+                                            self._base.provenance.get("shape_source") != "depth")
                     self._integrate(model, *payload)
                     pending += 1
                 due = time.monotonic() - last >= self.cfg.remesh_interval_s

@@ -689,15 +689,11 @@ class Tracker:
         H = stage.polish(obs, H, kind="sparse", colour=True, quick=True, points=100)   # all at once (~15 ms)
         if stop is not None and stop.is_set():
             return None
+        # the polished poses ranked by the vectorised depth-and-print check, the best few by the sparse score
+        tau = 0.03 * self.model.diameter
+        H = H[np.argsort(-depth_screen(self.views, H, obs.depth, obs.K, tau, points=96, rgb=obs.rgb),
+                         kind="stable")[:2 * cfg.recovery_refine_top]]
         sc = stage.score(obs, H, dense=False)
-        turns = self._twin_turns[0] if self._twin_turns else []
-        if len(turns):
-            # the best few's symmetric twins (a box's depth fits four turns alike; the screen ranked on depth only):
-            # polished and scored with the texture, so the right one of a twin set reaches the refiner
-            best = H[np.argsort(-sc)[:cfg.recovery_refine_top]]
-            tw = stage.polish(obs, np.stack([b @ turn for b in best for turn in turns]), kind="sparse", colour=True,
-                              quick=True, points=100)
-            H, sc = np.concatenate([H, tw]), np.concatenate([sc, stage.score(obs, tw, dense=False)])
         st["triage"] = (time.perf_counter() - t0) * 1e3
         top = H[np.argsort(-sc)[:cfg.recovery_refine_top]]
         if float(sc.max()) < cfg.hard_conf * 0.5 or (stop is not None and stop.is_set()):

@@ -38,7 +38,7 @@ class SparseConfig:
     n_surface: int = 240
     n_contour: int = 80
     view_px: int = 64              # resolution of the setup renderings
-    iterations: int = 3            # Gauss-Newton steps a frame (4 gave no better ADD on the track bench; ~1 ms more)
+    iterations: int = 4
     gate_frac: float = 0.12        # first depth gate, fraction of the diameter
     gate_min_m: float = 0.01
     huber_m: float = 0.004

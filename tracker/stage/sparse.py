@@ -23,7 +23,7 @@ from tracker.stage.occlusion import expected_px, known_occluded
 from tracker.stage.render import Renderer, default_renderer
 from tracker.stage.score import CONTINUE_TAU, MIN_RENDERED_PX, NORMAL_AGREE_COS, confidence, depth_agreement
 
-_GREY = np.array([0.299, 0.587, 0.114])
+GREY = np.array([0.299, 0.587, 0.114])   # luma weights of RGB: the grey level albedo and image are compared on
 # the score on points: grey-level NCC on points runs higher than the dense score's blurred LNCC, so its
 # chance level is higher; the albedo's grey-level spread (std) ramps texture from none to full over 4..20
 SPARSE_COLOUR_FLOOR = 0.3
@@ -166,7 +166,7 @@ def build_view_sphere(mesh, cfg: SparseConfig = SparseConfig(), renderer: Render
     mu = allrgb.mean(axis=0)
     w, vec = np.linalg.eigh(np.cov((allrgb - mu).T))
     axis = vec[:, -1] * np.sign(vec[:, -1].sum() or 1.0)
-    grey = rgb @ _GREY
+    grey = rgb @ GREY
     return ViewSphere(dirs, pts, nrm, grey, (rgb - mu) @ axis, rgb.astype(np.float32), c_pts, c_dir, axis,
                       bool(np.sqrt(max(w[-1], 0.0)) >= 4.0), centre)
 
@@ -533,7 +533,7 @@ def sparse_score(model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np
         normal = 0.0
     # colour: grey-level NCC of the observed image against the albedo on consistent points
     px, _ = _lookup(rgb, uc, vc)
-    g_obs = px.astype(np.float64) @ _GREY
+    g_obs = px.astype(np.float64) @ GREY
     g_ren = vs.albedo[view][con]
     a, b = g_obs - g_obs.mean(), g_ren - g_ren.mean()
     den = np.sqrt((a * a).sum() * (b * b).sum())

@@ -25,11 +25,11 @@ import numpy as np
 from tracker.core.geometry import make_T, rotvec_to_mat
 from tracker.core.types import Observation
 from tracker.stage.occlusion import known_occluded
+from tracker.stage.sparse import GREY
 
 log = logging.getLogger(__name__)
 
 SCREEN_DEPTH_SHARE = 0.3   # of the screen's plausibility a textured model earns on depth alone; its print the rest
-_GREY = np.array([0.299, 0.587, 0.114])
 WORKER_NICE = 2   # a little behind the frame loop; more starves the search on a busy machine
 
 
@@ -296,8 +296,8 @@ def rotations_at(c: np.ndarray, R_last: np.ndarray, views: list[np.ndarray], tur
 
 
 def _view_points(vs, H: np.ndarray, points: int, colour: bool = False):
-    """Per pose of H (N x 4 x 4): `points` of the closest view's surface points in the camera frame (N x m x 3),
-    their pixels (rounded), whether they fall inside an image of `shape`, and the box centres (N x 3)."""
+    """Per pose of H (N x 4 x 4): `points` of the closest view's surface points in the camera frame (N x m x 3)
+    and the box centres (N x 3); with `colour` also the points' albedo grey level (N x m)."""
     R, t = H[:, :3, :3], H[:, :3, 3]
     c = np.einsum("nij,j->ni", R, vs.centre) + t
     to_cam = -np.einsum("nji,nj->ni", R, c)                          # camera direction in the object frame
@@ -308,14 +308,16 @@ def _view_points(vs, H: np.ndarray, points: int, colour: bool = False):
 
 
 def _observed_at(p: np.ndarray, depth: np.ndarray, K: np.ndarray):
-    """(model depth z, observed depth d at the points' pixels, inside the image) for camera points N x m x 3."""
+    """(model depth z, observed depth d at the points' pixels, inside the image, the pixels' (u, v) clipped to
+    the image) for camera points N x m x 3."""
     z = p[..., 2]
     zs = np.maximum(z, 1e-6)
     u = np.rint(K[0, 0] * p[..., 0] / zs + K[0, 2]).astype(np.int64)
     v = np.rint(K[1, 1] * p[..., 1] / zs + K[1, 2]).astype(np.int64)
     h, w = depth.shape
     inside = (u >= 0) & (u < w) & (v >= 0) & (v < h) & (z > 0)
-    return z, depth[np.clip(v, 0, h - 1), np.clip(u, 0, w - 1)], inside
+    u, v = np.clip(u, 0, w - 1), np.clip(v, 0, h - 1)
+    return z, depth[v, u], inside, u, v
 
 
 def depth_screen(vs, H: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float, points: int = 48,
@@ -327,7 +329,7 @@ def depth_screen(vs, H: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float
     With `rgb` (and a textured model) also times how the observed grey level on the consistent points
     correlates with the model's albedo there: the depth of a box fits four turns of it alike, its print not."""
     p, c, albedo = _view_points(vs, H, points, colour=True)
-    z, d, inside = _observed_at(p, depth, K)
+    z, d, inside, u, v = _observed_at(p, depth, K)
     seen = inside & (d > 0)
     ok = seen & (np.abs(d - z) < tau)
     con = ok.sum(1)
@@ -335,11 +337,7 @@ def depth_screen(vs, H: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float
     s = con / (con + contra + 1.0) * np.minimum(1.0, con / (0.5 * np.maximum(inside.sum(1), 1)))
     if rgb is None or not vs.textured:
         return s
-    zs = np.maximum(p[..., 2], 1e-6)
-    h, w = depth.shape
-    u = np.clip(np.rint(K[0, 0] * p[..., 0] / zs + K[0, 2]).astype(np.int64), 0, w - 1)
-    v = np.clip(np.rint(K[1, 1] * p[..., 1] / zs + K[1, 2]).astype(np.int64), 0, h - 1)
-    g = rgb[v, u].astype(np.float64) @ _GREY
+    g = rgb[v, u].astype(np.float64) @ GREY
     n = np.maximum(con, 1)
     a = np.where(ok, g - (g * ok).sum(1, keepdims=True) / n[:, None], 0.0)
     b = np.where(ok, albedo - (albedo * ok).sum(1, keepdims=True) / n[:, None], 0.0)
@@ -352,7 +350,7 @@ def depth_evidence(vs, T: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: flo
     depth can confirm or contradict the pose: at the surface (within tau) or behind it. Depth in front is an
     occluder, no depth says nothing: near 0 (a stereo shadow cast by a near occluder blanks the object's
     depth while its image stays in view, a hand covers it) a low score is no evidence against the pose."""
-    z, d, inside = _observed_at(_view_points(vs, T[None], points)[0], depth, K)
+    z, d, inside, _, _ = _observed_at(_view_points(vs, T[None], points)[0], depth, K)
     n = int(inside.sum())
     return float((inside & (d > 0) & (d > z - tau)).sum() / n) if n else 0.0
 
@@ -366,7 +364,7 @@ def depth_snap(vs, H: np.ndarray, depth: np.ndarray, K: np.ndarray, gate: float,
     H = H.copy()
     for _ in range(rounds):
         p, c = _view_points(vs, H, points)
-        z, d, inside = _observed_at(p, depth, K)
+        z, d, inside, _, _ = _observed_at(p, depth, K)
         r = np.where(inside & (d > 0) & (np.abs(d - z) < gate), d - z, np.nan)
         enough = np.sum(np.isfinite(r), axis=1) >= max(5, points // 8)
         shift = np.zeros(len(H))

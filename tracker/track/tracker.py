@@ -353,7 +353,7 @@ class Tracker:
         if self._in_image(T_pred, obs.K, obs.depth.shape) < self.cfg.min_visible_in_image:
             self._go_lost(frame, "object left the image")
             return T_pred, 0.0
-        tau = max(0.03 * self.model.diameter, 0.006)   # the score's depth tolerance
+        tau = self._score_tau()
         if depth_evidence(self.views, T_pred, obs.depth, obs.K, tau) < self.cfg.min_depth_evidence:
             # no depth that could judge the predicted pose (none, or only an occluder's): hold the prediction (the
             # velocity carries on) rather than call it wrong; M such frames in a row still mean LOST
@@ -690,7 +690,7 @@ class Tracker:
         if stop is not None and stop.is_set():
             return None
         # the polished poses ranked by the vectorised depth-and-print check, the best few by the sparse score
-        tau = 0.03 * self.model.diameter
+        tau = self._score_tau()
         H = H[np.argsort(-depth_screen(self.views, H, obs.depth, obs.K, tau, points=96, rgb=obs.rgb),
                          kind="stable")[:2 * cfg.recovery_refine_top]]
         sc = stage.score(obs, H, dense=False)
@@ -753,6 +753,11 @@ class Tracker:
         if not self._appearance.usable:
             return 1.0
         return chroma_agreement(self.views, T, obs.rgb, obs.depth, obs.K, 0.05 * self.model.diameter)
+
+    def _score_tau(self) -> float:
+        """The score's depth tolerance for this model (metres)."""
+        sc = self.stage.sparse_cfg
+        return max(sc.tau_frac * self.model.diameter, sc.tau_min_m)
 
     def _in_image(self, T: np.ndarray, K: np.ndarray, shape):
         """Fraction of the object's projected box that lies inside the image (of this shape): a float for one

@@ -77,6 +77,10 @@ class ScoreConfig:
     tau_min_m: float = 0.006
     full_visibility: float = 0.5   # consistent fraction of the silhouette that earns full visibility
 
+    def tau(self, diameter: float) -> float:
+        """The depth tolerance (metres) for an object of this diameter."""
+        return max(self.tau_frac * diameter, self.tau_min_m)
+
 
 @dataclass(frozen=True)
 class Score:
@@ -97,7 +101,7 @@ def score_poses(model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np.
     S = cfg.S
     T, win, ren = render_crops(renderer, model, rgb, K, T, S, cfg.crop_scale)
     o_rgb, o_xyz, o_valid, Ks = crop_observed(rgb, depth, K, win, S)
-    tau = max(cfg.tau_frac * model.diameter, cfg.tau_min_m)
+    tau = cfg.tau(model.diameter)
     out = []
     for i in range(len(T)):
         out.append(_score_one(ren.depth[i], ren.normals[i], ren.rgb[i], ren.mask[i], o_xyz[i], o_rgb[i],

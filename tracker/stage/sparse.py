@@ -58,6 +58,10 @@ class SparseConfig:
     score_crop_scale: float = 1.3  # the dense score's crop: sets the pixel scale of its normals and ring
     score_S: int = 64
 
+    def tau(self, diameter: float) -> float:
+        """The score's depth tolerance (metres) for an object of this diameter."""
+        return max(self.tau_frac * diameter, self.tau_min_m)
+
 
 @dataclass(frozen=True)
 class ViewSphere:
@@ -494,7 +498,7 @@ def sparse_score(model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np
     """The dense score's formula (tracker/stage/score.py) on the closest view's points."""
     vs = vs or view_sphere(model, cfg)
     diam = model.diameter
-    tau = max(cfg.tau_frac * diam, cfg.tau_min_m)
+    tau = cfg.tau(diam)
     h, w = depth.shape
     R, t = T[:3, :3], T[:3, 3]
     view = vs.view(T)

@@ -189,6 +189,11 @@ def _velocity(T_from: np.ndarray, T_to: np.ndarray, dt: float) -> np.ndarray:
     return np.concatenate([mat_to_rotvec(delta[:3, :3]), delta[:3, 3]]) / dt
 
 
+def _turn_deg(R: np.ndarray) -> float:
+    """The angle of rotation R, in degrees."""
+    return float(np.degrees(np.linalg.norm(mat_to_rotvec(R))))
+
+
 def twin_candidates(model: ObjectModel) -> tuple[list, np.ndarray]:
     """The shape's symmetric twins the tracker checks: at most 8 (a body of revolution has ~47; every
     k-th keeps the check cheap), with whether each symmetry is exact."""
@@ -226,6 +231,7 @@ class Tracker:
         self._searches = 0
         self._seed: np.ndarray | None = None       # the best plausible pose recovery has found for this loss
         self._good_velocity = None                 # (velocity, stamp) of the last confidently tracked frame
+        self._lost_velocity: np.ndarray | None = None   # ...as it was when the object was lost (for the search)
         self.stats = TrackerStats()
         self._rng = np.random.default_rng(cfg.seed)
         self.stage.views   # built once per mesh (~1 s), here rather than on the first frame
@@ -353,7 +359,7 @@ class Tracker:
         if self._in_image(T_pred, obs.K, obs.depth.shape) < self.cfg.min_visible_in_image:
             self._go_lost(frame, "object left the image")
             return T_pred, 0.0
-        tau = self._score_tau()
+        tau = self.stage.sparse_cfg.tau(self.model.diameter)
         if depth_evidence(self.views, T_pred, obs.depth, obs.K, tau) < self.cfg.min_depth_evidence:
             # no depth that could judge the predicted pose (none, or only an occluder's): hold the prediction (the
             # velocity carries on) rather than call it wrong; M such frames in a row still mean LOST
@@ -494,7 +500,7 @@ class Tracker:
         M = self.T @ inv_T(job.T)
         c = job.T[:3, :3] @ self.views.centre + job.T[:3, 3]
         moved = np.linalg.norm(M[:3, :3] @ c + M[:3, 3] - c)
-        turned = np.degrees(np.linalg.norm(mat_to_rotvec(M[:3, :3])))
+        turned = _turn_deg(M[:3, :3])
         if turned > STALE_DEG or moved > STALE_FRAC * self.model.diameter:
             log.debug("frame %d: a pose found for frame %d dropped: the pose moved %.0f deg, %.0f mm since",
                       index, job.index, turned, moved * 1e3)
@@ -558,7 +564,7 @@ class Tracker:
     def _job(self, obs: Observation, frame) -> Job:
         lost_s = (frame.stamp_ns - self._lost_since) * 1e-9 if self._lost_since is not None else 0.0
         return Job(self._generation, obs, frame.stamp_ns, frame.index, self.T.copy(),
-                   getattr(self, "_lost_velocity", None), max(lost_s, 0.0), self._lost_for, seed=self._seed)
+                   self._lost_velocity, max(lost_s, 0.0), self._lost_for, seed=self._seed)
 
     def _recover(self, obs: Observation, frame, stages, hint_mask):
         self._lost_for += 1
@@ -602,7 +608,7 @@ class Tracker:
             # the object's: polish once more and accept only when that moves it little; else the next frame
             T2 = self.stage.polish(obs, T[None], kind="sparse", colour=True)[0]
             moved = np.linalg.norm(T2[:3, 3] - T[:3, 3]) / self.model.diameter
-            turned = np.degrees(np.linalg.norm(mat_to_rotvec(T2[:3, :3] @ T[:3, :3].T)))
+            turned = _turn_deg(T2[:3, :3] @ T[:3, :3].T)
             settled = moved <= cfg.reacquire_settle_frac and turned <= cfg.reacquire_settle_deg
             T = T2
         stages["verify"] = (time.perf_counter() - t) * 1e3
@@ -690,7 +696,7 @@ class Tracker:
         if stop is not None and stop.is_set():
             return None
         # the polished poses ranked by the vectorised depth-and-print check, the best few by the sparse score
-        tau = self._score_tau()
+        tau = self.stage.sparse_cfg.tau(self.model.diameter)
         H = H[np.argsort(-depth_screen(self.views, H, obs.depth, obs.K, tau, points=96, rgb=obs.rgb),
                          kind="stable")[:2 * cfg.recovery_refine_top]]
         sc = stage.score(obs, H, dense=False)
@@ -753,11 +759,6 @@ class Tracker:
         if not self._appearance.usable:
             return 1.0
         return chroma_agreement(self.views, T, obs.rgb, obs.depth, obs.K, 0.05 * self.model.diameter)
-
-    def _score_tau(self) -> float:
-        """The score's depth tolerance for this model (metres)."""
-        sc = self.stage.sparse_cfg
-        return max(sc.tau_frac * self.model.diameter, sc.tau_min_m)
 
     def _in_image(self, T: np.ndarray, K: np.ndarray, shape):
         """Fraction of the object's projected box that lies inside the image (of this shape): a float for one

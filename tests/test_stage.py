@@ -100,3 +100,19 @@ def test_background_threads_give_way_while_a_frame_loop_steps():
         th.start()
         th.join(1.0)
         assert not th.is_alive()                      # a step that runs long never holds a thread for good
+
+
+def test_dense_score_does_not_expect_the_part_beyond_the_image_edge(scene):
+    """An object mostly out of the image at its true pose scores about as it does in full view, densely as
+    sparsely: the part past the edge is neither seen nor expected (it used to halve the dense visibility and
+    send such frames to a refiner retry the sparse score did not ask for)."""
+    model, sc, renderer = scene
+    stage = Stage(model, StageConfig(use_refiner=False), None, renderer)
+    full = float(stage.score(Observation.of(sc.rgb, sc.depth, sc.K), sc.T_gt)[0])
+    c = sc.T_gt[:3, 3]
+    u = int(round(sc.K[0, 0] * (c[0] + 0.2 * model.diameter) / c[2] + sc.K[0, 2]))   # most of it cut off
+    K = sc.K.copy()
+    K[0, 2] -= u
+    obs = Observation.of(np.ascontiguousarray(sc.rgb[:, u:]), np.ascontiguousarray(sc.depth[:, u:]), K)
+    dense, sparse = float(stage.score(obs, sc.T_gt)[0]), float(stage.score(obs, sc.T_gt, dense=False)[0])
+    assert full > 0.6 and dense > 0.85 * full and dense > sparse - 0.1   # was 0.43 against 0.70 sparse

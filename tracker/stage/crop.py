@@ -39,6 +39,15 @@ def crop_image(img: np.ndarray, window, S: int, interpolation: int = cv2.INTER_N
                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
+def crop_inside(window, S: int, image_shape: tuple[int, int]) -> np.ndarray:
+    """S x S bool: the crop pixels whose centre samples a pixel of the image (the window may reach past it)."""
+    x0, y0, w, h = window
+    H, W = image_shape[:2]
+    x = x0 - 0.5 + (np.arange(S) + 0.5) * (w / S)
+    y = y0 - 0.5 + (np.arange(S) + 0.5) * (h / S)
+    return ((y >= -0.5) & (y < H - 0.5))[:, None] & ((x >= -0.5) & (x < W - 0.5))[None, :]
+
+
 def crop_depth(depth: np.ndarray, K: np.ndarray, windows: np.ndarray, S: int):
     """Depth-only crops: (None, xyz N,S,S,3, valid N,S,S, Ks) like crop_observed without colour."""
     dep_c = np.stack([crop_image(depth, w, S) for w in windows]).astype(np.float32, copy=False)

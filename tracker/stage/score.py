@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from tracker.stage.crop import crop_observed, render_crops
+from tracker.stage.crop import crop_inside, crop_observed, render_crops
 from tracker.stage.occlusion import expected_px, known_occluded
 from tracker.stage.render import Renderer, default_renderer
 from tracker.stage.twins import TwinConfig, appearance_crop
@@ -104,7 +104,9 @@ def score_poses(model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np.
     tau = cfg.tau(model.diameter)
     out = []
     for i in range(len(T)):
-        out.append(_score_one(ren.depth[i], ren.normals[i], ren.rgb[i], ren.mask[i], o_xyz[i], o_rgb[i],
+        # the part of the object beyond the image's edge is neither seen nor expected (as in the sparse score)
+        r_mask = ren.mask[i] & crop_inside(win[i], S, depth.shape)
+        out.append(_score_one(ren.depth[i], ren.normals[i], ren.rgb[i], r_mask, o_xyz[i], o_rgb[i],
                               o_valid[i], tau, cfg))
     return out
 

@@ -345,13 +345,15 @@ class Tracker:
         return make_T(rotvec_to_mat(xi[:3]), xi[3:]) @ self.T
 
     def _run(self, obs: Observation, T: np.ndarray, stages, net: bool = True, dense: bool = False,
-             stage: Stage | None = None, iters: int | None = None) -> StageResult:
+             stage: Stage | None = None, iters: int | None = None,
+             near: tuple[float, ...] | None = None) -> StageResult:
         """The stage (default this tracker's) on poses: the refiner when `net` (iters: default the config's),
-        the polish, and the score (sparse, re-checked densely near a decision threshold, unless `dense` or
-        the config says dense)."""
+        the polish, and the score (sparse, re-checked densely near a decision threshold, default all of them,
+        unless `dense` or the config says dense)."""
         return (stage or self.stage).run(obs, T, refine_iters=iters if net else 0,
                               score="dense" if dense or self.cfg.score == "dense" else "sparse",
-                              near=self.cfg.thresholds, margin=self.cfg.score_margin, ms=stages)
+                              near=self.cfg.thresholds if near is None else near, margin=self.cfg.score_margin,
+                              ms=stages)
 
     def _track(self, obs: Observation, frame, stages):
         self._take_background(frame)
@@ -407,7 +409,9 @@ class Tracker:
             self._retries.submit(RetryJob(self._generation, obs, frame.index, T.copy(), T_pred, conf, self.stage))
             self.stats.background_retries += 1
             return T, conf
-        res = self._run(obs, T_pred, stages, net=not first, iters=cfg.retry_iters)
+        # this frame's retry has run: its score decides only lost or low
+        res = self._run(obs, T_pred, stages, net=not first, iters=cfg.retry_iters,
+                        near=(cfg.hard_conf, cfg.soft_conf))
         T2, conf2 = res.poses[0], float(res.scores[0])
         if (conf2 > conf) != first:   # the refined pose won
             self._hold = cfg.refine_hold

@@ -57,6 +57,7 @@ class TrackerConfig:
     # off the loop; for refine_hold frames after the refiner won, the full stage runs first
     background_retry: bool = True
     refine_hold: int = 3
+    hold_iters: int = 1            # refiner iterations in those frames (last frame's refiner brought it close)
     use_icp: bool = True
     use_colour: bool = True        # texture-flow correspondences inside the ICP polish
     icp_iterations: int = 8
@@ -394,7 +395,7 @@ class Tracker:
         cfg = self.cfg
         net = self.stage.refiner is not None
         first = cfg.refiner_every_frame or (net and self._hold > 0)
-        res = self._run(obs, T_pred, stages, net=first, iters=None if cfg.refiner_every_frame else cfg.retry_iters)
+        res = self._run(obs, T_pred, stages, net=first, iters=None if cfg.refiner_every_frame else cfg.hold_iters)
         T, conf = res.poses[0], float(res.scores[0])
         self._hold = max(self._hold - 1, 0)
         streak, self._retried = self._retried, False

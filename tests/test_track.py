@@ -385,3 +385,30 @@ def test_a_quick_search_does_not_hide_a_wide_ones_better_result():
         assert w.wait_idle(10)
     assert w.poll(1).index == 1
     w.close()
+
+
+def test_a_found_pose_follows_only_a_few_newer_frames(occlusion_sequence):
+    """A search that found the object follows its pose onto frames handed over since, but hands it back after
+    FOLLOW_MAX of them: frames keep arriving while it follows, and an endless chase (65 frames on the bench's
+    potted meat can) kept the found pose from the frame loop."""
+    from tracker.core.types import Observation
+    from tracker.track.tracker import FOLLOW_MAX
+    name, model = _model(occlusion_sequence)
+    meta = json.loads((occlusion_sequence / "meta.json").read_text())
+    i = meta["full_occlusion"][0][1] + 8
+    with open_source(f"replay:{occlusion_sequence}:{i}:{i + 1}") as src:
+        f = next(iter(src))
+    # a plain box scores ~0.7 on the sparse points the follow ranks with: a bar below that keeps it following
+    tr = Tracker(model, _refiner(), TrackerConfig(use_refiner=USE_REFINER, reacquire_conf=0.5))
+    tr.init(f.gt[name], f.stamp_ns)
+    job = tr._job(Observation.of(f.rgb, f.depth, f.intrinsics.K), f)
+    handed = []
+
+    def newer():            # a camera that always has a newer frame by the time a follow ends (for 20 of them)
+        handed.append(1)
+        return job if len(handed) <= 20 else None
+    res = tr._search(job, None, newer=newer)
+    tr.close()
+    assert res.confidence >= tr.cfg.reacquire_conf
+    assert np.linalg.norm(res.T[:3, 3] - f.gt[name][:3, 3]) < 0.1 * model.diameter
+    assert len(handed) == FOLLOW_MAX

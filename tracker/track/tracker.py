@@ -131,6 +131,7 @@ class TrackerStats:
 # turned or moved more than this
 STALE_DEG = 15.0
 STALE_FRAC = 0.2   # of the diameter
+FOLLOW_MAX = 3     # follows of a found pose onto newer frames, after a search (each ~10 ms, frames every 33)
 
 
 @dataclass(frozen=True)
@@ -718,11 +719,14 @@ class Tracker:
         st["found"] = (time.perf_counter() - t0) * 1e3
         if conf >= cfg.reacquire_conf and newer is not None:
             # catch up: the search took frames; follow the pose over the newest frame handed over since,
-            # so the frame loop verifies a pose for (nearly) its own frame
-            while (nj := newer()) is not None and nj.generation == job.generation:
+            # so the frame loop verifies a pose for (nearly) its own frame. A few follows at most: a frame
+            # arrives during each, and an unbounded chase never hands the pose back
+            for _ in range(FOLLOW_MAX):
+                if (nj := newer()) is None or nj.generation != job.generation:
+                    break
                 T, conf = self._follow(nj.obs, T)
                 job = nj
-                if conf < cfg.soft_conf:
+                if conf < cfg.reacquire_conf:
                     break
         st["cpu"] = (time.thread_time() - c0) * 1e3   # this thread's CPU: the rest of found was waiting for a core
         log.debug("search: %s", {k: round(v, 1) for k, v in st.items()})

@@ -412,3 +412,28 @@ def test_a_found_pose_follows_only_a_few_newer_frames(occlusion_sequence):
     assert res.confidence >= tr.cfg.reacquire_conf
     assert np.linalg.norm(res.T[:3, 3] - f.gt[name][:3, 3]) < 0.1 * model.diameter
     assert len(handed) == FOLLOW_MAX
+
+
+def test_a_colour_region_takes_its_depth_from_the_model_coloured_pixels():
+    """A red-and-green object half behind a skin-coloured hand that is nearer the camera: the colour region
+    lies on the object, at the object's depth, not at the hand's (which put the centre 7 cm off the soup can)."""
+    from tracker.track.recovery import Appearance, colour_regions
+    rng = np.random.default_rng(0)
+    h, w = 240, 320
+    rgb = np.full((h, w, 3), (90, 90, 200), np.uint8)                 # a blue table...
+    rgb = np.clip(rgb + rng.normal(0, 4, rgb.shape), 0, 255).astype(np.uint8)
+    depth = np.full((h, w), 0.9, np.float32)
+    obj = np.zeros((h, w), bool)
+    obj[90:150, 120:180] = True
+    stripes = (np.arange(w)[None, :] // 6) % 2 == 0
+    rgb[obj & stripes] = (220, 30, 30)
+    rgb[obj & ~stripes] = (30, 200, 40)
+    depth[obj] = 0.6
+    hand = np.zeros((h, w), bool)
+    hand[80:160, 100:150] = True                                       # ...and the hand over half the object
+    rgb[hand] = (200, 120, 80)
+    depth[hand] = 0.45
+    app = Appearance.from_rgb(np.array([[220, 30, 30], [30, 200, 40]] * 50, float))
+    u, v, _, z = colour_regions(rgb, depth, app, obj_px=60)[0]
+    assert 145 <= u <= 185 and 85 <= v <= 155
+    assert abs(z - 0.6) < 0.01

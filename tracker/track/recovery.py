@@ -192,8 +192,9 @@ class Appearance:
 
 
 def colour_regions(rgb: np.ndarray, depth: np.ndarray, app: Appearance, obj_px: float, keep: int = 2,
-                   step: int = 4) -> list[tuple[float, float, float]]:
-    """(u, v, strength) of image regions, object-sized, whose colours the model's histogram explains."""
+                   step: int = 4) -> list[tuple[float, float, float, float]]:
+    """(u, v, strength, z) of image regions, object-sized, whose colours the model's histogram explains; z is
+    the median depth of the pixels there that have the model's colours (not of a hand in front of it)."""
     if not app.usable:
         return []
     small = rgb[::step, ::step]
@@ -212,7 +213,10 @@ def colour_regions(rgb: np.ndarray, depth: np.ndarray, app: Appearance, obj_px: 
         _, mx, _, (x, y) = cv2.minMaxLoc(blur)
         if mx < 60:      # less than ~1/4 of the window looks like the model
             break
-        out.append((x * step + step / 2, y * step + step / 2, mx / 255.0))
+        r = k // 2
+        win_bp, win_d = bp[max(y - r, 0):y + r + 1, max(x - r, 0):x + r + 1], d[max(y - r, 0):y + r + 1, max(x - r, 0):x + r + 1]
+        z = win_d[win_bp >= 0.5 * win_bp.max()]
+        out.append((x * step + step / 2, y * step + step / 2, mx / 255.0, float(np.median(z))))
         cv2.rectangle(blur, (x - k, y - k), (x + k, y + k), 0, -1)
     return out
 
@@ -269,14 +273,11 @@ def hypothesis_centres(job: Job, diameter: float, hull_radius: float, app: Appea
     if app is not None:
         z_ref = max(float(c_last[2]), 0.1)
         obj_px = diameter * K[0, 0] / z_ref
-        for u, v, _ in colour_regions(rgb, depth, app, obj_px):
-            ui, vi = int(round(u)), int(round(v))
-            win = depth[max(vi - 4, 0):vi + 5, max(ui - 4, 0):ui + 5]
-            win = win[(win > 0) & ~known_occluded(win)]
-            if len(win):
-                coloured.append(_ray_point(K, u, v, float(np.median(win)) + hull_radius * 0.5))
+        for u, v, _, z in colour_regions(rgb, depth, app, obj_px):
+            coloured.append(_ray_point(K, u, v, z + hull_radius * 0.5))
     for u, v, z in depth_segments(depth, K, diameter, seed=job.round, step=4):
         segments.append(_ray_point(K, u, v, z + hull_radius * 0.5))
+    coloured.sort(key=dist)   # a colourful distractor far away comes after the one near the object's last place
     segments.sort(key=dist)
     found = coloured + segments
     out = list(preds)

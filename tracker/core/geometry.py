@@ -40,12 +40,34 @@ def transform_points(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return pts @ T[:3, :3].T + T[:3, 3]
 
 
+# one rotation (the tracking step's velocity and prediction) in closed form: scipy's general path costs
+# ~50 us a call, several times per frame
 def rotvec_to_mat(rv: np.ndarray) -> np.ndarray:
-    return Rotation.from_rotvec(np.asarray(rv, dtype=np.float64)).as_matrix()
+    rv = np.asarray(rv, dtype=np.float64)
+    if rv.shape != (3,):
+        return Rotation.from_rotvec(rv).as_matrix()
+    th = float(np.sqrt(rv @ rv))
+    if th < 1e-8:
+        return np.eye(3) + _hat(rv)
+    k = _hat(rv / th)
+    return np.eye(3) + np.sin(th) * k + (1.0 - np.cos(th)) * (k @ k)
 
 
 def mat_to_rotvec(R: np.ndarray) -> np.ndarray:
-    return Rotation.from_matrix(R).as_rotvec()
+    R = np.asarray(R, dtype=np.float64)
+    if R.shape != (3, 3):
+        return Rotation.from_matrix(R).as_rotvec()
+    th = float(np.arccos(np.clip((R[0, 0] + R[1, 1] + R[2, 2] - 1.0) / 2.0, -1.0, 1.0)))
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if th < 1e-6:
+        return 0.5 * w
+    if th > np.pi - 1e-3:    # near a half turn the skew part vanishes: the general path takes the axis
+        return Rotation.from_matrix(R).as_rotvec()
+    return th / (2.0 * np.sin(th)) * w
+
+
+def _hat(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def mat_to_quat_xyzw(R: np.ndarray) -> np.ndarray:

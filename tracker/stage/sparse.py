@@ -39,6 +39,9 @@ class SparseConfig:
     n_contour: int = 80
     view_px: int = 64              # resolution of the setup renderings
     iterations: int = 4
+    # from the second step on, a step that moves the surface less than this x the diameter ends the polish
+    # (steps 3-4 move it ~0.1 mm, the sensor's noise level; the last one is left out on most frames)
+    settled_frac: float = 0.003
     gate_frac: float = 0.12        # first depth gate, fraction of the diameter
     gate_min_m: float = 0.01
     huber_m: float = 0.004
@@ -403,7 +406,9 @@ def sparse_polish(model, depth: np.ndarray, K: np.ndarray, T_init: np.ndarray, c
         T = _update(T, xi, c)
         gate = max(gate * 0.6, cfg.gate_min_m)
         stride = max(1, stride // 2)
-        if np.linalg.norm(xi[:3]) < 2e-4 and np.linalg.norm(xi[3:]) < 1e-4:
+        moved = np.linalg.norm(xi[:3]) * 0.5 * diam + np.linalg.norm(xi[3:])   # how far the surface moved
+        if (np.linalg.norm(xi[:3]) < 2e-4 and np.linalg.norm(xi[3:]) < 1e-4) or \
+                (it >= 2 and moved < cfg.settled_frac * diam):
             break
     return SparseResult(T, view, it, inl)
 

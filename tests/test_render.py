@@ -51,6 +51,21 @@ def test_window_equals_crop_of_full_frame(backend, small_intr):
     assert (np.abs(full.rgb[0][60:160, 100:220][both].astype(int) - win.rgb[0][both]) <= 1).mean() > 0.99
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_depth_only_equals_full_render(backend, small_intr):
+    """Renderer.depth (no normals, points, colours) is the full render's depth, pixel for pixel, and all 0
+    for a pose off the image."""
+    mesh = textured_shape("box", 2)
+    rend = Renderer(backend, threads=1)
+    size = (small_intr.width, small_intr.height)
+    for T in (make_T(rotvec_to_mat([0.3, 0.5, 0.1]), [0.01, -0.01, 0.45]), make_T(np.eye(3), [0.12, 0.05, 0.3])):
+        full = rend.render(mesh, T, small_intr).depth[0]
+        d = rend.depth(mesh, T, small_intr.K, size)
+        assert d.shape == full.shape and d.dtype == np.float32 and (d > 0).sum() > 500
+        assert np.array_equal(d, full)
+    assert not rend.depth(mesh, make_T(np.eye(3), [0, 0, -1.0]), small_intr.K, size).any()
+
+
 def test_backends_agree(small_intr):
     if not HAVE_EMBREE:
         pytest.skip("embreex not installed")

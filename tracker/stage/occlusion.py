@@ -72,8 +72,8 @@ def occluder_masks(renderer, models: list, poses: list, K: np.ndarray, shape: tu
     Kg = window_K(K, (0.0, 0.0, gw * s, gh * s), (gw, gh))
     z: dict[int, np.ndarray] = {}
     for i in need:
-        r = renderer.render(models[i].mesh, poses[i], Kg, image_size=(gw, gh), shade=False)
-        z[i] = np.where(r.mask[0], r.depth[0], np.inf).astype(np.float32)
+        d = renderer.depth(models[i].mesh, poses[i], Kg, (gw, gh))
+        z[i] = np.where(d > 0, d, np.float32(np.inf))
     kernel = np.ones((2 * band + 1, 2 * band + 1), np.uint8)
     out: list[np.ndarray | None] = []
     for i in range(n):

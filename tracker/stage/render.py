@@ -211,6 +211,27 @@ class Renderer:
             group(range(n))
         return RenderOut(depth=depth, xyz=xyz, normals=nrm, mask=mask, rgb=rgb, K=Ks)
 
+    def depth(self, mesh, T_cam_obj: np.ndarray, K: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
+        """Camera-z depth H x W float32 (0: no surface) of `mesh` at one pose: what `render(...).depth[0]`
+        gives, without the normals, points and colours (a silhouette with its depth order, e.g. occluders)."""
+        mesh = getattr(mesh, "mesh", mesh)
+        T = np.asarray(T_cam_obj, dtype=np.float64)
+        K = np.asarray(K, dtype=np.float64)
+        w, h = image_size
+        out = np.zeros((h, w), np.float32)
+        md = self._data(mesh)
+        r = _footprint(md.corners, T, K, w, h)
+        if r is None:
+            return out
+        x0, y0, x1, y1 = r
+        Kr = K.copy()
+        Kr[0, 2] -= x0
+        Kr[1, 2] -= y0
+        trace = self._trace_embree if self.backend == "embree" else self._trace_raster
+        prim, _, _, z = trace(md, T, Kr, x1 - x0, y1 - y0)
+        out[y0:y1, x0:x1] = np.where(prim >= 0, z, 0).reshape(y1 - y0, x1 - x0)
+        return out
+
     # --- backends: return flat per-pixel (prim id or -1, bary u, bary v, depth) -------------------
 
     @staticmethod

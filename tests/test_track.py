@@ -385,3 +385,27 @@ def test_a_quick_search_does_not_hide_a_wide_ones_better_result():
         assert w.wait_idle(10)
     assert w.poll(1).index == 1
     w.close()
+
+
+def test_a_found_pose_follows_at_most_recovery_follow_max_newer_frames(box_sequence):
+    """A search that found the object follows it onto the newest frames handed over since, but stops after
+    recovery_follow_max of them: when every follow takes a frame's time, new frames keep coming and the chase
+    would never hand the pose to the loop."""
+    from tracker.core.types import Observation
+    from tracker.track.recovery import Job
+    name, model = _model(box_sequence)
+    cfg = TrackerConfig(use_refiner=USE_REFINER, recovery="inline", recovery_follow_max=2)
+    tr = Tracker(model, _refiner() if USE_REFINER else None, cfg)
+    frames = {i: _frame(box_sequence, i) for i in (5, 6)}
+    obs = {i: Observation.of(f.rgb, f.depth, f.intrinsics.K) for i, f in frames.items()}
+    job = Job(1, obs[5], frames[5].stamp_ns, 5, frames[5].gt[name], None, 0.0, 1)
+    handed = []
+
+    def newer():   # a camera faster than the follows: there is always a newer frame
+        handed.append(len(handed))
+        return Job(1, obs[6], frames[6].stamp_ns, 100 + len(handed), frames[6].gt[name], None, 0.0, 1)
+    res = tr._search(job, None, newer=newer)
+    tr.close()
+    assert res.confidence >= cfg.reacquire_conf
+    assert len(handed) == 2 and res.index == 102   # followed onto the second newer frame, then handed over
+    assert np.linalg.norm(res.T[:3, 3] - frames[6].gt[name][:3, 3]) < 0.05 * model.diameter

@@ -94,6 +94,10 @@ class TrackerConfig:
     recovery_dense_views: int = 80   # viewpoints x recovery_dense_turns turns about the ray at those centres
     recovery_dense_turns: int = 6
     recovery_refine_top: int = 2
+    # a found pose follows the newest frame handed over since its search at most this many times: a follow that
+    # takes a frame's time (the loop steps several objects) would chase the camera for good; the loop's
+    # re-verification takes the pose from there
+    recovery_follow_max: int = 3
 
     @property
     def thresholds(self) -> tuple[float, ...]:
@@ -714,7 +718,10 @@ class Tracker:
         if conf >= cfg.reacquire_conf and newer is not None:
             # catch up: the search took frames; follow the pose over the newest frame handed over since,
             # so the frame loop verifies a pose for (nearly) its own frame
-            while (nj := newer()) is not None and nj.generation == job.generation:
+            for _ in range(cfg.recovery_follow_max):
+                nj = newer()
+                if nj is None or nj.generation != job.generation:
+                    break
                 T, conf = self._follow(nj.obs, T)
                 job = nj
                 if conf < cfg.soft_conf:

@@ -319,6 +319,38 @@ def write_bop_results_csv(path: str | Path, rows: Iterable[BopEstimate]) -> None
                         " ".join(f"{x:.6f}" for x in t), repr(float(r.time))])
 
 
+BOP_OBJ_IDS_SCHEMA = "any6d.bop_obj_ids/1"
+
+
+def bop_obj_ids_path(csv_path: str | Path) -> Path:
+    """Where a run writes, next to its BOP results CSV, which object each obj_id is (poses.csv ->
+    poses.obj_ids.json: {"schema": BOP_OBJ_IDS_SCHEMA, "obj_ids": {name: obj_id}}); BOP has no such file."""
+    p = Path(csv_path)
+    return p.with_name(f"{p.stem}.obj_ids.json")
+
+
+def write_bop_obj_ids(csv_path: str | Path, obj_ids: dict[str, int]) -> Path:
+    """The obj_id sidecar of a BOP results CSV, replaced whole (never half written)."""
+    path = bop_obj_ids_path(csv_path)
+    _write_json(path, {"schema": BOP_OBJ_IDS_SCHEMA, "obj_ids": {str(n): int(i) for n, i in obj_ids.items()}})
+    return path
+
+
+def read_bop_obj_ids(csv_path: str | Path) -> dict[int, str] | None:
+    """obj_id -> object name from the sidecar of a BOP results CSV; None when there is none."""
+    path = bop_obj_ids_path(csv_path)
+    if not path.is_file():
+        return None
+    doc = _load_json(path)
+    ids = doc.get("obj_ids") if isinstance(doc, dict) else None
+    if not isinstance(ids, dict) or not all(isinstance(i, int) for i in ids.values()):
+        raise _fail(path, 'expected {"obj_ids": {name: integer obj_id}}')
+    out = {i: n for n, i in ids.items()}
+    if len(out) != len(ids):
+        raise _fail(path, "two objects share one obj_id")
+    return out
+
+
 # ---------------------------------------------------------------------------------------- YCBInEOAT
 def _read_matrix_txt(path: str | Path, shape: tuple[int, int], what: str) -> np.ndarray:
     path = Path(path)

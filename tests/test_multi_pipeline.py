@@ -170,6 +170,63 @@ def test_two_objects_end_to_end_over_zenoh(two_objects, tmp_path):
         assert res.objects[name]["adds_auc"] == pytest.approx(s["per_object"][name]["adds_auc"], abs=5)
 
 
+def test_assigned_obj_ids_are_distinct():
+    from tracker.sinks.posefile import assign_obj_ids
+    assert assign_obj_ids(["003_cracker_box", "004_sugar_box", "006_mustard_bottle"]) == \
+        {"003_cracker_box": 1, "004_sugar_box": 2, "006_mustard_bottle": 3}   # no trailing digits: 1, 2, 3
+    assert assign_obj_ids(["box_5", "blob_3"]) == {"box_5": 5, "blob_3": 3}
+    assert assign_obj_ids(["a", "b_1", "c"], {"a": 1}) == {"a": 1, "b_1": 2, "c": 3}   # given first, then free ones
+
+
+def test_a_multi_object_bop_csv_is_scored_per_object(two_objects, tmp_path, capsys):
+    """`any6d run` of two objects with obj_ids unrelated to their names writes the BOP CSV and its obj_id
+    sidecar; `any6d eval` of that CSV against the recording's ground truth scores each object as its JSONL log
+    does. Without the sidecar, an obj_id that a ground-truth name ends in still finds its object."""
+    import shutil
+    from devices.formats import bop_obj_ids_path, read_bop_obj_ids
+    rec = Path(two_objects)
+    label = json.loads((rec / "meta.json").read_text())["mask_labels"]["blob_3"]
+    out = tmp_path / "out"
+    rc = main(["run", "--source", f"replay:{rec}", "--out", str(out), "--bop-csv", str(out / "poses.csv"),
+               "--no-zenoh", "--no-video", "--no-progress",
+               "--object", "box_5", "--shape", f"cad:{rec / 'objects' / 'box_5.glb'}", "--mask", "recording",
+               "--obj-id", "2",
+               "--object", "blob_3", "--shape", f"cad:{rec / 'objects' / 'blob_3.glb'}",
+               "--mask", str(rec / "masks" / "000000.png"), "--label", str(label), "--obj-id", "7"])
+    assert rc == 0
+    assert {r.obj_id for r in read_bop_results_csv(out / "poses.csv")} == {2, 7}
+    assert read_bop_obj_ids(out / "poses.csv") == {2: "box_5", 7: "blob_3"}
+    capsys.readouterr()
+    # the CSV holds the believed (TRACKING) poses: the log scored with the others as misses
+    by_log = eval_cli.evaluate(D.load_ground_truth(rec), D.load_estimates(out / "poses.jsonl"), lost_as_missing=True)
+    rc = main(["eval", "--run", str(out / "poses.csv"), "--gt", str(rec), "--out", str(tmp_path / "ev"), "--vsd", "off"])
+    assert rc == 0
+    table = capsys.readouterr().out
+    assert "| box_5 |" in table and "| blob_3 |" in table and "obj_0000" not in table
+    summary = json.loads((tmp_path / "ev" / "summary.json").read_text())
+    by_csv = summary["objects"] if "objects" in summary else summary
+    for name in ("box_5", "blob_3"):
+        assert by_csv[name]["add_auc"] == pytest.approx(by_log.objects[name]["add_auc"], abs=1e-6)
+        assert by_log.objects[name]["n"] == 16
+    # the CSV alone, its obj_ids renamed to the digits the ground-truth names end in: matched by them
+    plain = tmp_path / "plain.csv"
+    rows = read_bop_results_csv(out / "poses.csv")
+    from devices.formats import write_bop_results_csv
+    from dataclasses import replace as _replace
+    write_bop_results_csv(plain, [_replace(r, obj_id={2: 5, 7: 3}[r.obj_id]) for r in rows])
+    assert not bop_obj_ids_path(plain).exists()
+    res = eval_cli.evaluate(D.load_ground_truth(rec), D.load_estimates(plain))
+    assert set(res.objects) == {"box_5", "blob_3"}
+    assert any("obj_000005 -> 'box_5'" in n for n in res.notes)
+    assert res.objects["blob_3"]["add_auc"] == pytest.approx(by_log.objects["blob_3"]["add_auc"], abs=1e-6)
+    # a sidecar that says two objects are one id is the user's file: a clear error, exit 2
+    shutil.copy(out / "poses.csv", tmp_path / "bad.csv")
+    bop_obj_ids_path(tmp_path / "bad.csv").write_text(json.dumps({"obj_ids": {"a": 2, "b": 2}}))
+    assert main(["eval", "--run", str(tmp_path / "bad.csv"), "--gt", str(rec), "--vsd", "off",
+                 "--out", str(tmp_path / "ev2")]) == 2
+    assert "share one obj_id" in capsys.readouterr().err
+
+
 def test_register_one_object_of_a_label_png(two_objects, tmp_path, capsys):
     """`any6d register --mask LABELS.png --label K`: the object with that id, at its ground-truth pose."""
     from devices import formats as F

@@ -167,11 +167,13 @@ class RunStats:
 
 
 def make_sinks(cfg: SinkConfig, out_objects: list[str], bop_obj_ids: dict[str, int] | None = None):
-    from tracker.sinks.posefile import PoseLogSink
+    from tracker.sinks.posefile import PoseLogSink, assign_obj_ids
     sinks = []
     if cfg.pose_log:
         Path(cfg.pose_log).parent.mkdir(parents=True, exist_ok=True)
-        sinks.append(PoseLogSink(cfg.pose_log, bop_path=cfg.bop_csv, tum_path=cfg.tum, bop_obj_ids=bop_obj_ids))
+        # every object its own obj_id (the sidecar next to the CSV says which is which; tracker/eval reads it)
+        ids = assign_obj_ids(out_objects, bop_obj_ids) if out_objects else bop_obj_ids
+        sinks.append(PoseLogSink(cfg.pose_log, bop_path=cfg.bop_csv, tum_path=cfg.tum, bop_obj_ids=ids))
     if cfg.video:
         from tracker.sinks.overlay import OverlayVideoSink
         Path(cfg.video).parent.mkdir(parents=True, exist_ok=True)

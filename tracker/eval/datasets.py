@@ -480,8 +480,11 @@ def read_pose_jsonl(path: str | Path) -> list[Estimate]:
 
 
 def read_bop_estimates(path: str | Path) -> list[Estimate]:
-    return [Estimate((r.scene_id, r.im_id), f"obj_{r.obj_id:06d}", r.T_cam_obj, r.score, None, None,
-                     None if r.time < 0 else r.time) for r in F.read_bop_results_csv(path)]
+    """A BOP results CSV; each obj_id named by the run's sidecar (poses.obj_ids.json, devices/formats.py) when
+    there is one, else obj_NNNNNN as BOP ground truth names it."""
+    names = F.read_bop_obj_ids(path) or {}
+    return [Estimate((r.scene_id, r.im_id), names.get(r.obj_id, f"obj_{r.obj_id:06d}"), r.T_cam_obj, r.score,
+                     None, None, None if r.time < 0 else r.time) for r in F.read_bop_results_csv(path)]
 
 
 def read_ycbv_estimates(path: str | Path) -> list[Estimate]:
@@ -550,6 +553,20 @@ def match_instances(gt: GroundTruth, insts: Sequence[GtInstance], ests: Sequence
     return out, len(given) - sum(o is not None for o in out)
 
 
+def _obj_id_aliases(est_names: Iterable[str], gt_names: Sequence[str]) -> dict[str, str]:
+    """obj_NNNNNN (a BOP CSV's obj_id without its run's sidecar) -> the one ground-truth object whose name ends
+    in that number (box_5 <- obj_000005), where there is exactly one."""
+    out = {}
+    for e in est_names:
+        m = re.fullmatch(r"obj_(\d+)", e)
+        if m is None:
+            continue
+        hits = [g for g in gt_names if (d := re.search(r"(\d+)$", g)) and int(d.group(1)) == int(m.group(1))]
+        if len(hits) == 1:
+            out[e] = hits[0]
+    return out
+
+
 def match(gt: GroundTruth, estimates: Sequence[Estimate], lost_as_missing: bool = False
           ) -> tuple[list[tuple[GtInstance, Estimate | None]], list[str]]:
     """Pair each ground-truth instance with its estimate (or None) and return notes on what was assumed.
@@ -557,7 +574,8 @@ def match(gt: GroundTruth, estimates: Sequence[Estimate], lost_as_missing: bool 
     One instance of an object in a frame: its highest-scored estimate wins (BOP), the last line on ties
     (logs). Several instances of one object in a frame: match_instances (BOP's greedy matching).
     A log without sequence ids matches ground truth with one sequence; a log and ground truth with one
-    object each are paired whatever their names.
+    object each are paired whatever their names; a BOP CSV's obj_NNNNNN without its sidecar takes the ground-truth
+    object whose name ends in that number.
     """
     notes = []
     seqs = gt.sequences
@@ -575,6 +593,11 @@ def match(gt: GroundTruth, estimates: Sequence[Estimate], lost_as_missing: bool 
     if not est_objs & set(gt.object_names) and len(est_objs) == 1 and len(gt.object_names) == 1:
         alias = {next(iter(est_objs)): gt.object_names[0]}
         notes.append(f"estimates of {next(iter(est_objs))!r} scored against ground truth {gt.object_names[0]!r}")
+    if not alias:
+        alias = _obj_id_aliases(est_objs - set(gt.object_names), gt.object_names)
+        if alias:
+            notes.append("BOP obj_ids matched to ground-truth objects by the digits their names end in: " +
+                         ", ".join(f"{a} -> {b!r}" for a, b in sorted(alias.items())))
     grouped: dict[tuple[Key, str], list[Estimate]] = {}
     for e in estimates:
         k = ((None if drop_seq else e.key[0], e.key[1]), alias.get(e.obj, e.obj))

@@ -20,7 +20,7 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 
 from devices.formats import _BOP_CSV_HEADER as BOP_CSV_HEADER
-from devices.formats import BopEstimate, pose_to_bop, write_bop_results_csv
+from devices.formats import BopEstimate, pose_to_bop, write_bop_obj_ids, write_bop_results_csv
 from tracker.core.geometry import mat_to_quat_xyzw, quat_xyzw_to_mat
 from tracker.core.types import PoseEstimate, TrackState
 
@@ -130,6 +130,20 @@ def bop_obj_id(name: str, obj_ids: Mapping[str, int] | None = None) -> int | Non
     return int(m.group(1)) if m else None
 
 
+def assign_obj_ids(names: Iterable[str], given: Mapping[str, int] | None = None) -> dict[str, int]:
+    """One distinct BOP obj_id per object: the given one, else its name's trailing digits when no other object
+    has them, else the smallest id not taken (three objects named without digits do not all become 1)."""
+    out = {n: int(given[n]) for n in names if given and n in given}
+    for n in names:
+        if n in out:
+            continue
+        oid = bop_obj_id(n)
+        if oid is None or oid < 1 or oid in out.values():
+            oid = next(k for k in range(1, len(out) + 2) if k not in out.values())
+        out[n] = oid
+    return out
+
+
 # --------------------------------------------------------------------------------------------- files
 class _LineFile:
     """A text file written one whole line per os.write, with no user-space buffer.
@@ -232,6 +246,7 @@ class PoseLogSink:
         if self._bop is not None:
             f = self._bop.files[""] = _LineFile(self.bop_path, fsync)
             f.write_line(",".join(BOP_CSV_HEADER))
+            self._bop_written: dict[str, int] = {}   # what the obj_id sidecar says: each object as first written
 
     # -- Sink protocol --------------------------------------------------------------------------
     def write(self, est: PoseEstimate, frame=None) -> None:
@@ -253,6 +268,12 @@ class PoseLogSink:
                     oid = 1
                     self._warn_once(f"bop:{est.object_name}", "pose log: object %r has no BOP obj_id (pass "
                                     "bop_obj_ids); writing obj_id 1", est.object_name)
+                if self._bop_written.get(est.object_name) != oid:
+                    self._bop_written[est.object_name] = oid
+                    try:
+                        write_bop_obj_ids(self.bop_path, self._bop_written)
+                    except OSError as e:
+                        self._warn_once(f"bop-ids:{e}", "pose log: the obj_id sidecar of %s: %s", self.bop_path, e)
                 self._emit(self._bop, "", lambda: bop_row(est, self.bop_scene_id, oid), est)
             if self._tum is not None:
                 self._emit(self._tum, est.object_name, lambda: tum_line(est), est)

@@ -185,3 +185,25 @@ def test_a_lost_object_searches_on_the_worker_while_the_others_track(crossing):
                                                                                 "006_mustard_bottle"))
         assert any(t.name.startswith("any6d-recovery") for t in threading.enumerate())
     assert not any(t.name.startswith("any6d-recovery") and t.is_alive() for t in threading.enumerate())
+
+
+def test_the_objects_periodic_twin_checks_fall_on_different_frames(crossing):
+    """Every twin_every frames each object checks its pose's symmetric twins (~10 ms on a worker): the
+    MultiTracker shifts each object's schedule, so no frame carries two objects' checks."""
+    models = load_models(crossing)
+    names = list(models)
+    with open_source(f"replay:{crossing}:0:31") as src:
+        frames = list(src)
+    checked = {nm: [] for nm in names}
+    with MultiTracker.build(models, _refiner(), TrackerConfig(recovery="wait", twin_every=12)) as mt:
+        for nm in names:
+            mt.init(nm, frames[0].gt[nm], frames[0].stamp_ns)
+        for f in frames[1:]:
+            before = {nm: mt.trackers[nm].stats.twin_checks for nm in names}
+            mt.step(f)
+            for nm in names:
+                if mt.trackers[nm].stats.twin_checks > before[nm]:
+                    checked[nm].append(f.index)
+    assert len(checked["003_cracker_box"]) >= 2 and len(checked["006_mustard_bottle"]) >= 2
+    frames_checked = [i for v in checked.values() for i in v]
+    assert len(frames_checked) == len(set(frames_checked)), checked

@@ -16,6 +16,9 @@ oversubscribing them, and the frame loop keeps its core). One lost object never 
 frame step only hands the frame to its worker (with `recovery: wait`, for offline evaluation, each LOST
 object's search runs in the step, as it does for one object).
 
+The objects' periodic twin checks (tracker/stage/twins.py) fall on different frames, so their background
+work does not pile onto one frame's step.
+
 Objects hide each other: before the objects step, every TRACKING object is rendered once at its predicted
 pose on a coarse grid (tracker/stage/occlusion.py); each object steps with the pixels where another one is
 rendered in front of it marked as known occluders (its polish is not pulled there, its score does not
@@ -57,8 +60,11 @@ class MultiTracker:
         self.trackers: dict[str, Tracker] = dict(trackers)
         self.occlusion = occlusion
         slots = threading.Semaphore(recovery_slots) if recovery_slots > 0 else None
-        for tr in self.trackers.values():
+        for k, tr in enumerate(self.trackers.values()):
             tr.recovery_slots = slots
+            # the periodic twin checks on different frames: all on one frame, their background work (~10 ms
+            # each) took the next frame's step 5-9 ms longer
+            tr.twin_phase = k * tr.cfg.twin_every // len(self.trackers)
         self._renderer = next(iter(self.trackers.values())).stage.renderer
         self._stats = MultiStats()
         self._closed = False

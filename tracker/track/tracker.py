@@ -242,6 +242,7 @@ class Tracker:
         self._twin_turns = twin_candidates(model) if cfg.twin_every else None   # ~0.1 s, not on the loop
         self._twin_ref: float | None = None     # running level of the confidence, for the twin check
         self._twin_last = -cfg.twin_min_gap     # frame of the last twin check
+        self.twin_phase = 0   # frames the twin_every schedule is shifted by (a MultiTracker spreads its objects')
         self._appearance = Appearance.from_rgb(self.views.rgb)
         self._worker: RecoveryWorker | None = None
         self._twins: RecoveryWorker | None = None   # the twin check's own worker (started on the first check)
@@ -426,7 +427,7 @@ class Tracker:
         cfg = self.cfg
         ref = conf if self._twin_ref is None else self._twin_ref
         self._twin_ref = 0.9 * ref + 0.1 * conf
-        n = self.stats.frames
+        n = self.stats.frames + self.twin_phase
         if n - self._twin_last < cfg.twin_min_gap or not (n % cfg.twin_every == 0 or conf < cfg.twin_drop * ref):
             return T, conf
         self._twin_last = n

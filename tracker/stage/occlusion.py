@@ -42,6 +42,16 @@ def mark_occluders(depth: np.ndarray, occluders: np.ndarray) -> np.ndarray:
     return out
 
 
+def prepare_occluders(renderer, models: list) -> None:
+    """Build what `occluder_masks` needs per model ahead of the first frame (its diameter, the renderer's scene
+    of its mesh): ~13 ms for three objects, on frame 1's step otherwise."""
+    K = np.array([[10.0, 0.0, 2.0], [0.0, 10.0, 2.0], [0.0, 0.0, 1.0]])
+    for m in models:
+        T = np.eye(4)
+        T[2, 3] = 2.0 * m.diameter + 0.1
+        renderer.depth(m.mesh, T, K, (4, 4))
+
+
 def occluder_masks(renderer, models: list, poses: list, K: np.ndarray, shape: tuple[int, int],
                    cell_px: int | None = None, band: int = 2) -> list[np.ndarray | None]:
     """Per object (with .mesh, .diameter), the full-resolution bool mask of pixels other objects hide it at

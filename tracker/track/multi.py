@@ -36,7 +36,7 @@ from typing import Mapping
 import numpy as np
 
 from devices.frame import Frame
-from tracker.stage.occlusion import occluder_masks
+from tracker.stage.occlusion import occluder_masks, prepare_occluders
 from tracker.stage.threads import LOOP_GATE
 from tracker.track.tracker import Tracker, TrackerConfig, TrackerStats
 from tracker.core.types import PoseEstimate, TrackState
@@ -66,6 +66,8 @@ class MultiTracker:
             # each) took the next frame's step 5-9 ms longer
             tr.twin_phase = k * tr.cfg.twin_every // len(self.trackers)
         self._renderer = next(iter(self.trackers.values())).stage.renderer
+        if occlusion and len(self.trackers) > 1:
+            prepare_occluders(self._renderer, [tr.model for tr in self.trackers.values()])
         self._stats = MultiStats()
         self._closed = False
 

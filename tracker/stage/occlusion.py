@@ -100,8 +100,11 @@ def occluder_masks(renderer, models: list, poses: list, K: np.ndarray, shape: tu
         if not occ.any():
             out.append(None)
             continue
-        up = cv2.resize(occ.view(np.uint8), (gw * s, gh * s), interpolation=cv2.INTER_NEAREST).view(bool)
-        if up.shape != (h, w):
-            up = np.pad(up, ((0, h - up.shape[0]), (0, w - up.shape[1])))
+        # each grid cell to its s x s pixels, only over the cells' bounding box (the rest of the frame stays 0)
+        rows, cols = np.flatnonzero(occ.any(axis=1)), np.flatnonzero(occ.any(axis=0))
+        r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+        block = np.repeat(np.repeat(occ[r0:r1, c0:c1], s, axis=0), s, axis=1)
+        up = np.zeros((h, w), bool)
+        up[r0 * s:r1 * s, c0 * s:c1 * s] = block
         out.append(up)
     return out

@@ -199,6 +199,13 @@ def _contour_image(vs, view: int, R: np.ndarray, t: np.ndarray, K: np.ndarray, d
     return cp, cu, cv_, cz, n2
 
 
+def _median(x: np.ndarray) -> float:
+    """np.median of a short finite 1-D array, without its general machinery (~10x faster on 80 values)."""
+    x = np.sort(x)
+    m = len(x) // 2
+    return float(x[m] if len(x) % 2 else (x[m - 1] + x[m]) / 2)
+
+
 def _lookup(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Nearest-pixel values (0 outside) and the inside mask."""
     h, w = img.shape[:2]
@@ -214,17 +221,18 @@ def _lookup(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, 
 def _nearest_observed(depth, K, p, u, v, stride: int, grid: int):
     """For each model point (camera frame, projected at u, v) the nearest observed 3D point among the
     pixels of a grid x grid window with the given stride (or one per point) around its projection (ICG-style)."""
-    off = np.arange(grid) - grid // 2
-    du, dv = np.meshgrid(off, off)
+    cell = np.arange(grid * grid)
+    du, dv = cell % grid - grid // 2, cell // grid - grid // 2   # np.meshgrid of the offsets, raveled (cheaper)
     s = np.reshape(stride, (-1, 1)) if np.ndim(stride) else stride   # one stride, or one per point
-    uu = (u[:, None] + du.ravel()[None] * s).ravel()
-    vv = (v[:, None] + dv.ravel()[None] * s).ravel()
+    uu = (u[:, None] + du[None] * s).ravel()
+    vv = (v[:, None] + dv[None] * s).ravel()
     d, ok = _lookup(depth, uu, vv)
     ui, vi = np.floor(uu + 0.5), np.floor(vv + 0.5)
     d = d.astype(np.float64)
     q = np.stack([(ui - K[0, 2]) / K[0, 0] * d, (vi - K[1, 2]) / K[1, 1] * d, d], 1).reshape(len(p), -1, 3)
     valid = (ok & (d > 0)).reshape(len(p), -1)
-    dist = np.where(valid, np.sum((q - p[:, None]) ** 2, axis=2), np.inf)
+    dq = q - p[:, None]
+    dist = np.where(valid, dq[..., 0] ** 2 + dq[..., 1] ** 2 + dq[..., 2] ** 2, np.inf)   # = sum over axis 2
     j = np.argmin(dist, axis=1)
     best = q[np.arange(len(p)), j]
     return best, np.isfinite(dist[np.arange(len(p)), j])
@@ -377,7 +385,7 @@ def sparse_polish(model, depth: np.ndarray, K: np.ndarray, T_init: np.ndarray, c
                 rc = e[good]
                 wc = 2.0 / np.maximum(np.abs(rc), 2.0)
                 # balance: pixels to metres at the object's depth, then the share of the depth rows
-                scale = float(np.median(czg)) / K[0, 0]
+                scale = _median(czg) / K[0, 0]
                 wc = wc * cfg.contour_weight * wsum / max(wc.sum(), 1e-9)
                 Jcs = Jc * scale
                 H += (Jcs * wc[:, None]).T @ Jcs

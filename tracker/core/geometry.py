@@ -122,7 +122,8 @@ def fit_plane(pts: np.ndarray, rng: np.random.Generator, iters: int = 200, tol: 
     best, best_n = None, 0
     for _ in range(iters):
         a, b, c = pts[rng.choice(len(pts), 3, replace=False)]
-        n = np.cross(b - a, c - a)
+        e, f = b - a, c - a
+        n = np.array([e[1] * f[2] - e[2] * f[1], e[2] * f[0] - e[0] * f[2], e[0] * f[1] - e[1] * f[0]])   # np.cross
         nn = np.linalg.norm(n)
         if nn < 1e-9:
             continue

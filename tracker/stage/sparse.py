@@ -537,7 +537,7 @@ def sparse_score(model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np
             return (np.stack([uu, vv, np.ones_like(uu)], 1) @ Kinv.T) * dz[:, None]
         ex = bp(uc + pitch, vc, dr.astype(np.float64)) - bp(uc - pitch, vc, dl.astype(np.float64))
         ey = bp(uc, vc + pitch, dd.astype(np.float64)) - bp(uc, vc - pitch, du_.astype(np.float64))
-        on = np.cross(ex, ey)
+        on = _cross(ex, ey)   # np.cross's formula, without its axis handling (a tenth of its cost)
         on /= np.maximum(np.linalg.norm(on, axis=1, keepdims=True), 1e-12)
         rn = vs.nrm[view][con] @ R.T
         normal = float(np.mean(np.abs(np.sum(on[okn] * rn[okn], axis=1)) > NORMAL_AGREE_COS))

@@ -387,31 +387,28 @@ def test_a_quick_search_does_not_hide_a_wide_ones_better_result():
     w.close()
 
 
-def test_a_found_pose_follows_only_a_few_newer_frames(occlusion_sequence):
-    """A search that found the object follows its pose onto frames handed over since, but hands it back after
-    FOLLOW_MAX of them: frames keep arriving while it follows, and an endless chase (65 frames on the bench's
-    potted meat can) kept the found pose from the frame loop."""
+def test_a_found_pose_follows_at_most_recovery_follow_max_newer_frames(box_sequence):
+    """A search that found the object follows it onto the newest frames handed over since, but stops after
+    recovery_follow_max of them: when every follow takes a frame's time, new frames keep coming and the chase
+    would never hand the pose to the loop."""
     from tracker.core.types import Observation
-    from tracker.track.tracker import FOLLOW_MAX
-    name, model = _model(occlusion_sequence)
-    meta = json.loads((occlusion_sequence / "meta.json").read_text())
-    i = meta["full_occlusion"][0][1] + 8
-    with open_source(f"replay:{occlusion_sequence}:{i}:{i + 1}") as src:
-        f = next(iter(src))
-    # a plain box scores ~0.7 on the sparse points the follow ranks with: a bar below that keeps it following
-    tr = Tracker(model, _refiner(), TrackerConfig(use_refiner=USE_REFINER, reacquire_conf=0.5))
-    tr.init(f.gt[name], f.stamp_ns)
-    job = tr._job(Observation.of(f.rgb, f.depth, f.intrinsics.K), f)
+    from tracker.track.recovery import Job
+    name, model = _model(box_sequence)
+    cfg = TrackerConfig(use_refiner=USE_REFINER, recovery="inline", recovery_follow_max=2)
+    tr = Tracker(model, _refiner() if USE_REFINER else None, cfg)
+    frames = {i: _frame(box_sequence, i) for i in (5, 6)}
+    obs = {i: Observation.of(f.rgb, f.depth, f.intrinsics.K) for i, f in frames.items()}
+    job = Job(1, obs[5], frames[5].stamp_ns, 5, frames[5].gt[name], None, 0.0, 1)
     handed = []
 
-    def newer():            # a camera that always has a newer frame by the time a follow ends (for 20 of them)
-        handed.append(1)
-        return job if len(handed) <= 20 else None
+    def newer():   # a camera faster than the follows: there is always a newer frame
+        handed.append(len(handed))
+        return Job(1, obs[6], frames[6].stamp_ns, 100 + len(handed), frames[6].gt[name], None, 0.0, 1)
     res = tr._search(job, None, newer=newer)
     tr.close()
-    assert res.confidence >= tr.cfg.reacquire_conf
-    assert np.linalg.norm(res.T[:3, 3] - f.gt[name][:3, 3]) < 0.1 * model.diameter
-    assert len(handed) == FOLLOW_MAX
+    assert res.confidence >= cfg.reacquire_conf
+    assert len(handed) == 2 and res.index == 102   # followed onto the second newer frame, then handed over
+    assert np.linalg.norm(res.T[:3, 3] - frames[6].gt[name][:3, 3]) < 0.05 * model.diameter
 
 
 def test_a_colour_region_takes_its_depth_from_the_model_coloured_pixels():

@@ -42,6 +42,16 @@ def mark_occluders(depth: np.ndarray, occluders: np.ndarray) -> np.ndarray:
     return out
 
 
+def prepare_occluders(renderer, models: list) -> None:
+    """Build what `occluder_masks` needs per model ahead of the first frame (its diameter, the renderer's scene
+    of its mesh): ~13 ms for three objects, on frame 1's step otherwise."""
+    K = np.array([[10.0, 0.0, 2.0], [0.0, 10.0, 2.0], [0.0, 0.0, 1.0]])
+    for m in models:
+        T = np.eye(4)
+        T[2, 3] = 2.0 * m.diameter + 0.1
+        renderer.depth(m.mesh, T, K, (4, 4))
+
+
 def occluder_masks(renderer, models: list, poses: list, K: np.ndarray, shape: tuple[int, int],
                    cell_px: int | None = None, band: int = 2) -> list[np.ndarray | None]:
     """Per object (with .mesh, .diameter), the full-resolution bool mask of pixels other objects hide it at
@@ -72,8 +82,8 @@ def occluder_masks(renderer, models: list, poses: list, K: np.ndarray, shape: tu
     Kg = window_K(K, (0.0, 0.0, gw * s, gh * s), (gw, gh))
     z: dict[int, np.ndarray] = {}
     for i in need:
-        r = renderer.render(models[i].mesh, poses[i], Kg, image_size=(gw, gh), shade=False)
-        z[i] = np.where(r.mask[0], r.depth[0], np.inf).astype(np.float32)
+        d = renderer.depth(models[i].mesh, poses[i], Kg, (gw, gh))
+        z[i] = np.where(d > 0, d, np.float32(np.inf))
     kernel = np.ones((2 * band + 1, 2 * band + 1), np.uint8)
     out: list[np.ndarray | None] = []
     for i in range(n):
@@ -90,8 +100,11 @@ def occluder_masks(renderer, models: list, poses: list, K: np.ndarray, shape: tu
         if not occ.any():
             out.append(None)
             continue
-        up = cv2.resize(occ.view(np.uint8), (gw * s, gh * s), interpolation=cv2.INTER_NEAREST).view(bool)
-        if up.shape != (h, w):
-            up = np.pad(up, ((0, h - up.shape[0]), (0, w - up.shape[1])))
+        # each grid cell to its s x s pixels, only over the cells' bounding box (the rest of the frame stays 0)
+        rows, cols = np.flatnonzero(occ.any(axis=1)), np.flatnonzero(occ.any(axis=0))
+        r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+        block = np.repeat(np.repeat(occ[r0:r1, c0:c1], s, axis=0), s, axis=1)
+        up = np.zeros((h, w), bool)
+        up[r0 * s:r1 * s, c0 * s:c1 * s] = block
         out.append(up)
     return out

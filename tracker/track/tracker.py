@@ -95,6 +95,10 @@ class TrackerConfig:
     recovery_dense_views: int = 80   # viewpoints x recovery_dense_turns turns about the ray at those centres
     recovery_dense_turns: int = 6
     recovery_refine_top: int = 2
+    # a found pose follows the newest frame handed over since its search at most this many times: a follow that
+    # takes a frame's time (the loop steps several objects) would chase the camera for good; the loop's
+    # re-verification takes the pose from there
+    recovery_follow_max: int = 3
 
     @property
     def thresholds(self) -> tuple[float, ...]:
@@ -131,7 +135,6 @@ class TrackerStats:
 # turned or moved more than this
 STALE_DEG = 15.0
 STALE_FRAC = 0.2   # of the diameter
-FOLLOW_MAX = 3     # follows of a found pose onto newer frames, after a search (each ~10 ms, frames every 33)
 
 
 @dataclass(frozen=True)
@@ -240,6 +243,7 @@ class Tracker:
         self._twin_turns = twin_candidates(model) if cfg.twin_every else None   # ~0.1 s, not on the loop
         self._twin_ref: float | None = None     # running level of the confidence, for the twin check
         self._twin_last = -cfg.twin_min_gap     # frame of the last twin check
+        self.twin_phase = 0   # frames the twin_every schedule is shifted by (a MultiTracker spreads its objects')
         self._appearance = Appearance.from_rgb(self.views.rgb)
         self._worker: RecoveryWorker | None = None
         self._twins: RecoveryWorker | None = None   # the twin check's own worker (started on the first check)
@@ -428,7 +432,7 @@ class Tracker:
         cfg = self.cfg
         ref = conf if self._twin_ref is None else self._twin_ref
         self._twin_ref = 0.9 * ref + 0.1 * conf
-        n = self.stats.frames
+        n = self.stats.frames + self.twin_phase
         if n - self._twin_last < cfg.twin_min_gap or not (n % cfg.twin_every == 0 or conf < cfg.twin_drop * ref):
             return T, conf
         self._twin_last = n
@@ -719,10 +723,10 @@ class Tracker:
         st["found"] = (time.perf_counter() - t0) * 1e3
         if conf >= cfg.reacquire_conf and newer is not None:
             # catch up: the search took frames; follow the pose over the newest frame handed over since,
-            # so the frame loop verifies a pose for (nearly) its own frame. A few follows at most: a frame
-            # arrives during each, and an unbounded chase never hands the pose back
-            for _ in range(FOLLOW_MAX):
-                if (nj := newer()) is None or nj.generation != job.generation:
+            # so the frame loop verifies a pose for (nearly) its own frame
+            for _ in range(cfg.recovery_follow_max):
+                nj = newer()
+                if nj is None or nj.generation != job.generation:
                     break
                 T, conf = self._follow(nj.obs, T)
                 job = nj

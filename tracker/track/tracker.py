@@ -52,12 +52,13 @@ class TrackerConfig:
     # always refines the recovery hypotheses
     refiner_every_frame: bool = False
     retry_conf: float = 0.6
-    retry_iters: int = 2           # refiner iterations of that retry
+    retry_iters: int = 2           # refiner iterations of that retry off the loop (see loop_iters)
     # with the recovery worker on, the retry of a frame that is not lost and follows one without a retry runs
     # off the loop; for refine_hold frames after the refiner won, the full stage runs first
     background_retry: bool = True
     refine_hold: int = 3
-    hold_iters: int = 1            # refiner iterations in those frames (last frame's refiner brought it close)
+    loop_iters: int = 1            # refiner iterations of a retry on the frame loop (hold frames too): one keeps
+                                   # the step short, and measured as good as two offline; off the loop, retry_iters
     use_icp: bool = True
     use_colour: bool = True        # texture-flow correspondences inside the ICP polish
     icp_iterations: int = 8
@@ -400,7 +401,7 @@ class Tracker:
         cfg = self.cfg
         net = self.stage.refiner is not None
         first = cfg.refiner_every_frame or (net and self._hold > 0)
-        res = self._run(obs, T_pred, stages, net=first, iters=None if cfg.refiner_every_frame else cfg.hold_iters)
+        res = self._run(obs, T_pred, stages, net=first, iters=None if cfg.refiner_every_frame else cfg.loop_iters)
         T, conf = res.poses[0], float(res.scores[0])
         self._hold = max(self._hold - 1, 0)
         streak, self._retried = self._retried, False
@@ -416,7 +417,7 @@ class Tracker:
             self.stats.background_retries += 1
             return T, conf
         # this frame's retry has run: its score decides only lost or low
-        res = self._run(obs, T_pred, stages, net=not first, iters=cfg.retry_iters,
+        res = self._run(obs, T_pred, stages, net=not first, iters=cfg.loop_iters,
                         near=(cfg.hard_conf, cfg.soft_conf))
         T2, conf2 = res.poses[0], float(res.scores[0])
         if (conf2 > conf) != first:   # the refined pose won

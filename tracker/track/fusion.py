@@ -45,7 +45,9 @@ class FusionConfig:
     silhouette_grow: float = 0.12  # surface writes allowed this fraction of the projected diameter outside the render
     occluder_frac: float = 0.04    # observed depth this fraction of the diameter in front of the model: an occluder
     max_faces: int = 40_000
-    wait: bool = False             # offline evaluation only: offer() waits for the worker, so results repeat
+    # offline evaluation only: offer() waits until the worker has integrated the keyframe and re-meshed, so the
+    # model a frame is tracked with does not depend on the wall clock and results repeat
+    wait: bool = False
 
 
 def _camera_dir(T_cam_obj: np.ndarray) -> np.ndarray:
@@ -275,8 +277,6 @@ class ModelFusion:
         d = _camera_dir(T_cam_obj)
         if self._dirs and max(float(d @ p) for p in self._dirs) > np.cos(np.radians(self.cfg.novelty_deg)):
             return False
-        if self.cfg.wait:
-            self._queue.join()
         try:
             self._queue.put_nowait(("frame", (obs.rgb, obs.depth, np.asarray(obs.K, float).copy(),
                                               np.asarray(T_cam_obj, float).copy())))
@@ -285,6 +285,8 @@ class ModelFusion:
             return False
         self._dirs.append(d)
         self._keyframes += 1
+        if self.cfg.wait:   # integrated and re-meshed before the next frame: poll() has it, whatever the CPU load
+            self._queue.join()
         return True
 
     def poll(self) -> tuple[ObjectModel, object] | None:
@@ -340,7 +342,7 @@ class ModelFusion:
                                             self._base.provenance.get("shape_source") != "depth")
                     self._integrate(model, *payload)
                     pending += 1
-                due = time.monotonic() - last >= self.cfg.remesh_interval_s
+                due = self.cfg.wait or time.monotonic() - last >= self.cfg.remesh_interval_s
                 if pending and (due or kind == "remesh"):
                     model, pending, last = self._remesh(model), 0, time.monotonic()
                 if kind == "remesh":

@@ -385,3 +385,64 @@ def test_a_quick_search_does_not_hide_a_wide_ones_better_result():
         assert w.wait_idle(10)
     assert w.poll(1).index == 1
     w.close()
+
+
+def _gate_scene():
+    """A fused model of a striped box whose +z side was never observed (one camera saw its -z face), and a
+    frame of the real box turned to show that side, beside a cylinder (a distractor of about its size) in
+    front of a wall: (model, frame's Observation, true pose, distractor centre)."""
+    import trimesh
+    from tracker.core.geometry import make_T, rotvec_to_mat
+    from tracker.core.types import Observation
+    from tracker.stage.render import Renderer
+    from tracker.track.fusion import TsdfMap
+    K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
+    true = trimesh.creation.box((0.06, 0.1, 0.14)).subdivide().subdivide().subdivide()
+    stripes = np.where((np.floor(true.vertices[:, 1] / 0.02) % 2 == 0)[:, None], [230, 60, 40, 255], [40, 80, 220, 255])
+    true.visual = trimesh.visual.ColorVisuals(true, vertex_colors=stripes.astype(np.uint8))
+    renderer = Renderer(threads=1)
+    seen_from = make_T(np.eye(3), [0.0, 0.0, 0.45])            # the anchor camera sees the -z face only
+    r = renderer.render(true, seen_from, K, size=(320, 240), image_size=(320, 240))
+    tsdf = TsdfMap(trimesh.creation.box((0.06, 0.1, 0.14)), prior_colours=False)
+    tsdf.integrate(r.depth[0], r.rgb[0], K, seen_from, r.depth[0] > 0)
+    model = ObjectModel("box", tsdf.mesh())
+    T_true = make_T(rotvec_to_mat([0.0, np.radians(160), 0.0]) @ rotvec_to_mat([0.3, 0.0, 0.0]), [-0.05, 0.0, 0.5])
+    cyl = trimesh.creation.cylinder(radius=0.035, height=0.13)
+    cyl.visual = trimesh.visual.ColorVisuals(cyl, vertex_colors=np.tile([200, 170, 150, 255], (len(cyl.vertices), 1)))
+    centre = np.array([0.1, 0.0, 0.5])
+    wall = trimesh.creation.box((3.0, 3.0, 0.01))
+    depth, rgb = np.zeros((240, 320), np.float32), np.zeros((240, 320, 3), np.uint8)
+    for mesh, T in ((wall, make_T(np.eye(3), [0, 0, 0.9])), (cyl, make_T(rotvec_to_mat([np.pi / 2, 0, 0]), centre)),
+                    (true, T_true)):
+        o = renderer.render(mesh, T, K, size=(320, 240), image_size=(320, 240))
+        front = (o.depth[0] > 0) & ((o.depth[0] < depth) | (depth == 0))
+        depth[front], rgb[front] = o.depth[0][front], o.rgb[0][front]
+    return model, Observation.of(rgb, depth, K), T_true, centre
+
+
+def test_reacquisition_clears_a_never_observed_side_on_geometry_but_not_a_distractor_or_a_twin():
+    from tracker.core.geometry import make_T, rotvec_to_mat
+    from tracker.track.recovery import Job
+    model, obs, T_true, centre = _gate_scene()
+    tr = Tracker(model, None, TrackerConfig(use_refiner=False, twin_every=0))
+    assert tr.views.observed is not None and tr.views.observed.mean() < 0.9
+    # lost 50 deg of turn ago, with no spin known
+    job = Job(1, obs, 0, 0, make_T(rotvec_to_mat([0.0, np.radians(-50), 0.0]) @ T_true[:3, :3], T_true[:3, 3]),
+              None, 1.0, 1)
+    T = tr.stage.polish(obs, T_true[None], kind="sparse", colour=True)[0]
+    conf = float(tr.stage.score(obs, T[None], dense=True)[0])
+    ev = tr._evidence(obs, T)
+    assert ev["seen"] < 0.2 and conf < tr.cfg.reacquire_conf   # the plain side cannot earn the score's colour share
+    assert tr._clears(obs, T, conf, job)[0]                     # ...the geometric bar clears it
+    # the box placed on the cylinder, polished: it neither traces the outline nor fits the depth
+    D = tr.stage.polish(obs, make_T(T_true[:3, :3], centre + [0, 0, 0.01])[None], kind="sparse", colour=True)[0]
+    assert not tr._clears(obs, D, float(tr.stage.score(obs, D[None], dense=True)[0]), job)[0]
+    # the box's twin (turned half a turn about its long axis) fits as well, but the object cannot have turned there
+    W = T.copy()
+    W[:3, :3] = T[:3, :3] @ rotvec_to_mat([0.0, 0.0, np.pi])
+    assert not tr._clears(obs, W, float(tr.stage.score(obs, W[None], dense=True)[0]), job)[0]
+    # a model with the same mesh and no record of what was observed keeps the bar of a known surface
+    from trimesh import Trimesh
+    plain = Trimesh(model.mesh.vertices, model.mesh.faces, visual=model.mesh.visual.copy(), process=False)
+    known = Tracker(ObjectModel("box", plain), None, TrackerConfig(use_refiner=False, twin_every=0))
+    assert known.views.observed is None and not known._clears(obs, T, conf, job)[0]

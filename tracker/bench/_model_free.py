@@ -39,10 +39,12 @@ def _anchor_relative_run(rec: Path, shape_source, refiner, tcfg, fusion_cfg, min
                 tracker = Tracker(reg.model, refiner, tcfg, fusion=fusion)
                 tracker.init(reg.T_cam_obj, f.stamp_ns)
                 model0 = reg.model
+            was = tracker.state.value
             est = tracker.step(f)
             T = est.T_cam_obj @ M
             vis = int(f.mask.sum()) if f.mask is not None else -1
             rows.append({"add": add(T, gt, pts), "adds": adds(T, gt, pts), "state": est.state.value,
+                         "reacquired": was == "LOST" and est.state.value == "TRACKING",
                          "confidence": est.confidence,
                          "visible_px": vis, "latency_ms": est.latency_ms})
     model = fusion.flush() if fusion is not None else tracker.model
@@ -52,11 +54,30 @@ def _anchor_relative_run(rec: Path, shape_source, refiner, tcfg, fusion_cfg, min
     return rows, model0, model, M, true, stats, t_reg
 
 
+def false_reacquisitions(rows: list[dict], diameter: float, min_visible_px: int) -> int:
+    """Frames the tracker reports TRACKING with ADD above 0.1 x the diameter, from a re-acquisition on until
+    the next loss (the frames the AUC scores only: the object in view)."""
+    n, after = 0, False
+    for r in rows:
+        if r["state"] != "TRACKING":
+            after = False
+            continue
+        after = after or r["reacquired"]
+        n += after and r["visible_px"] >= min_visible_px and r["add"] > 0.1 * diameter
+    return int(n)
+
+
 def size_error(mesh, M: np.ndarray, true_extents: np.ndarray) -> np.ndarray:
     """Signed per-axis error (fraction) of the model's box, expressed in the GT object frame."""
     Mi = np.linalg.inv(M)
     v = np.asarray(mesh.vertices) @ Mi[:3, :3].T + Mi[:3, 3]
     return (v.max(0) - v.min(0)) / true_extents - 1.0
+
+
+def diameter(mesh) -> float:
+    """The largest distance between two points of the mesh (over its convex hull)."""
+    from scipy.spatial.distance import pdist
+    return float(pdist(np.asarray(mesh.convex_hull.vertices)).max())
 
 
 def run(recs: list[Path], refiner, tcfg, min_visible_px: int = 200) -> dict:
@@ -73,7 +94,7 @@ def run(recs: list[Path], refiner, tcfg, min_visible_px: int = 200) -> dict:
     out: dict = {}
     for key, (shape_for, fcfg) in cases.items():
         acc = {"add": [], "adds": []}
-        per, size0, size1, lat = {}, [], [], []
+        per, size0, size1, lat, false_reacq = {}, [], [], [], 0
         for rec in recs:
             rows, m0, m1, M, true, stats, t_reg = _anchor_relative_run(rec, shape_for(rec), refiner, tcfg, fcfg,
                                                                        min_visible_px)
@@ -84,11 +105,14 @@ def run(recs: list[Path], refiner, tcfg, min_visible_px: int = 200) -> dict:
             acc["adds"] += s
             lat += [r["latency_ms"] for r in rows]
             e0, e1 = size_error(m0.mesh, M, true.extents), size_error(m1.mesh, M, true.extents)
+            fr = false_reacquisitions(rows, diameter(true), min_visible_px)
+            false_reacq += fr
             size0 += list(np.abs(e0))
             size1 += list(np.abs(e1))
             per[rec.name] = {"add_auc": float(auc_vocap(a)), "adds_auc": float(auc_vocap(s)),
                              "size_err_registration": np.round(e0, 4).tolist(), "size_err_final": np.round(e1, 4).tolist(),
-                             "register_s": round(t_reg, 2), "tracking_frames": sum(r["state"] == "TRACKING" for r in rows)}
+                             "register_s": round(t_reg, 2), "tracking_frames": sum(r["state"] == "TRACKING" for r in rows),
+                             "reacquisitions": sum(r["reacquired"] for r in rows), "false_reacquisition_frames": fr}
             if stats is not None:
                 per[rec.name]["fusion"] = {"keyframes": stats.keyframes, "dropped": stats.dropped,
                                            "version": stats.version, "map_mb": round(stats.map_mb, 1),
@@ -96,5 +120,5 @@ def run(recs: list[Path], refiner, tcfg, min_visible_px: int = 200) -> dict:
         from tracker.bench.common import latency
         out[key] = {"add_auc": float(auc_vocap(acc["add"])), "adds_auc": float(auc_vocap(acc["adds"])),
                     "size_err_median": float(np.median(size1)), "size_err_median_at_registration": float(np.median(size0)),
-                    "tracker_latency_ms": latency(lat), "per_sequence": per}
+                    "false_reacquisition_frames": false_reacq, "tracker_latency_ms": latency(lat), "per_sequence": per}
     return out

@@ -152,6 +152,25 @@ class ObjectModel:
                    version=int(info.get("version", 0)))
 
 
+OBSERVED_ATTR = "observed"   # per-vertex flag of a fused mesh: 1 where the colour was observed
+
+
+def set_observed(mesh: trimesh.Trimesh, observed: np.ndarray) -> None:
+    """Mark which vertices' colour was observed (the rest is prior surface whose plain colour says nothing);
+    kept in mesh.glb (glTF stores it as the custom attribute _observed)."""
+    mesh.vertex_attributes[OBSERVED_ATTR] = np.asarray(observed, np.float32).reshape(-1, 1)
+
+
+def observed_vertices(mesh: trimesh.Trimesh) -> np.ndarray | None:
+    """Per-vertex bool: where the mesh's colour was observed; None for a mesh without the flag (a CAD
+    model, a `mesh:` shape): its whole surface counts as known."""
+    attrs = getattr(mesh, "vertex_attributes", {}) or {}
+    a = attrs.get(OBSERVED_ATTR, attrs.get("_" + OBSERVED_ATTR))
+    if a is None or len(a) != len(mesh.vertices):
+        return None
+    return np.asarray(a).reshape(len(mesh.vertices), -1)[:, 0] > 0.5
+
+
 def _hull_points(mesh: trimesh.Trimesh) -> np.ndarray:
     v = np.asarray(mesh.vertices, dtype=np.float64)
     try:

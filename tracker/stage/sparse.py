@@ -19,6 +19,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from scipy.spatial import cKDTree
+
+from tracker.model.object_model import observed_vertices
 from tracker.stage.occlusion import expected_px, known_occluded
 from tracker.stage.render import Renderer, default_renderer
 from tracker.stage.score import CONTINUE_TAU, MIN_RENDERED_PX, NORMAL_AGREE_COS, confidence, depth_agreement
@@ -79,6 +82,8 @@ class ViewSphere:
     axis: np.ndarray        # 3: the model's main colour axis (RGB)
     textured: bool
     centre: np.ndarray      # 3: object-frame box centre
+    # V,n bool: points whose colour was observed (a fused model's prior-only surface is not); None: all
+    observed: np.ndarray | None = None
 
     def view(self, T: np.ndarray) -> int:
         """Index of the view closest to the direction from the object to the camera at pose T."""
@@ -172,7 +177,17 @@ def build_view_sphere(mesh, cfg: SparseConfig = SparseConfig(), renderer: Render
     axis = vec[:, -1] * np.sign(vec[:, -1].sum() or 1.0)
     grey = rgb @ GREY
     return ViewSphere(dirs, pts, nrm, grey, (rgb - mu) @ axis, rgb.astype(np.float32), c_pts, c_dir, axis,
-                      bool(np.sqrt(max(w[-1], 0.0)) >= 4.0), centre)
+                      bool(np.sqrt(max(w[-1], 0.0)) >= 4.0), centre, _observed_points(mesh, pts))
+
+
+def _observed_points(mesh, pts: np.ndarray) -> np.ndarray | None:
+    """V,n: whether the mesh vertex nearest each view point was observed; None when the mesh has no such
+    flag or every vertex was (the whole surface is known)."""
+    seen = observed_vertices(mesh)
+    if seen is None or seen.all():
+        return None
+    _, i = cKDTree(np.asarray(mesh.vertices)).query(pts.reshape(-1, 3), k=1, workers=1)
+    return seen[i].reshape(pts.shape[:2])
 
 
 @dataclass(frozen=True)
@@ -535,14 +550,23 @@ def sparse_score(model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np
         normal = float(np.mean(np.abs(np.sum(on[okn] * rn[okn], axis=1)) > NORMAL_AGREE_COS))
     else:
         normal = 0.0
-    # colour: grey-level NCC of the observed image against the albedo on consistent points
+    # colour: grey-level NCC of the observed image against the albedo on consistent points (of a fused model,
+    # those whose colour was observed: its never-observed surface is plain, and weighs as an untextured model)
     px, _ = _lookup(rgb, uc, vc)
     g_obs = px.astype(np.float64) @ GREY
     g_ren = vs.albedo[view][con]
-    a, b = g_obs - g_obs.mean(), g_ren - g_ren.mean()
-    den = np.sqrt((a * a).sum() * (b * b).sum())
-    colour = float(np.clip((a * b).sum() / den, 0.0, 1.0)) if den > 1e-6 else 0.5
-    texture = float(np.clip((b.std() - TEXTURE_STD_MIN) / TEXTURE_STD_SPAN, 0.0, 1.0))
+    share = 1.0
+    if vs.observed is not None:
+        known = vs.observed[view][con]
+        share = float(known.mean())
+        g_obs, g_ren = (g_obs[known], g_ren[known]) if known.sum() >= MIN_CONSISTENT_POINTS else (g_obs[:0], g_ren[:0])
+    if len(g_ren):
+        a, b = g_obs - g_obs.mean(), g_ren - g_ren.mean()
+        den = np.sqrt((a * a).sum() * (b * b).sum())
+        colour = float(np.clip((a * b).sum() / den, 0.0, 1.0)) if den > 1e-6 else 0.5
+        texture = share * float(np.clip((b.std() - TEXTURE_STD_MIN) / TEXTURE_STD_SPAN, 0.0, 1.0))
+    else:
+        colour, texture = 0.5, 0.0
     # separation: just outside the contour the observed surface must not continue at the contour's depth
     cp, cu, cv_, cz, n2 = _contour_image(vs, view, R, t, K, diam)
     seps = []
@@ -554,3 +578,14 @@ def sparse_score(model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np
     separation = 1.0 - float(np.concatenate(seps).mean()) if seps else 1.0
     conf = confidence(depth_ratio, visibility, normal, colour, texture, separation, SPARSE_COLOUR_FLOOR)
     return SparseScore(float(conf), float(depth_ratio), float(visibility), normal, colour, separation, n_ren, n_con)
+
+
+def contour_agreement(vs: ViewSphere, T: np.ndarray, depth: np.ndarray, K: np.ndarray, diameter: float,
+                      px: float = 2.0, search_px: int = 12) -> float:
+    """Share of the closest view's contour points at pose T whose observed object->background depth edge lies
+    within px pixels along the contour normal (a point with no clean edge, occluded included, fails): how
+    well the silhouette's outline matches the depth."""
+    R, t = T[:3, :3], T[:3, 3]
+    _, cu, cv_, cz, n2 = _contour_image(vs, vs.view(T), R, t, K, diameter)
+    e = _contour_edges(depth, cu, cv_, n2[:, 0], n2[:, 1], cz, search_px, max(0.15 * diameter, 0.02))
+    return float(np.mean(np.abs(np.nan_to_num(e, nan=np.inf)) <= px))

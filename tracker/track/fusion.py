@@ -24,7 +24,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from tracker.stage.crop import crop_windows
-from tracker.model.object_model import ObjectModel
+from tracker.model.object_model import ObjectModel, set_observed
 from tracker.core.types import Observation
 
 log = logging.getLogger(__name__)
@@ -186,12 +186,15 @@ class TsdfMap:
                 m = m.simplify_quadric_decimation(face_count=self.cfg.max_faces)
             except Exception:  # the optional decimation backend is missing: keep the full mesh
                 pass
-        m.visual = trimesh.visual.ColorVisuals(m, vertex_colors=self._colours(np.asarray(m.vertices)))
+        col, seen = self._colours(np.asarray(m.vertices))
+        m.visual = trimesh.visual.ColorVisuals(m, vertex_colors=col)
+        if not self.prior_colours:   # the plain colour of the unseen part says nothing: mark where it is
+            set_observed(m, seen)
         return m
 
-    def _colours(self, verts: np.ndarray) -> np.ndarray:
-        """Observed colour of the nearest cell where there is one, else the prior's nearest colour (or the
-        mean observed colour, plain, without prior_colours)."""
+    def _colours(self, verts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(colours V x 4 uint8, observed V bool): observed colour of the nearest cell where there is one,
+        else the prior's nearest colour (or the mean observed colour, plain, without prior_colours)."""
         n = self.cfg.voxels
         ijk = np.clip(np.rint((verts - self.origin) / self.voxel).astype(np.int64), 0, n - 1)
         flat = (ijk[:, 0] * n + ijk[:, 1]) * n + ijk[:, 2]
@@ -202,7 +205,7 @@ class TsdfMap:
         elif (~seen).any():
             _, i = cKDTree(self._prior_pts).query(verts[~seen], k=1, workers=1)
             col[~seen] = self._prior_col[i]
-        return np.c_[np.clip(col, 0, 255), np.full(len(col), 255)].astype(np.uint8)
+        return np.c_[np.clip(col, 0, 255), np.full(len(col), 255)].astype(np.uint8), seen
 
 
 def surface_pixels(depth: np.ndarray, ren_depth: np.ndarray, ren_mask: np.ndarray, window, diameter: float,

@@ -25,6 +25,7 @@ import numpy as np
 from tracker.core.geometry import make_T, rotvec_to_mat
 from tracker.core.types import Observation
 from tracker.stage.occlusion import known_occluded
+from tracker.stage.score import UNTEXTURED_COLOUR
 from tracker.stage.sparse import GREY
 
 log = logging.getLogger(__name__)
@@ -57,6 +58,7 @@ class Result:
     index: int
     hypotheses: int
     search_ms: float
+    cleared: bool = False   # T cleared the re-acquisition bar on its frame (the loop re-verifies it on its own)
 
 
 class RecoveryWorker:
@@ -297,14 +299,17 @@ def rotations_at(c: np.ndarray, R_last: np.ndarray, views: list[np.ndarray], tur
 
 def _view_points(vs, H: np.ndarray, points: int, colour: bool = False):
     """Per pose of H (N x 4 x 4): `points` of the closest view's surface points in the camera frame (N x m x 3)
-    and the box centres (N x 3); with `colour` also the points' albedo grey level (N x m)."""
+    and the box centres (N x 3); with `colour` also the points' albedo grey level (N x m) and whether their
+    colour was observed (N x m, or None for a fully known surface: ViewSphere.observed)."""
     R, t = H[:, :3, :3], H[:, :3, 3]
     c = np.einsum("nij,j->ni", R, vs.centre) + t
     to_cam = -np.einsum("nji,nj->ni", R, c)                          # camera direction in the object frame
     view = np.argmax(to_cam @ vs.dirs.T, axis=1)
     step = max(1, vs.pts.shape[1] // points)
     p = vs.pts[view, ::step] @ R.transpose(0, 2, 1) + t[:, None]
-    return (p, c, vs.albedo[view, ::step]) if colour else (p, c)
+    if not colour:
+        return p, c
+    return p, c, vs.albedo[view, ::step], None if vs.observed is None else vs.observed[view, ::step]
 
 
 def _observed_at(p: np.ndarray, depth: np.ndarray, K: np.ndarray):
@@ -328,7 +333,7 @@ def depth_screen(vs, H: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float
     (tau wide enough for a centre a fraction of the diameter off): it only ranks hypotheses for the polish.
     With `rgb` (and a textured model) also times how the observed grey level on the consistent points
     correlates with the model's albedo there: the depth of a box fits four turns of it alike, its print not."""
-    p, c, albedo = _view_points(vs, H, points, colour=True)
+    p, c, albedo, known = _view_points(vs, H, points, colour=True)
     z, d, inside, u, v = _observed_at(p, depth, K)
     seen = inside & (d > 0)
     ok = seen & (np.abs(d - z) < tau)
@@ -338,11 +343,16 @@ def depth_screen(vs, H: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float
     if rgb is None or not vs.textured:
         return s
     g = rgb[v, u].astype(np.float64) @ GREY
-    n = np.maximum(con, 1)
-    a = np.where(ok, g - (g * ok).sum(1, keepdims=True) / n[:, None], 0.0)
-    b = np.where(ok, albedo - (albedo * ok).sum(1, keepdims=True) / n[:, None], 0.0)
-    ncc = (a * b).sum(1) / np.maximum(np.sqrt((a * a).sum(1) * (b * b).sum(1)), 1e-9)
-    return s * (SCREEN_DEPTH_SHARE + (1 - SCREEN_DEPTH_SHARE) * np.clip(ncc, 0.0, 1.0) * (con >= 8))
+    ok_c = ok if known is None else ok & known   # a fused model's never-observed surface has no print to compare
+    n = np.maximum(ok_c.sum(1), 1)
+    a = np.where(ok_c, g - (g * ok_c).sum(1, keepdims=True) / n[:, None], 0.0)
+    b = np.where(ok_c, albedo - (albedo * ok_c).sum(1, keepdims=True) / n[:, None], 0.0)
+    ncc = np.clip((a * b).sum(1) / np.maximum(np.sqrt((a * a).sum(1) * (b * b).sum(1)), 1e-9), 0.0, 1.0)
+    ncc = ncc * (ok_c.sum(1) >= 8)
+    if known is not None:   # ...and counts as the score counts a plain model's colour: neither for nor against
+        share = ok_c.sum(1) / np.maximum(con, 1)
+        ncc = share * ncc + (1 - share) * UNTEXTURED_COLOUR
+    return s * (SCREEN_DEPTH_SHARE + (1 - SCREEN_DEPTH_SHARE) * ncc)
 
 
 def depth_evidence(vs, T: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float, points: int = 96) -> float:
@@ -398,13 +408,26 @@ def align_translation(vs, H: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: 
     return H
 
 
-def chroma_agreement(vs, T: np.ndarray, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float,
-                     tol: float = 0.05) -> float:
+@dataclass(frozen=True)
+class ColourEvidence:
+    """What the colours say of a pose: of the closest view's points that meet the observed depth (met),
+    the share whose colour the model observed (seen: 1 without a fused model's flag), and of those seen
+    points the share with the model's chromaticity (chroma; 0 with fewer than 10 seen points)."""
+
+    met: int
+    seen: float
+    seen_points: int
+    chroma: float
+
+
+def colour_evidence(vs, T: np.ndarray, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float,
+                    tol: float = 0.05) -> ColourEvidence:
     """Of the closest view's surface points at pose T that meet the observed depth within tau (an
     occluder in front does not count), the share whose observed chromaticity (r, g over r + g + b: blind
-    to shading, exposure and vignetting) lies within tol of the model's albedo there; 0 with fewer than
-    10 such points. The score's grey-level correlation can be fooled by a striped plane that takes a box
-    face; hue is not as easily."""
+    to shading, exposure and vignetting) lies within tol of the model's albedo there, on the points whose
+    colour the model observed only (a fused model's prior-only surface is one plain colour, which says
+    nothing either way). The score's grey-level correlation can be fooled by a striped plane that takes a
+    box face; hue is not as easily."""
     c = T[:3, :3] @ vs.centre + T[:3, 3]
     v = -(T[:3, :3].T @ c)
     view = int(np.argmax(vs.dirs @ (v / max(np.linalg.norm(v), 1e-12))))
@@ -416,11 +439,21 @@ def chroma_agreement(vs, T: np.ndarray, rgb: np.ndarray, depth: np.ndarray, K: n
     inside = (u >= 0) & (u < wd) & (w >= 0) & (w < h) & (p[:, 2] > 0)
     u, w = np.clip(u, 0, wd - 1), np.clip(w, 0, h - 1)
     met = inside & (depth[w, u] > 0) & (np.abs(depth[w, u] - p[:, 2]) < tau)
-    if met.sum() < 10:
-        return 0.0
-    obs = rgb[w[met], u[met]].astype(np.float64)
-    ref = vs.rgb[view][met].astype(np.float64)
+    n_met = int(met.sum())
+    seen = met if vs.observed is None else met & vs.observed[view]
+    n_seen = int(seen.sum())
+    share = n_seen / n_met if n_met else 0.0
+    if n_seen < 10:
+        return ColourEvidence(n_met, share, n_seen, 0.0)
+    obs = rgb[w[seen], u[seen]].astype(np.float64)
+    ref = vs.rgb[view][seen].astype(np.float64)
 
     def chroma(x):
         return x[:, :2] / np.maximum(x.sum(1, keepdims=True), 1.0)
-    return float(np.mean(np.linalg.norm(chroma(obs) - chroma(ref), axis=1) < tol))
+    return ColourEvidence(n_met, share, n_seen, float(np.mean(np.linalg.norm(chroma(obs) - chroma(ref), axis=1) < tol)))
+
+
+def chroma_agreement(vs, T: np.ndarray, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float,
+                     tol: float = 0.05) -> float:
+    """colour_evidence's chroma: the share of the depth-confirmed, observed surface with the model's colours."""
+    return colour_evidence(vs, T, rgb, depth, K, tau, tol).chroma

@@ -30,10 +30,12 @@ from tracker.core.geometry import inv_T, make_T, random_rotation, rotvec_to_mat,
 from tracker.stage.occlusion import mark_occluders
 from tracker.model.object_model import ObjectModel
 from tracker.track.recovery import (Appearance, Job, RecoveryWorker, Result, align_translation, chroma_agreement,
-                                    depth_evidence, depth_screen, depth_snap, hypothesis_centres, rotations_at)
+                                    colour_evidence, depth_evidence, depth_screen, depth_snap, hypothesis_centres,
+                                    rotations_at)
 from tracker.stage.refiner import Refiner
 from tracker.stage.render import Renderer
-from tracker.stage.sparse import SparseConfig, view_sphere
+from tracker.stage.score import ScoreConfig, score_poses
+from tracker.stage.sparse import SparseConfig, contour_agreement, view_sphere
 from tracker.stage.stage import Stage, StageConfig, StageResult
 from tracker.stage.threads import LOOP_GATE
 from tracker.core.types import Observation, PoseEstimate, TrackState
@@ -67,6 +69,20 @@ class TrackerConfig:
     # ...and of the surface the depth confirms, at least this share has the model's colours (a striped plane
     # under a box face scored 0.93 with none; right poses >= 30% visible have 0.47 and more; 0: off)
     reacquire_chroma: float = 0.25
+    # A fused model's never-observed surface is one plain colour (tracker/track/fusion.py), so a pose that shows
+    # it cannot earn the score's colour share (at most ~0.74 < reacquire_conf). Where less than reacquire_seen of
+    # the depth-confirmed surface was observed, a geometric bar clears it instead: the score's depth ratio,
+    # visibility, separation and normals, and the outline (the share of contour points whose depth edge lies
+    # within reacquire_outline_px): a pose on a hand or beside the object does not trace its outline (right poses
+    # on a never-seen side: >= 0.55; on a hand or off the object: <= 0.1). Colours judge the observed part only.
+    reacquire_seen: float = 0.5
+    reacquire_geo_depth: float = 0.9
+    reacquire_geo_visible: float = 0.95
+    reacquire_geo_separation: float = 0.85
+    reacquire_geo_normal: float = 0.5
+    reacquire_geo_outline: float = 0.45
+    reacquire_outline_px: float = 4.0
+    reacquire_geo_turn_deg: float = 90.0
     reacquire_settle_frac: float = 0.02   # ...and a second polish moves it at most this x the diameter...
     reacquire_settle_deg: float = 3.0     # ...and turns it at most this much
     min_visible_in_image: float = 0.25
@@ -581,7 +597,7 @@ class Tracker:
                 self._worker.submit(self._job(obs, frame))
                 self._worker.wait_idle()
             res = self._worker.poll(self._generation)
-            if cfg.recovery == "worker" and (res is None or res.confidence < cfg.reacquire_conf):
+            if cfg.recovery == "worker" and (res is None or not res.cleared):
                 # the worker always takes the newest frame; the loop never waits for it
                 self._worker.submit(self._job(obs, frame))
         if res is None:
@@ -594,16 +610,16 @@ class Tracker:
         # a plausible pose (e.g. the object half behind a gripper) seeds the next searches, which follow it
         # onto newer frames until it clears the re-acquisition bar or fails
         self._seed = res.T.copy() if res.confidence >= cfg.seed_conf else None
-        if res.confidence < cfg.reacquire_conf:
+        if not res.cleared:
             return self.T, res.confidence
         # re-verify on this frame: the object may have moved since the worker's frame (no velocity is
         # known after a loss, so the prediction is the found pose), polish, then the dense score decides
         t = time.perf_counter()
         v = self._run(obs, res.T, stages, net=False, dense=True)
         T, conf = v.poses[0], float(v.scores[0])
-        chroma = self._chroma(obs, T) if conf >= cfg.reacquire_conf else 1.0
+        cleared, colours_ok, why = self._clears(obs, T, conf, self._job(obs, frame))
         settled = True
-        if conf >= cfg.reacquire_conf and chroma >= cfg.reacquire_chroma:
+        if cleared:
             # a pose the polish still pulls (a partly visible object coming out from behind a hand) is not yet
             # the object's: polish once more and accept only when that moves it little; else the next frame
             T2 = self.stage.polish(obs, T[None], kind="sparse", colour=True)[0]
@@ -612,17 +628,17 @@ class Tracker:
             settled = moved <= cfg.reacquire_settle_frac and turned <= cfg.reacquire_settle_deg
             T = T2
         stages["verify"] = (time.perf_counter() - t) * 1e3
-        if conf < cfg.reacquire_conf or chroma < cfg.reacquire_chroma or not settled:
+        if not cleared or not settled:
             self.stats.rejected_recoveries += 1
-            self._seed = T.copy() if conf >= cfg.seed_conf and chroma >= cfg.reacquire_chroma else None
-            log.info("frame %d: recovery pose from frame %d rejected on re-verification (%.2f, colours %.2f%s)",
-                     frame.index, res.index, conf, chroma, "" if settled else ", still moving under the polish")
+            self._seed = T.copy() if conf >= cfg.seed_conf and colours_ok else None
+            log.info("frame %d: recovery pose from frame %d rejected on re-verification (%.2f%s%s)",
+                     frame.index, res.index, conf, why, "" if settled else ", still moving under the polish")
             if self._worker is not None:
                 self._worker.submit(self._job(obs, frame))
             return self.T, conf
         self.stats.recoveries += 1
         self._low = 0
-        self._set_state(TrackState.TRACKING, f"frame {frame.index}: re-acquired (confidence {conf:.2f}) "
+        self._set_state(TrackState.TRACKING, f"frame {frame.index}: re-acquired (confidence {conf:.2f}{why}) "
                                              f"after {self._lost_for} frames, found on frame {res.index} in "
                                              f"{res.search_ms:.0f} ms")
         self._accept(T, frame.stamp_ns, reset=True)
@@ -684,7 +700,7 @@ class Tracker:
         H = np.stack(hyps)
         H = H[self._in_image(H, obs.K, obs.depth.shape) >= cfg.min_visible_in_image]
         if len(H) == 0:
-            return Result(job.generation, job.T_last, 0.0, job.stamp_ns, job.index, 0, 0.0)
+            return Result(job.generation, job.T_last, 0.0, job.stamp_ns, job.index, 0, 0.0, False)
         pool = len(H)
         H = self._screen(obs, H, cfg.recovery_hypotheses, stop)
         if H is None:
@@ -704,14 +720,20 @@ class Tracker:
         top = H[np.argsort(-sc)[:cfg.recovery_refine_top]]
         if float(sc.max()) < cfg.hard_conf * 0.5 or (stop is not None and stop.is_set()):
             return Result(job.generation, job.T_last, float(sc.max()), job.stamp_ns, job.index, pool,
-                          (time.perf_counter() - t0) * 1e3)
+                          (time.perf_counter() - t0) * 1e3, False)
         res = stage.run(obs, top, score="dense", ms=st)
         top, sc = res.poses, res.scores
         st["refined"] = (time.perf_counter() - t0) * 1e3
-        k = int(np.argmax(sc))
+        if self.views.observed is None:   # a fully known surface: the score alone ranks and clears
+            k = int(np.argmax(sc))
+            cleared = float(sc[k]) >= cfg.reacquire_conf
+        else:   # a fused model: the best pose that clears the bar (a never-seen side scores lower), else the best
+            ok = np.array([self._clears(obs, x, float(c), job)[0] for x, c in zip(top, sc)])
+            k = int(np.argmax(np.where(ok, sc + 1.0, sc)))
+            cleared = bool(ok[k])
         T, conf = top[k], float(sc[k])
         st["found"] = (time.perf_counter() - t0) * 1e3
-        if conf >= cfg.reacquire_conf and newer is not None:
+        if cleared and newer is not None:
             # catch up: the search took frames; follow the pose over the newest frame handed over since,
             # so the frame loop verifies a pose for (nearly) its own frame
             while (nj := newer()) is not None and nj.generation == job.generation:
@@ -721,7 +743,8 @@ class Tracker:
                     break
         st["cpu"] = (time.thread_time() - c0) * 1e3   # this thread's CPU: the rest of found was waiting for a core
         log.debug("search: %s", {k: round(v, 1) for k, v in st.items()})
-        return Result(job.generation, T, conf, job.stamp_ns, job.index, pool, (time.perf_counter() - t0) * 1e3)
+        return Result(job.generation, T, conf, job.stamp_ns, job.index, pool, (time.perf_counter() - t0) * 1e3,
+                      cleared)
 
     def _follow(self, obs: Observation, T: np.ndarray) -> tuple[np.ndarray, float]:
         """A found pose followed onto a newer frame, with its sparse score: the object moved while the search
@@ -753,6 +776,49 @@ class Tracker:
             return H
         sc = depth_screen(self.views, H, obs.depth, obs.K, 0.5 * tau, points=96, rgb=obs.rgb)
         return H[np.sort(np.argsort(-sc, kind="stable")[:keep])]
+
+    def _clears(self, obs: Observation, T: np.ndarray, conf: float, job: Job) -> tuple[bool, bool, str]:
+        """Whether pose T, whose dense score is conf, clears the re-acquisition bar on obs: (cleared, whether
+        its colours agree, a note for the log). job: the search's (the last pose, the spin when lost, the time
+        since). A fully known surface needs reacquire_conf and reacquire_chroma, as always. A fused model (with
+        never-observed surface) needs, at no more than reacquire_geo_turn_deg from the turn the object was on
+        when lost, that bar with colours judged on its observed surface only, or, where less than
+        reacquire_seen of the surface the pose shows was observed, the geometric bar (TrackerConfig): the
+        averaged colours of a fused model, or none, tell a symmetric twin from the pose less surely than a
+        model's print, and the motion says which twin the object can have turned to."""
+        cfg = self.cfg
+        if self.views.observed is None:
+            if conf < cfg.reacquire_conf:
+                return False, True, ""
+            chroma = self._chroma(obs, T)
+            return chroma >= cfg.reacquire_chroma, chroma >= cfg.reacquire_chroma, f", colours {chroma:.2f}"
+        ev = self._evidence(obs, T)
+        R_exp = job.T_last[:3, :3]
+        if job.velocity is not None:
+            R_exp = rotvec_to_mat(job.velocity[:3] * job.lost_s) @ R_exp
+        turn = _turn_deg(T[:3, :3] @ R_exp.T)
+        unseen = ev["seen"] < cfg.reacquire_seen
+        colours_ok = ev["chroma"] >= cfg.reacquire_chroma or unseen
+        geometric = (unseen and ev["depth_ratio"] >= cfg.reacquire_geo_depth
+                     and ev["visibility"] >= cfg.reacquire_geo_visible
+                     and ev["separation"] >= cfg.reacquire_geo_separation and ev["normal"] >= cfg.reacquire_geo_normal
+                     and ev["outline"] >= cfg.reacquire_geo_outline)
+        textured = conf >= cfg.reacquire_conf and ev["chroma"] >= cfg.reacquire_chroma
+        cleared = (textured or geometric) and turn <= cfg.reacquire_geo_turn_deg
+        why = (f", observed {ev['seen']:.0%} (colours {ev['chroma']:.2f}), depth {ev['depth_ratio']:.2f}, visible "
+               f"{ev['visibility']:.2f}, separation {ev['separation']:.2f}, normals {ev['normal']:.2f}, outline "
+               f"{ev['outline']:.2f}, {turn:.0f} deg from the expected turn")
+        return cleared, colours_ok, why
+
+    def _evidence(self, obs: Observation, T: np.ndarray) -> dict:
+        """What the geometric bar judges pose T on: the dense score's terms, the colours of the observed surface
+        (colour_evidence) and the outline against the depth edges (contour_agreement)."""
+        sc = score_poses(self.model, obs.rgb, obs.depth, obs.K, T[None], ScoreConfig(), self.stage.renderer)[0]
+        ce = colour_evidence(self.views, T, obs.rgb, obs.depth, obs.K, 0.05 * self.model.diameter)
+        return {"confidence": sc.confidence, "depth_ratio": sc.depth_ratio, "visibility": sc.visibility,
+                "normal": sc.normal, "separation": sc.separation, "met": ce.met, "seen": ce.seen, "chroma": ce.chroma,
+                "outline": contour_agreement(self.views, T, obs.depth, obs.K, self.model.diameter,
+                                             px=self.cfg.reacquire_outline_px)}
 
     def _chroma(self, obs: Observation, T: np.ndarray) -> float:
         """How much of the surface the depth confirms at T has the model's colours (1 for a grey model)."""

@@ -54,17 +54,19 @@ def _anchor_relative_run(rec: Path, shape_source, refiner, tcfg, fusion_cfg, min
     return rows, model0, model, M, true, stats, t_reg
 
 
-def false_reacquisitions(rows: list[dict], diameter: float, min_visible_px: int) -> int:
-    """Frames the tracker reports TRACKING with ADD above 0.1 x the diameter, from a re-acquisition on until
-    the next loss (the frames the AUC scores only: the object in view)."""
-    n, after = 0, False
+def false_reacquisitions(rows: list[dict], diameter: float, min_visible_px: int) -> tuple[int, int]:
+    """(re-acquisitions whose pose is off by an ADD above 0.1 x the diameter on their frame; frames the tracker
+    reports TRACKING with such an ADD from a re-acquisition on until the next loss, of the frames the AUC
+    scores: the object in view; a right re-acquisition that drifts as a hand covers the object counts here)."""
+    events = sum(r["reacquired"] and r["add"] > 0.1 * diameter for r in rows)
+    frames, after = 0, False
     for r in rows:
         if r["state"] != "TRACKING":
             after = False
             continue
         after = after or r["reacquired"]
-        n += after and r["visible_px"] >= min_visible_px and r["add"] > 0.1 * diameter
-    return int(n)
+        frames += after and r["visible_px"] >= min_visible_px and r["add"] > 0.1 * diameter
+    return int(events), int(frames)
 
 
 def size_error(mesh, M: np.ndarray, true_extents: np.ndarray) -> np.ndarray:
@@ -94,7 +96,7 @@ def run(recs: list[Path], refiner, tcfg, min_visible_px: int = 200) -> dict:
     out: dict = {}
     for key, (shape_for, fcfg) in cases.items():
         acc = {"add": [], "adds": []}
-        per, size0, size1, lat, false_reacq = {}, [], [], [], 0
+        per, size0, size1, lat, false_reacq = {}, [], [], [], np.zeros(2, int)
         for rec in recs:
             rows, m0, m1, M, true, stats, t_reg = _anchor_relative_run(rec, shape_for(rec), refiner, tcfg, fcfg,
                                                                        min_visible_px)
@@ -112,7 +114,8 @@ def run(recs: list[Path], refiner, tcfg, min_visible_px: int = 200) -> dict:
             per[rec.name] = {"add_auc": float(auc_vocap(a)), "adds_auc": float(auc_vocap(s)),
                              "size_err_registration": np.round(e0, 4).tolist(), "size_err_final": np.round(e1, 4).tolist(),
                              "register_s": round(t_reg, 2), "tracking_frames": sum(r["state"] == "TRACKING" for r in rows),
-                             "reacquisitions": sum(r["reacquired"] for r in rows), "false_reacquisition_frames": fr}
+                             "reacquisitions": sum(r["reacquired"] for r in rows), "false_reacquisitions": fr[0],
+                             "false_reacquisition_frames": fr[1]}
             if stats is not None:
                 per[rec.name]["fusion"] = {"keyframes": stats.keyframes, "dropped": stats.dropped,
                                            "version": stats.version, "map_mb": round(stats.map_mb, 1),
@@ -120,5 +123,6 @@ def run(recs: list[Path], refiner, tcfg, min_visible_px: int = 200) -> dict:
         from tracker.bench.common import latency
         out[key] = {"add_auc": float(auc_vocap(acc["add"])), "adds_auc": float(auc_vocap(acc["adds"])),
                     "size_err_median": float(np.median(size1)), "size_err_median_at_registration": float(np.median(size0)),
-                    "false_reacquisition_frames": false_reacq, "tracker_latency_ms": latency(lat), "per_sequence": per}
+                    "false_reacquisitions": int(false_reacq[0]), "false_reacquisition_frames": int(false_reacq[1]),
+                    "tracker_latency_ms": latency(lat), "per_sequence": per}
     return out

@@ -9,7 +9,7 @@ import trimesh
 from devices.frame import Intrinsics
 from tracker.track.fusion import FusionConfig, ModelFusion, TsdfMap, surface_pixels
 from tracker.core.geometry import make_T, rotvec_to_mat
-from tracker.model.object_model import ObjectModel
+from tracker.model.object_model import ObjectModel, observed_vertices
 from tracker.stage.render import Renderer
 from tracker.model.shape import DepthShape
 from tracker.core.types import Observation
@@ -157,7 +157,10 @@ def test_a_model_free_run_saves_the_fused_model(short_sequence, tmp_path):
     assert st.frames == 24
     info = json.loads((tmp_path / "model" / "model.json").read_text())
     assert info["version"] >= 1 and info["provenance"]["shape_source"] == "depth"
-    assert ObjectModel.load(tmp_path / "model").version == info["version"]
+    loaded = ObjectModel.load(tmp_path / "model")
+    assert loaded.version == info["version"]
+    seen = observed_vertices(loaded.mesh)   # which surface was observed survives mesh.glb (re-acquisition needs it)
+    assert seen is not None and 0 < seen.mean() < 1
     assert {t for t in threading.enumerate() if t.name.startswith("fusion")} - before == set()
 
 
@@ -177,3 +180,7 @@ def test_a_depth_priors_unseen_side_is_plain_not_a_copy_of_the_front():
     assert np.ptp(far(kept.mesh()), axis=0).max() > 100             # the prior's stripes stay
     hidden = far(plain.mesh())
     assert np.ptp(hidden, axis=0).max() < 1 and hidden[0, 1] > hidden[0, 0]   # one plain colour, the observed green
+    m = plain.mesh()
+    seen = observed_vertices(m)          # ...marked as never observed, the face the camera saw as observed
+    assert not seen[m.vertices[:, 2] > 0.05].any() and seen[m.vertices[:, 2] < -0.065].mean() > 0.9
+    assert observed_vertices(kept.mesh()) is None   # a prior whose colours stand for the unseen side has no mark

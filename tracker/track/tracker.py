@@ -684,6 +684,14 @@ class Tracker:
             for k in (0.5, 1.0):
                 Rk = rotvec_to_mat(job.velocity[:3] * job.lost_s * k) @ R
                 hyps += [make_T(Rk, c) for c in centres[:2]]
+        if job.lost_s > 0 and self.views.observed is not None:
+            # ...or it was turned while hidden, about an axis across the view (a hand, a turntable), farther
+            # than the local moves reach: the last rotation turned about the image's axes, at the last position.
+            # A fused model only: the screen finds a textured side among the viewpoints by its print, while a
+            # never-observed side has none, and a rotation the polish can reach from must be tried outright
+            for axis in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0)):
+                for a in np.radians((-120, -90, -60, 60, 90, 120, 180)):
+                    hyps.append(make_T(rotvec_to_mat(np.array(axis) * a) @ R, centres[0]))
         for c in centres:                       # turns of the last rotation at every centre first...
             hyps += rotations_at(c, R, [], turns=4)
         if wide:                                # ...then viewpoints, found centres (colour, depth) before

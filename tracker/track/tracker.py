@@ -82,6 +82,8 @@ class TrackerConfig:
     reacquire_geo_normal: float = 0.5
     reacquire_geo_outline: float = 0.45
     reacquire_outline_px: float = 4.0
+    # a fused model's pose clears either bar only this close to the rotation the object's spin at the loss leads
+    # to: its averaged colours, or none, tell a symmetric twin less surely than a print does
     reacquire_geo_turn_deg: float = 90.0
     reacquire_settle_frac: float = 0.02   # ...and a second polish moves it at most this x the diameter...
     reacquire_settle_deg: float = 3.0     # ...and turns it at most this much
@@ -806,14 +808,15 @@ class Tracker:
             R_exp = rotvec_to_mat(job.velocity[:3] * job.lost_s) @ R_exp
         turn = _turn_deg(T[:3, :3] @ R_exp.T)
         unseen = ev["seen"] < cfg.reacquire_seen
-        colours_ok = ev["chroma"] >= cfg.reacquire_chroma or unseen
+        chroma = ev["chroma"] if self._appearance.usable else 1.0   # as _chroma: a grey model has none to check
+        colours_ok = chroma >= cfg.reacquire_chroma or unseen
         geometric = (unseen and ev["depth_ratio"] >= cfg.reacquire_geo_depth
                      and ev["visibility"] >= cfg.reacquire_geo_visible
                      and ev["separation"] >= cfg.reacquire_geo_separation and ev["normal"] >= cfg.reacquire_geo_normal
                      and ev["outline"] >= cfg.reacquire_geo_outline)
-        textured = conf >= cfg.reacquire_conf and ev["chroma"] >= cfg.reacquire_chroma
+        textured = conf >= cfg.reacquire_conf and chroma >= cfg.reacquire_chroma
         cleared = (textured or geometric) and turn <= cfg.reacquire_geo_turn_deg
-        why = (f", observed {ev['seen']:.0%} (colours {ev['chroma']:.2f}), depth {ev['depth_ratio']:.2f}, visible "
+        why = (f", observed {ev['seen']:.0%} (colours {chroma:.2f}), depth {ev['depth_ratio']:.2f}, visible "
                f"{ev['visibility']:.2f}, separation {ev['separation']:.2f}, normals {ev['normal']:.2f}, outline "
                f"{ev['outline']:.2f}, {turn:.0f} deg from the expected turn")
         return cleared, colours_ok, why

@@ -24,7 +24,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from tracker.stage.crop import crop_windows
-from tracker.model.object_model import ObjectModel
+from tracker.model.object_model import ObjectModel, set_observed
 from tracker.core.types import Observation
 
 log = logging.getLogger(__name__)
@@ -45,7 +45,9 @@ class FusionConfig:
     silhouette_grow: float = 0.12  # surface writes allowed this fraction of the projected diameter outside the render
     occluder_frac: float = 0.04    # observed depth this fraction of the diameter in front of the model: an occluder
     max_faces: int = 40_000
-    wait: bool = False             # offline evaluation only: offer() waits for the worker, so results repeat
+    # offline evaluation only: offer() waits until the worker has integrated the keyframe and re-meshed, so the
+    # model a frame is tracked with does not depend on the wall clock and results repeat
+    wait: bool = False
 
 
 def _camera_dir(T_cam_obj: np.ndarray) -> np.ndarray:
@@ -184,12 +186,15 @@ class TsdfMap:
                 m = m.simplify_quadric_decimation(face_count=self.cfg.max_faces)
             except Exception:  # the optional decimation backend is missing: keep the full mesh
                 pass
-        m.visual = trimesh.visual.ColorVisuals(m, vertex_colors=self._colours(np.asarray(m.vertices)))
+        col, seen = self._colours(np.asarray(m.vertices))
+        m.visual = trimesh.visual.ColorVisuals(m, vertex_colors=col)
+        if not self.prior_colours:   # the plain colour of the unseen part says nothing: mark where it is
+            set_observed(m, seen)
         return m
 
-    def _colours(self, verts: np.ndarray) -> np.ndarray:
-        """Observed colour of the nearest cell where there is one, else the prior's nearest colour (or the
-        mean observed colour, plain, without prior_colours)."""
+    def _colours(self, verts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(colours V x 4 uint8, observed V bool): observed colour of the nearest cell where there is one,
+        else the prior's nearest colour (or the mean observed colour, plain, without prior_colours)."""
         n = self.cfg.voxels
         ijk = np.clip(np.rint((verts - self.origin) / self.voxel).astype(np.int64), 0, n - 1)
         flat = (ijk[:, 0] * n + ijk[:, 1]) * n + ijk[:, 2]
@@ -200,7 +205,7 @@ class TsdfMap:
         elif (~seen).any():
             _, i = cKDTree(self._prior_pts).query(verts[~seen], k=1, workers=1)
             col[~seen] = self._prior_col[i]
-        return np.c_[np.clip(col, 0, 255), np.full(len(col), 255)].astype(np.uint8)
+        return np.c_[np.clip(col, 0, 255), np.full(len(col), 255)].astype(np.uint8), seen
 
 
 def surface_pixels(depth: np.ndarray, ren_depth: np.ndarray, ren_mask: np.ndarray, window, diameter: float,
@@ -275,8 +280,6 @@ class ModelFusion:
         d = _camera_dir(T_cam_obj)
         if self._dirs and max(float(d @ p) for p in self._dirs) > np.cos(np.radians(self.cfg.novelty_deg)):
             return False
-        if self.cfg.wait:
-            self._queue.join()
         try:
             self._queue.put_nowait(("frame", (obs.rgb, obs.depth, np.asarray(obs.K, float).copy(),
                                               np.asarray(T_cam_obj, float).copy())))
@@ -285,6 +288,8 @@ class ModelFusion:
             return False
         self._dirs.append(d)
         self._keyframes += 1
+        if self.cfg.wait:   # integrated and re-meshed before the next frame: poll() has it, whatever the CPU load
+            self._queue.join()
         return True
 
     def poll(self) -> tuple[ObjectModel, object] | None:
@@ -340,7 +345,7 @@ class ModelFusion:
                                             self._base.provenance.get("shape_source") != "depth")
                     self._integrate(model, *payload)
                     pending += 1
-                due = time.monotonic() - last >= self.cfg.remesh_interval_s
+                due = self.cfg.wait or time.monotonic() - last >= self.cfg.remesh_interval_s
                 if pending and (due or kind == "remesh"):
                     model, pending, last = self._remesh(model), 0, time.monotonic()
                 if kind == "remesh":

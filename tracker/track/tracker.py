@@ -87,6 +87,9 @@ class TrackerConfig:
     # a fused model's pose clears either bar only this close to the rotation the object's spin at the loss leads
     # to: its averaged colours, or none, tell a symmetric twin less surely than a print does
     reacquire_geo_turn_deg: float = 90.0
+    # a fused model's pose cleared on its colours also needs this sparse score (what judges the next frames): the
+    # symmetric twin of a mostly yellow bottle passed dense 0.77 and colours 0.30 with sparse 0.42 (right: 0.75)
+    reacquire_sparse: float = 0.6
     reacquire_settle_frac: float = 0.02   # ...and a second polish moves it at most this x the diameter...
     reacquire_settle_deg: float = 3.0     # ...and turns it at most this much
     min_visible_in_image: float = 0.25
@@ -829,10 +832,13 @@ class Tracker:
                      and ev["separation"] >= cfg.reacquire_geo_separation and ev["normal"] >= cfg.reacquire_geo_normal
                      and ev["outline"] >= cfg.reacquire_geo_outline)
         textured = conf >= cfg.reacquire_conf and chroma >= cfg.reacquire_chroma
+        # ...and, cleared on its colours, the sparse score that judges the frames after it must agree
+        sparse = float(self.stage.score(obs, T[None], dense=False)[0]) if textured and not geometric else 1.0
+        textured = textured and sparse >= cfg.reacquire_sparse
         cleared = (textured or geometric) and turn <= cfg.reacquire_geo_turn_deg
         why = (f", observed {ev['seen']:.0%} (colours {chroma:.2f}), depth {ev['depth_ratio']:.2f}, visible "
                f"{ev['visibility']:.2f}, separation {ev['separation']:.2f}, normals {ev['normal']:.2f}, outline "
-               f"{ev['outline']:.2f}, {turn:.0f} deg from the expected turn")
+               f"{ev['outline']:.2f}, {turn:.0f} deg from the expected turn, sparse {sparse:.2f}")
         return cleared, colours_ok, why
 
     def _evidence(self, obs: Observation, T: np.ndarray) -> dict:

@@ -216,8 +216,9 @@ def colour_regions(rgb: np.ndarray, depth: np.ndarray, app: Appearance, obj_px: 
         if mx < 60:      # less than ~1/4 of the window looks like the model
             break
         r = k // 2
-        win_bp, win_d = bp[max(y - r, 0):y + r + 1, max(x - r, 0):x + r + 1], d[max(y - r, 0):y + r + 1, max(x - r, 0):x + r + 1]
-        z = win_d[win_bp >= 0.5 * win_bp.max()]
+        rows, cols = slice(max(y - r, 0), y + r + 1), slice(max(x - r, 0), x + r + 1)   # the box filter's window
+        win_bp = bp[rows, cols]
+        z = d[rows, cols][win_bp >= 0.5 * win_bp.max()]   # mx > 0: some pixel there has depth and the colours
         out.append((x * step + step / 2, y * step + step / 2, mx / 255.0, float(np.median(z))))
         cv2.rectangle(blur, (x - k, y - k), (x + k, y + k), 0, -1)
     return out

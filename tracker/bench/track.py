@@ -284,6 +284,13 @@ def run(args) -> int:
     # offline evaluation: each LOST frame waits for its search (what the tracker can do when time is free)
     w, _, _ = _case(recs, lambda m: Tracker(m, refiner, replace(tcfg, recovery="wait")), None, "register", False)
     results["accuracy_offline_wait"] = w
+    if "difficulty" not in args.sim:
+        # the easy simulator (difficulty=easy, the figures before the realistic one) on the same objects and seeds,
+        # so that the old figures sit beside the new ones in one run
+        easy = [resolve(spec_for(name, args.frames, seed=100 + i, extra=f"{args.sim},difficulty=easy"))
+                for i, name in enumerate(OBJECTS[: args.objects])]
+        e, _, _ = _case(easy, lambda m: Tracker(m, refiner, tcfg), None, "register", pace)
+        results["accuracy_easy"] = e
     p, _, speed_p = _case(recs, IcpTracker, None, "gt", False)
     p["speed"] = {"latency_ms": speed_p["latency_ms"], "cpu_ms_per_frame": speed_p["cpu_ms_per_frame"]}
     results["peer_icp"] = p

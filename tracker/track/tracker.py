@@ -631,9 +631,12 @@ class Tracker:
         # re-verify on this frame: the object may have moved since the worker's frame (no velocity is
         # known after a loss, so the prediction is the found pose), polish, then the dense score decides
         t = time.perf_counter()
-        v = self._run(obs, res.T, stages, net=False, dense=True)
-        T, conf = v.poses[0], float(v.scores[0])
-        cleared, colours_ok, why = self._clears(obs, T, conf, self._job(obs, frame))
+        fused = self.views.observed is not None   # its bar renders the dense score's terms itself (_evidence)
+        v = self.stage.run(obs, res.T, refine_iters=0, score=None if fused else "dense", ms=stages)
+        T = v.poses[0]
+        ev = self._evidence(obs, T) if fused else None
+        conf = ev["confidence"] if fused else float(v.scores[0])
+        cleared, colours_ok, why = self._clears(obs, T, conf, self._job(obs, frame), ev)
         settled = True
         if cleared:
             # a pose the polish still pulls (a partly visible object coming out from behind a hand) is not yet
@@ -745,14 +748,18 @@ class Tracker:
         if float(sc.max()) < cfg.hard_conf * 0.5 or (stop is not None and stop.is_set()):
             return Result(job.generation, job.T_last, float(sc.max()), job.stamp_ns, job.index, pool,
                           (time.perf_counter() - t0) * 1e3, False)
-        res = stage.run(obs, top, score="dense", ms=st)
-        top, sc = res.poses, res.scores
+        known = self.views.observed is None
+        res = stage.run(obs, top, score="dense" if known else None, ms=st)
+        top = res.poses
         st["refined"] = (time.perf_counter() - t0) * 1e3
-        if self.views.observed is None:   # a fully known surface: the score alone ranks and clears
+        if known:   # a fully known surface: the score alone ranks and clears
+            sc = res.scores
             k = int(np.argmax(sc))
             cleared = float(sc[k]) >= cfg.reacquire_conf
         else:   # a fused model: the best pose that clears the bar (a never-seen side scores lower), else the best
-            ok = np.array([self._clears(obs, x, float(c), job)[0] for x, c in zip(top, sc)])
+            evs = [self._evidence(obs, x) for x in top]   # the dense score's terms, rendered once per pose
+            sc = np.array([e["confidence"] for e in evs])
+            ok = np.array([self._clears(obs, x, float(c), job, e)[0] for x, c, e in zip(top, sc, evs)])
             k = int(np.argmax(np.where(ok, sc + 1.0, sc)))
             cleared = bool(ok[k])
         T, conf = top[k], float(sc[k])
@@ -804,22 +811,24 @@ class Tracker:
         sc = depth_screen(self.views, H, obs.depth, obs.K, 0.5 * tau, points=96, rgb=obs.rgb)
         return H[np.sort(np.argsort(-sc, kind="stable")[:keep])]
 
-    def _clears(self, obs: Observation, T: np.ndarray, conf: float, job: Job) -> tuple[bool, bool, str]:
+    def _clears(self, obs: Observation, T: np.ndarray, conf: float, job: Job,
+                ev: dict | None = None) -> tuple[bool, bool, str]:
         """Whether pose T, whose dense score is conf, clears the re-acquisition bar on obs: (cleared, whether
         its colours agree, a note for the log). job: the search's (the last pose, the spin when lost, the time
-        since). A fully known surface needs reacquire_conf and reacquire_chroma, as always. A fused model (with
-        never-observed surface) needs, at no more than reacquire_geo_turn_deg from the turn the object was on
-        when lost, that bar with colours judged on its observed surface only, or, where less than
-        reacquire_seen of the surface the pose shows was observed, the geometric bar (TrackerConfig): the
-        averaged colours of a fused model, or none, tell a symmetric twin from the pose less surely than a
-        model's print, and the motion says which twin the object can have turned to."""
+        since); ev: T's _evidence when the caller has it (a fused model's). A fully known surface needs
+        reacquire_conf and reacquire_chroma, as always. A fused model (with never-observed surface) needs, at no
+        more than reacquire_geo_turn_deg from the turn the object was on when lost, that bar with colours judged
+        on its observed surface only, or, where less than reacquire_seen of the surface the pose shows was
+        observed, the geometric bar (TrackerConfig): the averaged colours of a fused model, or none, tell a
+        symmetric twin from the pose less surely than a model's print, and the motion says which twin the
+        object can have turned to."""
         cfg = self.cfg
         if self.views.observed is None:
             if conf < cfg.reacquire_conf:
                 return False, True, ""
             chroma = self._chroma(obs, T)
             return chroma >= cfg.reacquire_chroma, chroma >= cfg.reacquire_chroma, f", colours {chroma:.2f}"
-        ev = self._evidence(obs, T)
+        ev = ev or self._evidence(obs, T)
         R_exp = job.T_last[:3, :3]
         if job.velocity is not None:
             R_exp = rotvec_to_mat(job.velocity[:3] * job.lost_s) @ R_exp
@@ -847,7 +856,7 @@ class Tracker:
         sc = score_poses(self.model, obs.rgb, obs.depth, obs.K, T[None], ScoreConfig(), self.stage.renderer)[0]
         ce = colour_evidence(self.views, T, obs.rgb, obs.depth, obs.K, 0.05 * self.model.diameter)
         return {"confidence": sc.confidence, "depth_ratio": sc.depth_ratio, "visibility": sc.visibility,
-                "normal": sc.normal, "separation": sc.separation, "met": ce.met, "seen": ce.seen, "chroma": ce.chroma,
+                "normal": sc.normal, "separation": sc.separation, "seen": ce.seen, "chroma": ce.chroma,
                 "outline": contour_agreement(self.views, T, obs.depth, obs.K, self.model.diameter,
                                              px=self.cfg.reacquire_outline_px)}
 

@@ -282,6 +282,22 @@ def test_reacquisition_colour_check_tells_the_model_from_a_surface_of_other_colo
     assert recoloured < 0.5 * right and hidden == 0.0   # other colours; nothing where the depth puts the surface
 
 
+def test_reacquisition_colour_check_survives_sensor_noise_on_a_dark_print(tmp_path):
+    """The demo's blob (a dark, finely printed shape) at its true pose on the realistic sensor: one pixel's
+    noise moves a dark colour's chromaticity past the tolerance (0.27 of the points agreed before the
+    check took 3 x 3 means), so correct re-acquisitions were refused at the default bar (0.25)."""
+    from tracker.stage.sparse import view_sphere
+    from tracker.track.recovery import chroma_agreement
+    rec = generate(SimSpec(object="shape:blob:5", frames=3, profile="smooth", occluders=0, seed=2), tmp_path / "rec")
+    name, model = _model(rec)
+    with open_source(f"replay:{rec}:1:2") as src:
+        f = next(iter(src))
+    gt, K, vs, tau = f.gt[name], f.intrinsics.K, view_sphere(model), 0.05 * model.diameter
+    right = chroma_agreement(vs, gt, f.rgb, f.depth, K, tau)
+    recoloured = chroma_agreement(vs, gt, np.ascontiguousarray(f.rgb[..., ::-1]), f.depth, K, tau)
+    assert right > 0.35 and recoloured < 0.05
+
+
 def test_cancel_stops_the_running_search():
     """A re-acquisition cancels the worker: a search still running must give up, not take the CPU on."""
     import threading

@@ -425,9 +425,9 @@ class ColourEvidence:
 def colour_evidence(vs, T: np.ndarray, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float,
                     tol: float = 0.05) -> ColourEvidence:
     """Of the closest view's surface points at pose T that meet the observed depth within tau (an
-    occluder in front does not count), the share whose observed chromaticity (r, g over r + g + b: blind
-    to shading, exposure and vignetting) lies within tol of the model's albedo there, on the points whose
-    colour the model observed only (a fused model's prior-only surface is one plain colour, which says
+    occluder in front does not count), the share whose observed chromaticity (r, g over r + g + b, of the
+    3 x 3 pixels around the point: blind to shading, exposure and vignetting) lies within tol of the
+    model's albedo there, on the points whose colour the model observed only (a fused model's prior-only surface is one plain colour, which says
     nothing either way). The score's grey-level correlation can be fooled by a striped plane that takes a
     box face; hue is not as easily."""
     c = T[:3, :3] @ vs.centre + T[:3, 3]
@@ -447,12 +447,25 @@ def colour_evidence(vs, T: np.ndarray, rgb: np.ndarray, depth: np.ndarray, K: np
     share = n_seen / n_met if n_met else 0.0
     if n_seen < 10:
         return ColourEvidence(n_met, share, n_seen, 0.0)
-    obs = rgb[w[seen], u[seen]].astype(np.float64)
+    obs = _box_mean(rgb, u[seen], w[seen])
     ref = vs.rgb[view][seen].astype(np.float64)
 
     def chroma(x):
         return x[:, :2] / np.maximum(x.sum(1, keepdims=True), 1.0)
     return ColourEvidence(n_met, share, n_seen, float(np.mean(np.linalg.norm(chroma(obs) - chroma(ref), axis=1) < tol)))
+
+
+def _box_mean(rgb: np.ndarray, u: np.ndarray, w: np.ndarray, r: int = 1) -> np.ndarray:
+    """N x 3: the image's colour averaged over the (2r + 1)^2 pixels around each (u, w). One pixel's shot
+    and read noise moves the chromaticity of a dark colour by more than the check's tolerance (the demo's
+    blob at its true pose: 0.29 of its points within it, 0.43 with this mean); the mean has a third of the
+    noise, and other colours stay as far apart."""
+    h, wd = rgb.shape[:2]
+    acc = np.zeros((len(u), 3))
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            acc += rgb[np.clip(w + dy, 0, h - 1), np.clip(u + dx, 0, wd - 1)]
+    return acc / (2 * r + 1) ** 2
 
 
 def chroma_agreement(vs, T: np.ndarray, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float,

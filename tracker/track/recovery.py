@@ -47,6 +47,8 @@ class Job:
     lost_s: float
     round: int
     seed: np.ndarray | None = None   # the best plausible pose an earlier search of this loss found, or None
+    # the rotation the object's spin over its last confident frames leads to at this frame (tracker._spin), or None
+    expected: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

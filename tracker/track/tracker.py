@@ -43,6 +43,13 @@ from tracker.core.types import Observation, PoseEstimate, TrackState
 log = logging.getLogger(__name__)
 
 LOST_VELOCITY_MAX_AGE_NS = 500_000_000   # a confident frame's velocity older than this says nothing of the loss
+# a fused model's expected turn after a loss comes from the rotation over the confident frames of this last stretch
+# of time: one frame's velocity is two poses' noise over 33 ms (the mustard's 46 deg/s spin read as 76 and 113)
+SPIN_WINDOW_NS = 500_000_000
+# ...and where those span less than SPIN_MIN_NS (a track re-acquired a few frames before the loss, its first poses
+# still settling), from the newest confident frame at least that much older, of the last SPIN_HISTORY_NS
+SPIN_MIN_NS = 250_000_000
+SPIN_HISTORY_NS = 2_000_000_000
 
 
 @dataclass(frozen=True)
@@ -259,6 +266,8 @@ class Tracker:
         self._seed: np.ndarray | None = None       # the best plausible pose recovery has found for this loss
         self._good_velocity = None                 # (velocity, stamp) of the last confidently tracked frame
         self._lost_velocity: np.ndarray | None = None   # ...as it was when the object was lost (for the search)
+        self._confident: list = []                 # (stamp, pose) of the confident frames of the last SPIN_HISTORY_NS
+        self._lost_spin = None                     # (rotation vector per second, its last rotation, its stamp) or None
         self.stats = TrackerStats()
         self._rng = np.random.default_rng(cfg.seed)
         self.stage.views   # built once per mesh (~1 s), here rather than on the first frame
@@ -293,6 +302,7 @@ class Tracker:
         self.T_prev = None
         self.velocity = None
         self.prev_stamp = stamp_ns
+        self._confident = []
         self._new_generation()
         self._set_state(TrackState.TRACKING, "initialised")
 
@@ -411,6 +421,8 @@ class Tracker:
         self._accept(T, frame.stamp_ns)
         if conf >= self.cfg.retry_conf:
             self._good_velocity = (self.velocity, frame.stamp_ns)
+            self._confident = [(s, P) for s, P in self._confident if 0 <= frame.stamp_ns - s <= SPIN_HISTORY_NS]
+            self._confident.append((frame.stamp_ns, T.copy()))
         return T, conf
 
     def _refine(self, obs: Observation, frame, T_pred: np.ndarray, stages) -> tuple[np.ndarray, float]:
@@ -548,6 +560,7 @@ class Tracker:
                  "%.2f -> %.2f%s)", index, v.scores[0], v.scores[b], v.app[0], v.app[b],
                  "" if T is None else f", checked on frame {v.index} in {v.ms:.0f} ms")
         self.T = self.T @ v.job.turns[b - 1] if T is None else T
+        self._confident = []   # the poses before the switch were the twin's: no spin across it
 
     def _accept(self, T: np.ndarray, stamp_ns: int, reset: bool = False) -> None:
         dt = (stamp_ns - self.prev_stamp) * 1e-9 if self.prev_stamp is not None else 0.0
@@ -581,10 +594,27 @@ class Tracker:
             v, at = self._good_velocity or (None, None)
             self._lost_velocity = v if at is not None and 0 <= frame.stamp_ns - at < LOST_VELOCITY_MAX_AGE_NS \
                 else None
+            self._lost_spin = self._spin(frame.stamp_ns)
             self._new_generation()
             self._set_state(TrackState.LOST, f"frame {frame.index}: {why}")
         self.T_prev = None  # the velocity is stale once the object is lost
         self.velocity = None
+
+    def _spin(self, stamp_ns: int):
+        """(rotation vector per second, the last rotation, its stamp): the rotation from the oldest confident
+        frame of the last SPIN_WINDOW_NS to the newest (or see SPIN_MIN_NS), when the newest is younger than
+        LOST_VELOCITY_MAX_AGE_NS; else None."""
+        c = self._confident
+        if len(c) < 2 or not 0 <= stamp_ns - c[-1][0] < LOST_VELOCITY_MAX_AGE_NS:
+            return None
+        s1, T1 = c[-1]
+        s0, T0 = next((s, P) for s, P in c if s1 - s <= SPIN_WINDOW_NS)
+        if s1 - s0 < SPIN_MIN_NS:
+            s0, T0 = next(((s, P) for s, P in reversed(c) if s1 - s >= SPIN_MIN_NS), (s0, T0))
+        if s1 <= s0:
+            return None
+        w = mat_to_rotvec(T1[:3, :3] @ T0[:3, :3].T) / ((s1 - s0) * 1e-9)
+        return w, T1[:3, :3].copy(), s1
 
     def _new_generation(self) -> None:
         """A new loss (or init): results of searches for an earlier one can never be applied."""
@@ -595,8 +625,12 @@ class Tracker:
 
     def _job(self, obs: Observation, frame) -> Job:
         lost_s = (frame.stamp_ns - self._lost_since) * 1e-9 if self._lost_since is not None else 0.0
+        expected = None
+        if self._lost_spin is not None:   # the spin over the last confident stretch, carried on to this frame
+            w, R, at = self._lost_spin
+            expected = rotvec_to_mat(w * max(frame.stamp_ns - at, 0) * 1e-9) @ R
         return Job(self._generation, obs, frame.stamp_ns, frame.index, self.T.copy(),
-                   self._lost_velocity, max(lost_s, 0.0), self._lost_for, seed=self._seed)
+                   self._lost_velocity, max(lost_s, 0.0), self._lost_for, seed=self._seed, expected=expected)
 
     def _recover(self, obs: Observation, frame, stages, hint_mask):
         self._lost_for += 1
@@ -830,7 +864,9 @@ class Tracker:
             return chroma >= cfg.reacquire_chroma, chroma >= cfg.reacquire_chroma, f", colours {chroma:.2f}"
         ev = ev or self._evidence(obs, T)
         R_exp = job.T_last[:3, :3]
-        if job.velocity is not None:
+        if job.expected is not None:
+            R_exp = job.expected
+        elif job.velocity is not None:
             R_exp = rotvec_to_mat(job.velocity[:3] * job.lost_s) @ R_exp
         turn = _turn_deg(T[:3, :3] @ R_exp.T)
         unseen = ev["seen"] < cfg.reacquire_seen

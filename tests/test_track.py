@@ -436,10 +436,10 @@ def test_a_colour_region_takes_its_depth_from_the_model_coloured_pixels():
     assert abs(z - 0.6) < 0.01
 
 
-def _gate_scene():
+def _gate_scene(R_true=None):
     """A fused model of a striped box whose +z side was never observed (one camera saw its -z face), and a
-    frame of the real box turned to show that side, beside a cylinder (a distractor of about its size) in
-    front of a wall: (model, frame's Observation, true pose, distractor centre)."""
+    frame of the real box turned to show that side (or by R_true), beside a cylinder (a distractor of about its
+    size) in front of a wall: (model, frame's Observation, true pose, distractor centre)."""
     import trimesh
     from tracker.core.geometry import make_T, rotvec_to_mat
     from tracker.core.types import Observation
@@ -455,7 +455,9 @@ def _gate_scene():
     tsdf = TsdfMap(trimesh.creation.box((0.06, 0.1, 0.14)), prior_colours=False)
     tsdf.integrate(r.depth[0], r.rgb[0], K, seen_from, r.depth[0] > 0)
     model = ObjectModel("box", tsdf.mesh())
-    T_true = make_T(rotvec_to_mat([0.0, np.radians(160), 0.0]) @ rotvec_to_mat([0.3, 0.0, 0.0]), [-0.05, 0.0, 0.5])
+    if R_true is None:
+        R_true = rotvec_to_mat([0.0, np.radians(160), 0.0]) @ rotvec_to_mat([0.3, 0.0, 0.0])
+    T_true = make_T(R_true, [-0.05, 0.0, 0.5])
     cyl = trimesh.creation.cylinder(radius=0.035, height=0.13)
     cyl.visual = trimesh.visual.ColorVisuals(cyl, vertex_colors=np.tile([200, 170, 150, 255], (len(cyl.vertices), 1)))
     centre = np.array([0.1, 0.0, 0.5])
@@ -495,3 +497,30 @@ def test_reacquisition_clears_a_never_observed_side_on_geometry_but_not_a_distra
     plain = Trimesh(model.mesh.vertices, model.mesh.faces, visual=model.mesh.visual.copy(), process=False)
     known = Tracker(ObjectModel("box", plain), None, TrackerConfig(use_refiner=False, twin_every=0))
     assert known.views.observed is None and not known._clears(obs, T, conf, job)[0]
+
+
+def test_reacquisition_on_a_fused_models_colours_also_needs_the_sparse_score_and_on_geometry_not():
+    from dataclasses import replace
+    from tracker.core.geometry import make_T, rotvec_to_mat
+    from tracker.track.recovery import Job
+    # the observed, striped face toward the camera: the pose clears on its colours...
+    model, obs, T_true, _ = _gate_scene(rotvec_to_mat([0.3, 0.2, 0.0]))
+    tr = Tracker(model, None, TrackerConfig(use_refiner=False, twin_every=0))
+    job = Job(1, obs, 0, 0, T_true.copy(), None, 1.0, 1)
+    T = tr.stage.polish(obs, T_true[None], kind="sparse", colour=True)[0]
+    conf = float(tr.stage.score(obs, T[None], dense=True)[0])
+    ev = tr._evidence(obs, T)
+    sparse = float(tr.stage.score(obs, T[None], dense=False)[0])
+    assert ev["seen"] > 0.5 and conf >= tr.cfg.reacquire_conf and sparse >= tr.cfg.reacquire_sparse
+    assert tr._clears(obs, T, conf, job, ev)[0]
+    # ...only while the sparse score, which judges the frames after it, reaches reacquire_sparse (the mustard
+    # bottle's twin passed the dense score and the colours, and had sparse 0.42)
+    strict = Tracker(model, None, replace(tr.cfg, reacquire_sparse=sparse + 0.02))
+    assert not strict._clears(obs, T, conf, job, ev)[0]
+    # a never-observed side cleared on geometry has no colours to earn the sparse score's share: not asked
+    model, obs, T_true, _ = _gate_scene()
+    tr = Tracker(model, None, replace(tr.cfg, reacquire_sparse=1.0))
+    job = Job(1, obs, 0, 0, make_T(rotvec_to_mat([0.0, np.radians(-50), 0.0]) @ T_true[:3, :3], T_true[:3, 3]),
+              None, 1.0, 1)
+    T = tr.stage.polish(obs, T_true[None], kind="sparse", colour=True)[0]
+    assert tr._clears(obs, T, float(tr.stage.score(obs, T[None], dense=True)[0]), job)[0]

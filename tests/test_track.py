@@ -524,3 +524,30 @@ def test_reacquisition_on_a_fused_models_colours_also_needs_the_sparse_score_and
               None, 1.0, 1)
     T = tr.stage.polish(obs, T_true[None], kind="sparse", colour=True)[0]
     assert tr._clears(obs, T, float(tr.stage.score(obs, T[None], dense=True)[0]), job)[0]
+
+
+def test_the_turn_expected_after_a_loss_comes_from_the_spin_over_the_last_confident_frames(tmp_path):
+    from tracker.core.geometry import mat_to_rotvec
+    from tracker.core.types import Observation
+    spec = SimSpec(object="shape:box:5", frames=50, width=320, height=240, fx=300.0, profile="turn",
+                   occluders=0, full_occlusion=15, seed=4, hand=0)
+    rec = generate(spec, tmp_path / "rec")
+    name, model = _model(rec)
+    tr = Tracker(model, None, TrackerConfig(use_refiner=False, recovery="inline"))
+
+    def angle(A, B):
+        return float(np.degrees(np.linalg.norm(mat_to_rotvec(A @ B.T))))
+    errs, unturned = [], 0.0
+    with open_source(f"replay:{rec}") as src:
+        for f in src:
+            if tr.T is None:
+                tr.init(f.gt[name], f.stamp_ns)
+                continue
+            tr.step(f)
+            if tr.state == TrackState.LOST:
+                job = tr._job(Observation.of(f.rgb, f.depth, f.intrinsics.K), f)
+                errs.append(angle(job.expected, f.gt[name][:3, :3]))
+                unturned = angle(job.T_last[:3, :3], f.gt[name][:3, :3])
+    # the board hides the turning box: its spin carried on predicts the rotation to within a few degrees, a
+    # fraction of how far it has turned from the last pose
+    assert errs and unturned > 10.0 and max(errs) < 0.25 * unturned, (errs, unturned)

@@ -1,4 +1,5 @@
-"""Refiner accuracy and latency on held-out meshes: the stage (refiner then ICP), each part alone, wide inits, real LM-O.
+"""Refiner accuracy and latency on held-out meshes: the stage (refiner then the dense or the tracker's sparse
+polish), each part alone, wide inits, real LM-O.
 
 Scenes use the realistic sensor model (tracker/sim/sensor.py) by default; `--sensor easy` renders them with the
 easy simulator's sensor, as the figures before SIM_VERSION 4 were."""
@@ -43,8 +44,14 @@ def run(args) -> int:
     objects = [(n, textured_ycb(n, seed=7)) for n in HELDOUT_YCB[: args.objects]]
     objects += [(f"{k}_{HELDOUT_SEED0 + i}", textured_shape(k, HELDOUT_SEED0 + i))
                 for i, k in enumerate(("bottle", "superquadric", "blob"))]
-    # stage = what the tracker runs: the refiner, then the polish (ICP with the photometric term)
-    methods = ("stage", "refiner_only", "icp", "polish", "stage_wide", "icp_wide", "polish_wide")
+    # stage = the refiner, then the dense polish (ICP with the photometric term, registration's polish kind);
+    # tracker_stage = the refiner, then the sparse polish, as the tracker's retries and recovery run it
+    from tracker.core.types import Observation
+    from tracker.stage.stage import Stage
+    from tracker.track.tracker import TrackerConfig
+    tracker_stage_cfg = TrackerConfig(use_refiner=True).stage()
+    methods = ("stage", "refiner_only", "icp", "polish", "stage_wide", "icp_wide", "polish_wide", "tracker_stage",
+               "tracker_stage_wide")
     errs = {m: [] for m in methods}
     per = {m: {} for m in methods}
     stage_ms = []
@@ -52,6 +59,7 @@ def run(args) -> int:
     for name, mesh in objects:
         model = ObjectModel(name, mesh)
         d = model.diameter
+        tracker_stage = Stage(model, tracker_stage_cfg, refiner, renderer)
         for _ in range(args.cases):
             sc = make_scene(mesh, rng, renderer, effects=effects)
             occl.append(sc.occlusion)
@@ -59,7 +67,10 @@ def run(args) -> int:
             for m in methods:
                 T0 = inits["w" if m.endswith("wide") else "n"]
                 t = time.perf_counter()
-                if m.startswith("stage"):
+                if m.startswith("tracker_stage"):
+                    T = tracker_stage.run(Observation.of(sc.rgb, sc.depth, sc.K), T0, refine_iters=args.iters,
+                                          score=None).poses[0]
+                elif m.startswith("stage"):
                     T = refiner.refine(model, sc.rgb, sc.depth, sc.K, T0, iterations=args.iters)
                     T = icp(model, sc.depth, sc.K, T, renderer=renderer, rgb=sc.rgb).T
                     if m == "stage":
@@ -81,6 +92,8 @@ def run(args) -> int:
         "heldout_wide": _summary(errs["stage_wide"], per["stage_wide"]),
         "icp_wide": _summary(errs["icp_wide"], per["icp_wide"]),
         "polish_only_wide": _summary(errs["polish_wide"], per["polish_wide"]),
+        "tracker_stage": _summary(errs["tracker_stage"], per["tracker_stage"]),
+        "tracker_stage_wide": _summary(errs["tracker_stage_wide"], per["tracker_stage_wide"]),
         "stage_ms_per_hypothesis": latency(stage_ms),
     }
     # network latency at batch 1 and 32 on the configured threads
@@ -100,7 +113,8 @@ def run(args) -> int:
     cfg = {"model": str(refiner.path), "S": S, "sensor": args.sensor, "cases_per_object": args.cases, "objects": [n for n, _ in objects],
            "occlusion_range": [0.2, 0.4], "occlusion_mean": float(np.mean(occl)), "init": "15 deg / 0.1 diameter",
            "init_wide": "30 deg / 0.2 diameter",
-           "stage": f"refiner x{args.iters}, then the polish (point-to-plane ICP + photometric term)",
+           "stage": f"refiner x{args.iters}, then the dense polish (point-to-plane ICP + photometric term)",
+           "tracker_stage": f"refiner x{args.iters}, then the tracker's polish ({tracker_stage_cfg.polish})",
            "polish_only": "the polish alone", "refiner_only": "refiner x5",
            "threads": refiner.session.get_session_options().intra_op_num_threads}
     emit("refiner", cfg, results, args.json_path)

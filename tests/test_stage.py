@@ -116,3 +116,26 @@ def test_dense_score_does_not_expect_the_part_beyond_the_image_edge(scene):
     obs = Observation.of(np.ascontiguousarray(sc.rgb[:, u:]), np.ascontiguousarray(sc.depth[:, u:]), K)
     dense, sparse = float(stage.score(obs, sc.T_gt)[0]), float(stage.score(obs, sc.T_gt, dense=False)[0])
     assert full > 0.6 and dense > 0.85 * full and dense > sparse - 0.1   # was 0.43 against 0.70 sparse
+
+
+def test_an_occluder_in_front_is_excused_only_where_the_depth_shows_it():
+    """Half hidden behind a hand in front, the object at its true pose keeps a high occluded confidence,
+    densely and sparsely alike, where the plain score counts the hidden half against it; a pose behind the
+    surface the depth shows (the object pushed back along the ray, or behind a wall in front of it all) is
+    excused nothing: the floor leaves it without a consistent pixel."""
+    renderer = Renderer()
+    mesh = textured_shape("box", HELDOUT_SEED0)
+    model = ObjectModel("box", mesh)
+    sc = make_scene(mesh, np.random.default_rng(5), renderer, occlusion=(0.55, 0.65))
+    stage = Stage(model, StageConfig(use_refiner=False), None, renderer)
+    obs = Observation.of(sc.rgb, sc.depth, sc.K)
+    plain, occluded = (float(x[0]) for x in stage.dense_pair(obs, sc.T_gt[None]))
+    sparse = float(stage.score(obs, sc.T_gt, dense=False, occluded=True)[0])
+    assert plain < 0.75 and occluded > 0.85 and abs(sparse - occluded) < 0.1
+    c = sc.T_gt[:3, 3]
+    behind = sc.T_gt.copy()
+    behind[:3, 3] = c * (1 + 0.5 * model.diameter / np.linalg.norm(c))
+    wall = Observation.of(sc.rgb, np.where(sc.depth > 0, np.minimum(sc.depth, c[2] - 0.1), 0).astype(np.float32), sc.K)
+    for o, T in ((obs, behind), (wall, sc.T_gt)):
+        assert float(stage.dense_pair(o, T[None])[1][0]) < 0.05
+        assert float(stage.score(o, T, dense=False, occluded=True)[0]) < 0.05

@@ -7,6 +7,12 @@ sentinel just in front of the camera (KNOWN_OCCLUDER_M), so every stage treats t
 are, something in front: no correspondence, no contour edge, neither consistent nor contradicting in the
 score, which (`known_occluded`, `expected_px`) also leaves them out of the silhouette it expects to see,
 down to 40% of it: a pose more than 60% hidden has that much less evidence.
+
+An *unknown* occluder (a hand, a gripper) is not excused by the score itself: a wrong pose behind a surface
+would be. `occlusion_expected_px` gives the silhouette a second count that also leaves out the pixels whose
+observed depth lies clearly in front of the pose, down to MIN_EXPECTED_UNKNOWN of it: the score's
+`occluded` confidence, which only the tracker's decisions that may excuse an occluder use (keep TRACKING
+through a hand coming in, re-acquire a half-hidden object at a stricter bar).
 """
 from __future__ import annotations
 
@@ -19,6 +25,7 @@ from tracker.stage.render import window_K
 KNOWN_OCCLUDER_M = 1e-3   # no depth sensor reports 1 mm: the value cannot be a measurement
 _BELOW_M = 2e-3
 MIN_EXPECTED = 0.4
+MIN_EXPECTED_UNKNOWN = 0.3   # an unknown occluder excuses at most 70% of the silhouette
 
 
 def known_occluded(depth: np.ndarray) -> np.ndarray:
@@ -33,6 +40,14 @@ def expected_px(rendered: np.ndarray, hidden: np.ndarray) -> int:
     n = int(rendered.sum())
     k = int((rendered & hidden).sum())
     return max(n - k, int(np.ceil(MIN_EXPECTED * n))) if k else n
+
+
+def occlusion_expected_px(rendered: np.ndarray, hidden: np.ndarray, in_front: np.ndarray) -> int:
+    """`expected_px` with the pixels (or points) whose observed depth is clearly in front of the pose also
+    left out (`in_front`: an occluder the depth shows), but never fewer than MIN_EXPECTED_UNKNOWN of all."""
+    n = int(rendered.sum())
+    k = int((rendered & (hidden | in_front)).sum())
+    return max(n - k, int(np.ceil(MIN_EXPECTED_UNKNOWN * n)))
 
 
 def mark_occluders(depth: np.ndarray, occluders: np.ndarray) -> np.ndarray:

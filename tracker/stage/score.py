@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 from tracker.stage.crop import crop_inside, crop_observed, render_crops
-from tracker.stage.occlusion import expected_px, known_occluded
+from tracker.stage.occlusion import expected_px, known_occluded, occlusion_expected_px
 from tracker.stage.render import Renderer, default_renderer
 from tracker.stage.twins import TwinConfig, appearance_crop
 
@@ -60,6 +60,17 @@ def depth_agreement(d_obs, d_ren, both, tau: float, n_ren: int, full_visibility:
     return consistent, n_con, n_con / (n_con + n_contra + 1.0), min(1.0, n_con / (full_visibility * n_ren))
 
 
+def in_front(d_obs, d_ren, both, hidden, tau: float):
+    """Where the observation lies clearly (by tau) in front of the rendered surface: an occluder the depth
+    shows (the known occluders' pixels, `hidden`, are left out: they are excused already)."""
+    return both & ~hidden & (d_obs - d_ren <= -tau)
+
+
+def occluded_visibility(n_con: int, n_expected: int, full_visibility: float) -> float:
+    """The visibility with an unknown occluder's pixels excused (n_expected: `occlusion_expected_px`)."""
+    return min(1.0, n_con / (full_visibility * max(n_expected, 1)))
+
+
 def confidence(depth_ratio: float, visibility: float, normal: float, colour: float, texture: float,
                separation: float, colour_floor: float = COLOUR_FLOOR) -> float:
     """The score formula, shared by the dense and the sparse score (whose colour measure has its own floor)."""
@@ -92,6 +103,7 @@ class Score:
     rendered_px: int
     consistent_px: int
     separation: float = 1.0
+    occluded: float = 0.0   # the confidence with an occluder the depth shows in front excused (occlusion.py)
 
 
 def score_poses(model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np.ndarray,
@@ -123,11 +135,14 @@ def _obs_normals(xyz: np.ndarray) -> np.ndarray:
 
 def _score_one(r_depth, r_nrm, r_rgb, r_mask, o_xyz, o_rgb, o_valid, tau, cfg: ScoreConfig) -> Score:
     d_obs = o_xyz[..., 2]
-    n_ren = expected_px(r_mask, known_occluded(d_obs))   # what another tracked object hides is not expected
+    hidden = known_occluded(d_obs)
+    n_ren = expected_px(r_mask, hidden)   # what another tracked object hides is not expected
     if n_ren < MIN_RENDERED_PX:
         return Score(0.0, 0.0, 0.0, 0.0, 0.0, n_ren, 0)
-    consistent, n_con, depth_ratio, visibility = depth_agreement(d_obs, r_depth, r_mask & o_valid, tau, n_ren,
+    both = r_mask & o_valid
+    consistent, n_con, depth_ratio, visibility = depth_agreement(d_obs, r_depth, both, tau, n_ren,
                                                                  cfg.full_visibility)
+    n_exp = occlusion_expected_px(r_mask, hidden, in_front(d_obs, r_depth, both, hidden, tau))
     if n_con < MIN_CONSISTENT_PX:
         return Score(0.0, depth_ratio, visibility, 0.0, 0.0, n_ren, n_con)
     on = _obs_normals(o_xyz)
@@ -148,4 +163,7 @@ def _score_one(r_depth, r_nrm, r_rgb, r_mask, o_xyz, o_rgb, o_valid, tau, cfg: S
     else:
         separation = 1.0
     conf = confidence(depth_ratio, visibility, normal, colour, texture, separation)
-    return Score(float(conf), float(depth_ratio), float(visibility), normal, colour, n_ren, n_con, separation)
+    occ = confidence(depth_ratio, occluded_visibility(n_con, n_exp, cfg.full_visibility), normal, colour, texture,
+                     separation)
+    return Score(float(conf), float(depth_ratio), float(visibility), normal, colour, n_ren, n_con, separation,
+                 float(max(occ, conf)))

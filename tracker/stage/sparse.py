@@ -22,9 +22,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from tracker.model.object_model import observed_vertices
-from tracker.stage.occlusion import expected_px, known_occluded
+from tracker.stage.occlusion import expected_px, known_occluded, occlusion_expected_px
 from tracker.stage.render import Renderer, default_renderer
-from tracker.stage.score import CONTINUE_TAU, MIN_RENDERED_PX, NORMAL_AGREE_COS, confidence, depth_agreement
+from tracker.stage.score import (CONTINUE_TAU, MIN_RENDERED_PX, NORMAL_AGREE_COS, confidence, depth_agreement,
+                                 in_front, occluded_visibility)
 
 GREY = np.array([0.299, 0.587, 0.114])   # luma weights of RGB: the grey level albedo and image are compared on
 # the score on points: grey-level NCC on points runs higher than the dense score's blurred LNCC, so its
@@ -519,6 +520,7 @@ class SparseScore:
     separation: float
     points: int
     consistent: int
+    occluded: float = 0.0   # as the dense Score's: an occluder the depth shows in front excused
 
 
 def sparse_score(model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np.ndarray,
@@ -535,12 +537,14 @@ def sparse_score(model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np
     inside = (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1) & (p[:, 2] > 0)
     d, ok = _lookup(depth, u, v)
     d = d.astype(np.float64)
-    n_ren = expected_px(inside, known_occluded(d))   # what another tracked object hides is not expected
+    hidden = known_occluded(d)
+    n_ren = expected_px(inside, hidden)   # what another tracked object hides is not expected
     zero = SparseScore(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, n_ren, 0)
     if n_ren < MIN_RENDERED_PX or t[2] <= 0:
         return zero
-    con, n_con, depth_ratio, visibility = depth_agreement(d, z, inside & ok & (d > 0), tau, n_ren,
-                                                          cfg.full_visibility)
+    both = inside & ok & (d > 0)
+    con, n_con, depth_ratio, visibility = depth_agreement(d, z, both, tau, n_ren, cfg.full_visibility)
+    n_exp = occlusion_expected_px(inside, hidden, in_front(d, z, both, hidden, tau))
     if n_con < MIN_CONSISTENT_POINTS:
         return SparseScore(0.0, depth_ratio, visibility, 0.0, 0.0, 0.0, n_ren, n_con)
     # the dense score works at score_S pixels over its crop: use its pixel pitch for normals and the ring
@@ -590,7 +594,10 @@ def sparse_score(model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np
             seps.append(np.abs(dring[okr] - cz[okr]) < tau * CONTINUE_TAU)
     separation = 1.0 - float(np.concatenate(seps).mean()) if seps else 1.0
     conf = confidence(depth_ratio, visibility, normal, colour, texture, separation, SPARSE_COLOUR_FLOOR)
-    return SparseScore(float(conf), float(depth_ratio), float(visibility), normal, colour, separation, n_ren, n_con)
+    occ = confidence(depth_ratio, occluded_visibility(n_con, n_exp, cfg.full_visibility), normal, colour, texture,
+                     separation, SPARSE_COLOUR_FLOOR)
+    return SparseScore(float(conf), float(depth_ratio), float(visibility), normal, colour, separation, n_ren, n_con,
+                       float(max(occ, conf)))
 
 
 def contour_agreement(vs: ViewSphere, T: np.ndarray, depth: np.ndarray, K: np.ndarray, diameter: float,

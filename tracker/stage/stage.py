@@ -151,31 +151,40 @@ class Stage:
         return out
 
     def score(self, obs: Observation, T: np.ndarray, dense: bool = True, near: tuple[float, ...] = (),
-              margin: float = 0.1, ms: dict | None = None) -> np.ndarray:
+              margin: float = 0.1, ms: dict | None = None, occluded: bool = False) -> np.ndarray:
         """Confidence per pose. Dense: render and compare (times the silhouette IoU with obs.mask when
         there is one). Sparse: on the view sphere's points, re-checked densely where it sits within
-        `margin` of one of the `near` thresholds."""
+        `margin` of one of the `near` thresholds. `occluded`: the confidence that excuses an occluder the
+        depth shows in front of the pose (tracker/stage/occlusion.py), for the decisions that may."""
         ms = {} if ms is None else ms
         T = np.asarray(T)
         T = T[None] if T.ndim == 2 else T
         if dense:
-            return self._dense(obs, T, ms)
+            return self._dense(obs, T, ms, occluded)
         t = time.perf_counter()
-        s = np.array([_gated(sparse_score)(self.model, obs.rgb, obs.depth, obs.K, x, self.sparse_cfg,
-                                           self.views).confidence for x in T])
+        key = "occluded" if occluded else "confidence"
+        s = np.array([getattr(_gated(sparse_score)(self.model, obs.rgb, obs.depth, obs.K, x, self.sparse_cfg,
+                                                   self.views), key) for x in T])
         _add(ms, "score", t)
         close = np.array([bool(near) and min(abs(v - th) for th in near) < margin for v in s])
         if close.any():
-            s[close] = self._dense(obs, T[close], ms)
+            s[close] = self._dense(obs, T[close], ms, occluded)
         return s
 
-    def _dense(self, obs: Observation, T: np.ndarray, ms: dict) -> np.ndarray:
+    def _dense(self, obs: Observation, T: np.ndarray, ms: dict, occluded: bool = False) -> np.ndarray:
+        return self.dense_pair(obs, T, ms)[1 if occluded else 0]
+
+    def dense_pair(self, obs: Observation, T: np.ndarray, ms: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The dense confidence per pose (N x 4 x 4) and, from the same render, the one with an occluder the
+        depth shows in front excused."""
+        ms = {} if ms is None else ms
         LOOP_GATE.give_way()
         t = time.perf_counter()
-        s = np.array([x.confidence for x in score_poses(self.model, obs.rgb, obs.depth, obs.K, T, ScoreConfig(),
-                                                        self.renderer)])
+        sc = score_poses(self.model, obs.rgb, obs.depth, obs.K, T, ScoreConfig(), self.renderer)
+        s, occ = np.array([x.confidence for x in sc]), np.array([x.occluded for x in sc])
         if obs.mask is not None:
-            s = s * mask_iou(self.model, T, obs.mask, obs.K, self.renderer)
+            iou = mask_iou(self.model, T, obs.mask, obs.K, self.renderer)
+            s, occ = s * iou, occ * iou
         self.counts["dense"] += len(T)
         _add(ms, "score_dense", t)
-        return s
+        return s, occ

@@ -67,10 +67,18 @@ class TrackerConfig:
     soft_conf: float = 0.25        # below for M frames -> LOST
     hard_conf: float = 0.15        # below once -> LOST
     lost_frames: int = 3           # M
+    # while TRACKING, the loss decision (hard_conf, soft_conf) excuses an occluder the depth shows in front of the
+    # pose (the score's `occluded` confidence, tracker/stage/occlusion.py); retries and re-acquisition do not
+    occlusion_excuse: bool = True
     reacquire_conf: float = 0.75   # refined recovery hypotheses score higher: 0.7 let a wrong one in
     # ...and of the surface the depth confirms, at least this share has the model's colours (a striped plane
     # under a box face scored 0.93 with none; right poses >= 30% visible have 0.47 and more; 0: off)
     reacquire_chroma: float = 0.25
+    # ...or, a partly hidden object (a hand still over it), its score with an occluder the depth shows in front
+    # excused at least reacquire_occluded, and the plain score at least reacquire_occluded_min (its consistent
+    # surface a fair share of the silhouette: a pose mostly "behind" the hand does not pass); 0: off
+    reacquire_occluded: float = 0.9
+    reacquire_occluded_min: float = 0.3
     # A fused model's never-observed surface is one plain colour (tracker/track/fusion.py), so a pose that shows
     # it cannot earn the score's colour share (at most ~0.74 < reacquire_conf). Where less than reacquire_seen of
     # the depth-confirmed surface was observed, a geometric bar clears it instead: the score's depth ratio,
@@ -396,10 +404,16 @@ class Tracker:
             self._low_confidence(frame, f"no depth to judge the pose for {self.cfg.lost_frames} frames")
             return (T_pred if self.state == TrackState.TRACKING else self.T), 0.0
         T, conf = self._refine(obs, frame, T_pred, stages)
-        if conf < self.cfg.hard_conf:
+        judged = conf
+        if conf < self.cfg.soft_conf and self.cfg.occlusion_excuse:
+            # the pose follows from the last good one: an occluder the depth shows in front of it (a hand coming
+            # in) excuses the pixels it hides, down to a floor, for the loss decision only
+            judged = max(conf, float(self.stage.score(obs, T[None], dense=self.cfg.score == "dense", near=(
+                self.cfg.hard_conf, self.cfg.soft_conf), margin=self.cfg.score_margin, ms=stages, occluded=True)[0]))
+        if judged < self.cfg.hard_conf:
             self._go_lost(frame, f"confidence {conf:.2f} below {self.cfg.hard_conf}")
             return T, conf
-        if conf < self.cfg.soft_conf:
+        if judged < self.cfg.soft_conf:
             self._low_confidence(frame, f"confidence {conf:.2f} below {self.cfg.soft_conf} for "
                                         f"{self.cfg.lost_frames} frames")
             if self.state == TrackState.LOST:
@@ -632,11 +646,14 @@ class Tracker:
         # known after a loss, so the prediction is the found pose), polish, then the dense score decides
         t = time.perf_counter()
         fused = self.views.observed is not None   # its bar renders the dense score's terms itself (_evidence)
-        v = self.stage.run(obs, res.T, refine_iters=0, score=None if fused else "dense", ms=stages)
-        T = v.poses[0]
+        T = self.stage.run(obs, res.T, refine_iters=0, score=None, ms=stages).poses[0]
         ev = self._evidence(obs, T) if fused else None
-        conf = ev["confidence"] if fused else float(v.scores[0])
-        cleared, colours_ok, why = self._clears(obs, T, conf, self._job(obs, frame), ev)
+        occ = None
+        if fused:
+            conf = ev["confidence"]
+        else:
+            conf, occ = (float(x[0]) for x in self.stage.dense_pair(obs, T[None], stages))
+        cleared, colours_ok, why = self._clears(obs, T, conf, self._job(obs, frame), ev, occ)
         settled = True
         if cleared:
             # a pose the polish still pulls (a partly visible object coming out from behind a hand) is not yet
@@ -749,13 +766,14 @@ class Tracker:
             return Result(job.generation, job.T_last, float(sc.max()), job.stamp_ns, job.index, pool,
                           (time.perf_counter() - t0) * 1e3, False)
         known = self.views.observed is None
-        res = stage.run(obs, top, score="dense" if known else None, ms=st)
+        res = stage.run(obs, top, score=None, ms=st)
         top = res.poses
         st["refined"] = (time.perf_counter() - t0) * 1e3
-        if known:   # a fully known surface: the score alone ranks and clears
-            sc = res.scores
-            k = int(np.argmax(sc))
-            cleared = float(sc[k]) >= cfg.reacquire_conf
+        if known:   # a fully known surface: the score alone ranks and clears (or, partly hidden, the occluded bar)
+            sc, occ = stage.dense_pair(obs, top, st)
+            ok = (sc >= cfg.reacquire_conf) | (self._clears_occluded(sc, occ) if cfg.reacquire_occluded else False)
+            k = int(np.argmax(np.where(ok, sc + 1.0, sc)))
+            cleared = bool(ok[k])
         else:   # a fused model: the best pose that clears the bar (a never-seen side scores lower), else the best
             evs = [self._evidence(obs, x) for x in top]   # the dense score's terms, rendered once per pose
             sc = np.array([e["confidence"] for e in evs])
@@ -811,12 +829,19 @@ class Tracker:
         sc = depth_screen(self.views, H, obs.depth, obs.K, 0.5 * tau, points=96, rgb=obs.rgb)
         return H[np.sort(np.argsort(-sc, kind="stable")[:keep])]
 
+    def _clears_occluded(self, conf: np.ndarray, occluded: np.ndarray) -> np.ndarray:
+        """Which poses, scoring conf (dense) and occluded (dense, an occluder in front excused), clear the
+        partly-hidden bar (reacquire_occluded, reacquire_occluded_min)."""
+        cfg = self.cfg
+        return (np.asarray(occluded) >= cfg.reacquire_occluded) & (np.asarray(conf) >= cfg.reacquire_occluded_min)
+
     def _clears(self, obs: Observation, T: np.ndarray, conf: float, job: Job,
-                ev: dict | None = None) -> tuple[bool, bool, str]:
+                ev: dict | None = None, occluded: float | None = None) -> tuple[bool, bool, str]:
         """Whether pose T, whose dense score is conf, clears the re-acquisition bar on obs: (cleared, whether
         its colours agree, a note for the log). job: the search's (the last pose, the spin when lost, the time
         since); ev: T's _evidence when the caller has it (a fused model's). A fully known surface needs
-        reacquire_conf and reacquire_chroma, as always. A fused model (with never-observed surface) needs, at no
+        reacquire_conf and reacquire_chroma, as always (or, for reacquire_conf, the partly-hidden bar: occluded, the dense score
+        with an occluder in front excused, when the caller has it). A fused model (with never-observed surface) needs, at no
         more than reacquire_geo_turn_deg from the turn the object was on when lost, that bar with colours judged
         on its observed surface only, or, where less than reacquire_seen of the surface the pose shows was
         observed, the geometric bar (TrackerConfig): the averaged colours of a fused model, or none, tell a
@@ -824,10 +849,17 @@ class Tracker:
         object can have turned to."""
         cfg = self.cfg
         if self.views.observed is None:
+            note = ""
             if conf < cfg.reacquire_conf:
-                return False, True, ""
+                if not cfg.reacquire_occluded or conf < cfg.reacquire_occluded_min:
+                    return False, True, ""
+                occ = occluded if occluded is not None else \
+                    float(self.stage.score(obs, T[None], dense=True, occluded=True)[0])
+                if not self._clears_occluded(conf, occ):
+                    return False, True, ""
+                note = f", {occ:.2f} with the occluder in front excused"
             chroma = self._chroma(obs, T)
-            return chroma >= cfg.reacquire_chroma, chroma >= cfg.reacquire_chroma, f", colours {chroma:.2f}"
+            return chroma >= cfg.reacquire_chroma, chroma >= cfg.reacquire_chroma, f"{note}, colours {chroma:.2f}"
         ev = ev or self._evidence(obs, T)
         R_exp = job.T_last[:3, :3]
         if job.velocity is not None:

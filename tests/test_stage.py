@@ -139,3 +139,17 @@ def test_an_occluder_in_front_is_excused_only_where_the_depth_shows_it():
     for o, T in ((obs, behind), (wall, sc.T_gt)):
         assert float(stage.dense_pair(o, T[None])[1][0]) < 0.05
         assert float(stage.score(o, T, dense=False, occluded=True)[0]) < 0.05
+
+
+def test_dense_score_judges_colour_on_a_sliver_at_the_image_edge(scene):
+    """With a fifth of the object in the image, the dense score's crop is cut to the image, so the part in view
+    keeps enough pixels for the colour term (on the whole object's crop it had ~150 px and no colour: 0.67)."""
+    from tracker.stage.score import score_poses
+    model, sc, renderer = scene
+    c = sc.T_gt[:3, 3]
+    u = int(round(sc.K[0, 0] * (c[0] + 0.3 * model.diameter) / c[2] + sc.K[0, 2]))
+    K = sc.K.copy()
+    K[0, 2] -= u
+    s = score_poses(model, np.ascontiguousarray(sc.rgb[:, u:]), np.ascontiguousarray(sc.depth[:, u:]), K, sc.T_gt,
+                    renderer=renderer)[0]
+    assert s.colour > 0.6 and s.confidence > 0.85

@@ -76,12 +76,27 @@ def make_input(rgb: np.ndarray, xyz: np.ndarray, valid: np.ndarray, t_hyp: np.nd
     return np.ascontiguousarray(out.transpose(0, 3, 1, 2))
 
 
-def render_crops(renderer, model, rgb: np.ndarray, K: np.ndarray, T: np.ndarray, S: int, scale: float):
-    """(poses N x 4 x 4, windows, unshaded S x S renders) for one pose or a batch, in the frame of rgb."""
+def clip_windows(windows: np.ndarray, image_shape: tuple[int, int], min_px: float = 4.0) -> np.ndarray:
+    """Windows (x0, y0, w, h) cut to the image (at least min_px a side): an object mostly past the image's edge
+    keeps the crop's resolution for the part that is in it."""
+    H, W = image_shape[:2]
+    x0 = np.clip(windows[:, 0], 0.0, W - min_px)
+    y0 = np.clip(windows[:, 1], 0.0, H - min_px)
+    x1 = np.clip(windows[:, 0] + windows[:, 2], x0 + min_px, W)
+    y1 = np.clip(windows[:, 1] + windows[:, 3], y0 + min_px, H)
+    return np.stack([x0, y0, x1 - x0, y1 - y0], axis=1)
+
+
+def render_crops(renderer, model, rgb: np.ndarray, K: np.ndarray, T: np.ndarray, S: int, scale: float,
+                 clip: bool = False):
+    """(poses N x 4 x 4, windows, unshaded S x S renders) for one pose or a batch, in the frame of rgb; with
+    `clip`, the windows cut to the image (clip_windows)."""
     T = np.asarray(T, dtype=np.float64)
     if T.ndim == 2:
         T = T[None]
     win = crop_windows(T, K, model.diameter, scale)
+    if clip:
+        win = clip_windows(win, rgb.shape)
     ren = renderer.render(model.mesh, T, K, window=win, size=(S, S), image_size=(rgb.shape[1], rgb.shape[0]),
                           shade=False)
     return T, win, ren

@@ -111,7 +111,9 @@ def score_poses(model, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np.
     """Scores for poses N x 4 x 4 (or one 4 x 4) against one frame."""
     renderer = renderer or default_renderer()
     S = cfg.S
-    T, win, ren = render_crops(renderer, model, rgb, K, T, S, cfg.crop_scale)
+    # the window cut to the image: a pose mostly past its edge keeps the crop's resolution (a sliver of 80 px of
+    # 64 x 64 left appearance too few pixels to judge colour)
+    T, win, ren = render_crops(renderer, model, rgb, K, T, S, cfg.crop_scale, clip=True)
     o_rgb, o_xyz, o_valid, Ks = crop_observed(rgb, depth, K, win, S)
     tau = cfg.tau(model.diameter)
     out = []

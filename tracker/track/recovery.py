@@ -367,6 +367,11 @@ def depth_evidence(vs, T: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: flo
     return float((inside & (d > 0) & (d > z - tau)).sum() / n) if n else 0.0
 
 
+def in_image_share(vs, T: np.ndarray, K: np.ndarray, shape: tuple[int, int], points: int = 96) -> float:
+    """The share of the closest view's surface points at pose T that project inside an image of this shape."""
+    return float(_observed_at(_view_points(vs, T[None], points)[0], np.zeros(shape[:2], np.float32), K)[2].mean())
+
+
 def depth_snap(vs, H: np.ndarray, depth: np.ndarray, K: np.ndarray, gate: float, points: int = 48,
                rounds: int = 2) -> np.ndarray:
     """H (N x 4 x 4) with each pose slid along its viewing ray until its closest view's surface points meet

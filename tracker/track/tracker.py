@@ -31,7 +31,7 @@ from tracker.stage.occlusion import mark_occluders
 from tracker.model.object_model import ObjectModel
 from tracker.track.recovery import (Appearance, Job, RecoveryWorker, Result, align_translation, chroma_agreement,
                                     colour_evidence, depth_evidence, depth_screen, depth_snap, hypothesis_centres,
-                                    rotations_at)
+                                    in_image_share, rotations_at)
 from tracker.stage.refiner import Refiner
 from tracker.stage.render import Renderer
 from tracker.stage.score import ScoreConfig, score_poses
@@ -79,6 +79,10 @@ class TrackerConfig:
     # surface a fair share of the silhouette: a pose mostly "behind" the hand does not pass); 0: off
     reacquire_occluded: float = 0.9
     reacquire_occluded_min: float = 0.3
+    # ...and either bar, of a pose whose surface lies partly past the image's edge, at least this share of it in the
+    # image: the dense score judges the part in the image at full resolution, and a sliver at the edge fits
+    # wrong rotations too (a mustard bottle 20% in view was re-acquired 0.11 d off)
+    reacquire_in_image: float = 0.35
     # A fused model's never-observed surface is one plain colour (tracker/track/fusion.py), so a pose that shows
     # it cannot earn the score's colour share (at most ~0.74 < reacquire_conf). Where less than reacquire_seen of
     # the depth-confirmed surface was observed, a geometric bar clears it instead: the score's depth ratio,
@@ -772,6 +776,7 @@ class Tracker:
         if known:   # a fully known surface: the score alone ranks and clears (or, partly hidden, the occluded bar)
             sc, occ = stage.dense_pair(obs, top, st)
             ok = (sc >= cfg.reacquire_conf) | (self._clears_occluded(sc, occ) if cfg.reacquire_occluded else False)
+            ok &= np.array([self._in_view(obs, x) for x in top])
             k = int(np.argmax(np.where(ok, sc + 1.0, sc)))
             cleared = bool(ok[k])
         else:   # a fused model: the best pose that clears the bar (a never-seen side scores lower), else the best
@@ -829,6 +834,10 @@ class Tracker:
         sc = depth_screen(self.views, H, obs.depth, obs.K, 0.5 * tau, points=96, rgb=obs.rgb)
         return H[np.sort(np.argsort(-sc, kind="stable")[:keep])]
 
+    def _in_view(self, obs: Observation, T: np.ndarray) -> bool:
+        """Whether enough of pose T's surface lies in the image to re-acquire it on (reacquire_in_image)."""
+        return in_image_share(self.views, T, obs.K, obs.depth.shape) >= self.cfg.reacquire_in_image
+
     def _clears_occluded(self, conf: np.ndarray, occluded: np.ndarray) -> np.ndarray:
         """Which poses, scoring conf (dense) and occluded (dense, an occluder in front excused), clear the
         partly-hidden bar (reacquire_occluded, reacquire_occluded_min)."""
@@ -848,6 +857,8 @@ class Tracker:
         symmetric twin from the pose less surely than a model's print, and the motion says which twin the
         object can have turned to."""
         cfg = self.cfg
+        if not self._in_view(obs, T):
+            return False, True, ", too little of it in the image"
         if self.views.observed is None:
             note = ""
             if conf < cfg.reacquire_conf:

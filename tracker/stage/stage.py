@@ -48,6 +48,9 @@ class StageResult:
     ms: dict = field(default_factory=dict)  # per step: refine, refiner_*, icp, score, score_dense
 
 
+SPARSE_FEW_POINTS = 40   # of the closest view's ~240 points in the image: the sparse score is re-checked densely
+
+
 def mask_iou(model, T: np.ndarray, mask: np.ndarray, K: np.ndarray, renderer: Renderer, S: int = 64) -> np.ndarray:
     """Silhouette IoU of the model at each pose with the given mask, compared in each pose's crop."""
     win = crop_windows(T, K, model.diameter, 1.5)
@@ -163,10 +166,13 @@ class Stage:
             return self._dense(obs, T, ms, occluded)
         t = time.perf_counter()
         key = "occluded" if occluded else "confidence"
-        s = np.array([getattr(_gated(sparse_score)(self.model, obs.rgb, obs.depth, obs.K, x, self.sparse_cfg,
-                                                   self.views), key) for x in T])
+        ss = [_gated(sparse_score)(self.model, obs.rgb, obs.depth, obs.K, x, self.sparse_cfg, self.views) for x in T]
+        s = np.array([getattr(x, key) for x in ss])
         _add(ms, "score", t)
-        close = np.array([bool(near) and min(abs(v - th) for th in near) < margin for v in s])
+        # ...and one with too few of its points in the image to judge (an object mostly past the edge), which the
+        # dense score judges on its crop cut to the image
+        close = np.array([bool(near) and (min(abs(v - th) for th in near) < margin or x.points < SPARSE_FEW_POINTS)
+                          for v, x in zip(s, ss)])
         if close.any():
             s[close] = self._dense(obs, T[close], ms, occluded)
         return s

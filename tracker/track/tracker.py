@@ -80,9 +80,10 @@ class TrackerConfig:
     reacquire_occluded: float = 0.9
     reacquire_occluded_min: float = 0.3
     # ...and either bar, of a pose whose surface lies partly past the image's edge, at least this share of it in the
-    # image: the dense score judges the part in the image at full resolution, and a sliver at the edge fits
-    # wrong rotations too (a mustard bottle 20% in view was re-acquired 0.11 d off)
-    reacquire_in_image: float = 0.35
+    # image (0.2: about a third of its silhouette): the dense score judges the part in the image at full resolution,
+    # and a sliver at the edge fits wrong rotations too (a mustard bottle with a share of 0.12 was re-acquired 0.11 d
+    # off)
+    reacquire_in_image: float = 0.2
     # A fused model's never-observed surface is one plain colour (tracker/track/fusion.py), so a pose that shows
     # it cannot earn the score's colour share (at most ~0.74 < reacquire_conf). Where less than reacquire_seen of
     # the depth-confirmed surface was observed, a geometric bar clears it instead: the score's depth ratio,
@@ -849,8 +850,9 @@ class Tracker:
         """Whether pose T, whose dense score is conf, clears the re-acquisition bar on obs: (cleared, whether
         its colours agree, a note for the log). job: the search's (the last pose, the spin when lost, the time
         since); ev: T's _evidence when the caller has it (a fused model's). A fully known surface needs
-        reacquire_conf and reacquire_chroma, as always (or, for reacquire_conf, the partly-hidden bar: occluded, the dense score
-        with an occluder in front excused, when the caller has it). A fused model (with never-observed surface) needs, at no
+        reacquire_conf and reacquire_chroma, as always (or, for reacquire_conf, the partly-hidden bar: occluded,
+        the dense score with an occluder in front excused, when the caller has it), and either kind
+        reacquire_in_image of its surface in the image. A fused model (with never-observed surface) needs, at no
         more than reacquire_geo_turn_deg from the turn the object was on when lost, that bar with colours judged
         on its observed surface only, or, where less than reacquire_seen of the surface the pose shows was
         observed, the geometric bar (TrackerConfig): the averaged colours of a fused model, or none, tell a

@@ -495,3 +495,38 @@ def test_reacquisition_clears_a_never_observed_side_on_geometry_but_not_a_distra
     plain = Trimesh(model.mesh.vertices, model.mesh.faces, visual=model.mesh.visual.copy(), process=False)
     known = Tracker(ObjectModel("box", plain), None, TrackerConfig(use_refiner=False, twin_every=0))
     assert known.views.observed is None and not known._clears(obs, T, conf, job)[0]
+
+
+def test_reacquisition_of_a_half_hidden_object_excuses_the_hand_but_not_a_pose_behind_it():
+    """Re-acquisition's partly-hidden bar: an object ~60% behind a hand, at its true pose, falls short of
+    reacquire_conf on the plain score, and clears on the score with the hand in front excused (and its colours);
+    the same object pushed back behind what the depth shows, or with less of it in the image than
+    reacquire_in_image, does not."""
+    from tracker.bench._scenes import make_scene
+    from tracker.core.types import Observation
+    from tracker.model.meshes import HELDOUT_SEED0, textured_shape
+    from tracker.stage.render import Renderer
+    from tracker.track.recovery import Job
+    renderer = Renderer()
+    mesh = textured_shape("box", HELDOUT_SEED0)
+    sc = make_scene(mesh, np.random.default_rng(5), renderer, occlusion=(0.55, 0.65))
+    tr = Tracker(ObjectModel("box", mesh), None, TrackerConfig(use_refiner=False, twin_every=0), renderer=renderer)
+    obs = Observation.of(sc.rgb, sc.depth, sc.K)
+    job = Job(1, obs, 0, 0, sc.T_gt, None, 1.0, 1)
+
+    def clears(o, T):
+        conf, occ = (float(x[0]) for x in tr.stage.dense_pair(o, T[None]))
+        return conf, tr._clears(o, T, conf, job, occluded=occ)[0]
+    conf, ok = clears(obs, sc.T_gt)
+    assert conf < tr.cfg.reacquire_conf and ok
+    behind = sc.T_gt.copy()
+    behind[:3, 3] *= 1 + 0.5 * tr.model.diameter / np.linalg.norm(behind[:3, 3])
+    assert not clears(obs, behind)[1]
+    # the image cut so that only a sliver of the object is left in it: it scores high there, and is not re-acquired
+    c = sc.T_gt[:3, 3]
+    u = int(round(sc.K[0, 0] * (c[0] + 0.3 * tr.model.diameter) / c[2] + sc.K[0, 2]))
+    K = sc.K.copy()
+    K[0, 2] -= u
+    edge = Observation.of(np.ascontiguousarray(sc.rgb[:, u:]), np.ascontiguousarray(sc.depth[:, u:]), K)
+    conf, ok = clears(edge, sc.T_gt)
+    assert conf > tr.cfg.reacquire_conf and not ok

@@ -76,8 +76,10 @@ class TrackerConfig:
     lost_frames: int = 3           # M
     # while TRACKING, the loss decision (hard_conf, soft_conf) excuses an occluder the depth shows in front of the
     # pose (the score's `occluded` confidence, tracker/stage/occlusion.py) where that reaches occlusion_excuse_conf:
-    # the visible part must fit in colour too (depth and normals alone earn at most 0.35); retries do not
-    occlusion_excuse: bool = True
+    # the visible part must fit in colour too (depth and normals alone earn at most 0.35); retries do not.
+    # Off by default: on the easy simulator a soup can kept through a hand on its visible strip came out turned
+    # about its axis (ADD 0.1-0.29 d) for 13 frames, against 5 without; on the realistic one it gave +0.2 ADD-S
+    occlusion_excuse: bool = False
     occlusion_excuse_conf: float = 0.5
     reacquire_conf: float = 0.75   # refined recovery hypotheses score higher: 0.7 let a wrong one in
     # ...and of the surface the depth confirms, at least this share has the model's colours (a striped plane

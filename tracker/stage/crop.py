@@ -76,15 +76,23 @@ def make_input(rgb: np.ndarray, xyz: np.ndarray, valid: np.ndarray, t_hyp: np.nd
     return np.ascontiguousarray(out.transpose(0, 3, 1, 2))
 
 
+# a window with less than this share of its area in the image is cut to it; one mostly inside keeps its square
+# (the cut window's unequal pixel scales change the normals and the separation ring: a fused sugar box's
+# model-free track fell from 95.7 to 61.4 ADD when every window was cut)
+CLIP_BELOW = 0.5
+
+
 def clip_windows(windows: np.ndarray, image_shape: tuple[int, int], min_px: float = 4.0) -> np.ndarray:
-    """Windows (x0, y0, w, h) cut to the image (at least min_px a side): an object mostly past the image's edge
-    keeps the crop's resolution for the part that is in it."""
+    """Windows (x0, y0, w, h) with less than CLIP_BELOW of their area in the image cut to it (at least min_px a
+    side): an object mostly past the image's edge keeps the crop's resolution for the part that is in it."""
     H, W = image_shape[:2]
     x0 = np.clip(windows[:, 0], 0.0, W - min_px)
     y0 = np.clip(windows[:, 1], 0.0, H - min_px)
     x1 = np.clip(windows[:, 0] + windows[:, 2], x0 + min_px, W)
     y1 = np.clip(windows[:, 1] + windows[:, 3], y0 + min_px, H)
-    return np.stack([x0, y0, x1 - x0, y1 - y0], axis=1)
+    inside = (x1 - x0) * (y1 - y0) / np.maximum(windows[:, 2] * windows[:, 3], 1e-9)
+    cut = np.stack([x0, y0, x1 - x0, y1 - y0], axis=1)
+    return np.where((inside < CLIP_BELOW)[:, None], cut, windows)
 
 
 def render_crops(renderer, model, rgb: np.ndarray, K: np.ndarray, T: np.ndarray, S: int, scale: float,

@@ -74,13 +74,6 @@ class TrackerConfig:
     soft_conf: float = 0.25        # below for M frames -> LOST
     hard_conf: float = 0.15        # below once -> LOST
     lost_frames: int = 3           # M
-    # while TRACKING, the loss decision (hard_conf, soft_conf) excuses an occluder the depth shows in front of the
-    # pose (the score's `occluded` confidence, tracker/stage/occlusion.py) where that reaches occlusion_excuse_conf:
-    # the visible part must fit in colour too (depth and normals alone earn at most 0.35); retries do not.
-    # Off by default: on the easy simulator a soup can kept through a hand on its visible strip came out turned
-    # about its axis (ADD 0.1-0.29 d) for 13 frames, against 5 without; on the realistic one it gave +0.2 ADD-S
-    occlusion_excuse: bool = False
-    occlusion_excuse_conf: float = 0.5
     reacquire_conf: float = 0.75   # refined recovery hypotheses score higher: 0.7 let a wrong one in
     # ...and of the surface the depth confirms, at least this share has the model's colours (a striped plane
     # under a box face scored 0.93 with none; right poses >= 30% visible have 0.47 and more; 0: off)
@@ -423,18 +416,10 @@ class Tracker:
             self._low_confidence(frame, f"no depth to judge the pose for {self.cfg.lost_frames} frames")
             return (T_pred if self.state == TrackState.TRACKING else self.T), 0.0
         T, conf = self._refine(obs, frame, T_pred, stages)
-        judged = conf
-        if conf < self.cfg.soft_conf and self.cfg.occlusion_excuse:
-            # the pose follows from the last good one: an occluder the depth shows in front of it (a hand coming
-            # in) excuses the pixels it hides, down to a floor, for the loss decision only
-            occ = float(self.stage.score(obs, T[None], dense=self.cfg.score == "dense",
-                                         near=(self.cfg.occlusion_excuse_conf,), margin=self.cfg.score_margin,
-                                         ms=stages, occluded=True)[0])
-            judged = occ if occ >= self.cfg.occlusion_excuse_conf else conf
-        if judged < self.cfg.hard_conf:
+        if conf < self.cfg.hard_conf:
             self._go_lost(frame, f"confidence {conf:.2f} below {self.cfg.hard_conf}")
             return T, conf
-        if judged < self.cfg.soft_conf:
+        if conf < self.cfg.soft_conf:
             self._low_confidence(frame, f"confidence {conf:.2f} below {self.cfg.soft_conf} for "
                                         f"{self.cfg.lost_frames} frames")
             if self.state == TrackState.LOST:

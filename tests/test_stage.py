@@ -153,3 +153,19 @@ def test_dense_score_judges_colour_on_a_sliver_at_the_image_edge(scene):
     s = score_poses(model, np.ascontiguousarray(sc.rgb[:, u:]), np.ascontiguousarray(sc.depth[:, u:]), K, sc.T_gt,
                     renderer=renderer)[0]
     assert s.colour > 0.6 and s.confidence > 0.85
+
+
+@pytest.mark.parametrize("seed", [4, 11])
+def test_dense_polish_holds_the_true_pose_beside_an_occluding_hand(seed):
+    """A hand in front covers ~30% of a textured, nearly symmetric object: the photometric term must skip
+    its pixels (their depth is in front of the render) and fit the shading's gain, or it turns the object
+    about its axis (5-9 degrees from the true pose before the occluder test)."""
+    from tracker.stage.icp import icp
+    renderer = Renderer()
+    mesh = textured_shape("superquadric", HELDOUT_SEED0 + 1)
+    model = ObjectModel("sq", mesh)
+    sc = make_scene(mesh, np.random.default_rng(seed), renderer)
+    assert 0.25 <= sc.occlusion <= 0.4
+    T = icp(model, sc.depth, sc.K, sc.T_gt, renderer=renderer, rgb=sc.rgb).T
+    assert rotation_error_deg(T[:3, :3], sc.T_gt[:3, :3]) < 3.0
+    assert np.linalg.norm(T[:3, 3] - sc.T_gt[:3, 3]) < 0.002

@@ -6,7 +6,9 @@ part); observed points come from the depth inside the same window, limited to a 
 object. Correspondences are nearest neighbours (cKDTree) with a shrinking rejection radius and Huber
 weights. Given the RGB image, direct photometric residuals (rendered texture against the observed
 one, on the object's main colour axis) join the same Gauss-Newton step: they pin the motions depth
-cannot see, such as sliding along a face or turning about a symmetry axis.
+cannot see, such as sliding along a face or turning about a symmetry axis. Pixels whose observed depth lies
+in front of the rendered surface (an occluder) are left out of the photometric term, and a gain fitted at
+each step absorbs the lighting's contrast.
 """
 from __future__ import annotations
 
@@ -42,6 +44,11 @@ class IcpConfig:
     colour_weight: float = 0.3   # share of the colour (texture-flow) terms against the depth terms
     photo_scale_m: float = 2e-4  # metres of depth residual worth one grey level of texture residual
     point_weight: float = 0.0    # share of point-to-point terms: they hold a face from sliding along itself
+    # photometric samples whose observed depth is this much (x diameter, at least occluder_min_m) in front
+    # of the render lie on an occluder; with less than min_unoccluded of the mask left, no photometric term
+    occluder_frac: float = 0.03
+    occluder_min_m: float = 0.006
+    min_unoccluded: float = 0.3
 
 
 def point_to_plane_step(src: np.ndarray, dst: np.ndarray, normals: np.ndarray, w: np.ndarray,
@@ -129,7 +136,9 @@ def _bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 def photo_rows(term: PhotoTerm, R: np.ndarray, t: np.ndarray, scale: float, huber: float = 12.0):
-    """Linearised photometric rows (J N x 6, r N, w N) for the current pose; scale maps grey levels to metres."""
+    """Linearised photometric rows (J N x 6, r N, w N) for the current pose; scale maps grey levels to metres.
+    The residual is taken after a least-squares gain and offset between the rendered and the observed values:
+    the normalisation of the crops cannot remove the shading of a lit, curved surface."""
     p = term.pts_obj @ R.T + t
     z = np.maximum(p[:, 2], 1e-4)
     K = term.K
@@ -147,7 +156,8 @@ def photo_rows(term: PhotoTerm, R: np.ndarray, t: np.ndarray, scale: float, hube
     dv = np.stack([np.zeros_like(z), K[1, 1] / z, -K[1, 1] * p[:, 1] / z ** 2], 1)
     gp = gx[:, None] * du + gy[:, None] * dv        # dI/dp
     J = np.concatenate([np.cross(p, gp), gp], axis=1)  # dI/dw = p x gp ; dI/dtau = gp
-    r = ref - I
+    rc, ic = ref - ref.mean(), I - I.mean()
+    r = float(rc @ ic) / max(float(rc @ rc), 1e-9) * rc - ic
     wgt = np.where(np.abs(r) < huber, 1.0, huber / np.maximum(np.abs(r), 1e-9))
     return J * scale, r * scale, wgt
 
@@ -193,8 +203,12 @@ def icp(model, depth: np.ndarray, K: np.ndarray, T_init: np.ndarray, cfg: IcpCon
     nrm_obj = nrm_cam @ R0
     photo = None
     if use_colour:
-        o_rgb, _, _, Kw = crop_observed(rgb, depth, K, win, cfg.S)
-        photo = photo_term(ren.rgb[0], ren.xyz[0], m, o_rgb[0], Kw[0], T)
+        o_rgb, o_xyz, o_valid, Kw = crop_observed(rgb, depth, K, win, cfg.S)
+        # an occluder's texture would pull the print onto it, and its colours skew the crops' normalisation
+        tol = max(cfg.occluder_frac * diam, cfg.occluder_min_m)
+        clear = m & ~(o_valid[0] & (o_xyz[0][..., 2] < ren.depth[0] - tol))
+        if clear.sum() >= cfg.min_unoccluded * m.sum():
+            photo = photo_term(ren.rgb[0], ren.xyz[0], clear, o_rgb[0], Kw[0], T)
     dmask = depth if obs_mask is None else np.where(obs_mask, depth, 0).astype(np.float32)
     big = crop_windows(T[None], K, diam, cfg.crop_scale * 1.3)
     _, oxyz, ovalid, _ = crop_depth(dmask, K, big, int(cfg.S * 1.5))

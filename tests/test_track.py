@@ -602,3 +602,24 @@ def test_reacquisition_of_a_half_hidden_object_excuses_the_hand_but_not_a_pose_b
     edge = Observation.of(np.ascontiguousarray(sc.rgb[:, u:]), np.ascontiguousarray(sc.depth[:, u:]), K)
     conf, ok = clears(edge, sc.T_gt)
     assert conf > tr.cfg.reacquire_conf and not ok
+
+
+def test_the_velocity_centre_after_a_loss_is_where_a_spinning_object_went():
+    # the tracker's velocity moves a pose by a rotation about the camera's origin and a translation: for an object
+    # 0.6 m away spinning about itself, the translation alone points ~1 m/s the wrong way
+    from tracker.core.geometry import make_T, rotvec_to_mat
+    from tracker.core.types import Observation
+    from tracker.track.recovery import Job, hypothesis_centres
+    from tracker.track.tracker import _velocity
+    dt, lost_s = 1 / 30, 0.5
+    T0 = make_T(np.eye(3), [0.05, 0.0, 0.6])
+    T1 = make_T(rotvec_to_mat([0.0, 2.0 * dt, 0.0]), [0.05 + 0.1 * dt, 0.0, 0.6])   # 2 rad/s, 0.1 m/s along x
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    obs = Observation(np.zeros((480, 640, 3), np.uint8), np.zeros((480, 640), np.float32), K)
+    job = Job(1, obs, 0, 1, T1, _velocity(T0, T1, dt), lost_s, 1)
+    centres = hypothesis_centres(job, 0.1, 0.05, None, wide=False)
+    assert len(centres) == 2
+    went = T1[:3, 3] + np.array([0.1 * lost_s, 0.0, 0.0])
+    # within a quarter of the 0.1 m diameter (the velocity is one frame's step per second: second order in the spin)
+    assert np.linalg.norm(centres[1] - went) < 0.025
+

@@ -254,6 +254,12 @@ def depth_segments(depth: np.ndarray, K: np.ndarray, diameter: float, seed: int,
     return out
 
 
+def centre_velocity(velocity: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """The linear velocity (m/s) of the point c (camera frame) under a pose velocity (rotation vector, translation)
+    per second that moves a pose T to exp(velocity dt) T."""
+    return np.cross(velocity[:3], c) + velocity[3:]
+
+
 def _ray_point(K: np.ndarray, u: float, v: float, z: float) -> np.ndarray:
     return (np.linalg.inv(K) @ np.array([u, v, 1.0])) * z
 
@@ -266,8 +272,10 @@ def hypothesis_centres(job: Job, diameter: float, hull_radius: float, app: Appea
     c_last = job.T_last[:3, 3]
     preds = [c_last]
     if job.velocity is not None:
+        # the velocity moves a pose by (rotation about the camera's origin, translation): the centre's own
+        # velocity is w x c + v (the translation alone is off by the spin's w x c, metres per second at 0.6 m)
         dt = min(job.lost_s, 1.0)
-        preds.append(c_last + job.velocity[3:] * dt)
+        preds.append(c_last + centre_velocity(job.velocity, c_last) * dt)
     if not wide:
         return preds
 

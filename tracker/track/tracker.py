@@ -107,6 +107,8 @@ class TrackerConfig:
     # a fused model's pose cleared on its colours also needs this sparse score (what judges the next frames): the
     # symmetric twin of a mostly yellow bottle passed dense 0.77 and colours 0.30 with sparse 0.42 (right: 0.75)
     reacquire_sparse: float = 0.6
+    # ...and no symmetric twin of it (polished with the print) may score this much higher on the sparse score
+    reacquire_twin_margin: float = 0.05
     reacquire_settle_frac: float = 0.02   # ...and a second polish moves it at most this x the diameter...
     reacquire_settle_deg: float = 3.0     # ...and turns it at most this much
     min_visible_in_image: float = 0.25
@@ -187,6 +189,8 @@ class TwinJob:
     stage: Stage
     turns: list
     exact: np.ndarray
+    # polish every twin with the print (a re-acquired pose: a twin a turn about the axis off its print fits no worse)
+    printed: bool = False
 
 
 @dataclass(frozen=True)
@@ -508,9 +512,9 @@ class Tracker:
         stage = job.stage
         P = twins_of(job.T, job.turns)
         # the sparse polish and score (nothing rendered), not the dense ones
-        moved = np.nonzero(~job.exact)[0] + 1
+        moved = np.arange(1, len(P)) if job.printed else np.nonzero(~job.exact)[0] + 1
         if len(moved):
-            P[moved] = stage.polish(job.obs, P[moved], kind="sparse", colour=False, quick=True)
+            P[moved] = stage.polish(job.obs, P[moved], kind="sparse", colour=job.printed, quick=True)
         sc = stage.score(job.obs, P, dense=False)
         app = np.array([a.score for a in appearance(stage.model, job.obs.rgb, job.obs.K, P, stage.renderer, cfg=tw)])
         self.stats.twin_checks += 1
@@ -702,6 +706,13 @@ class Tracker:
             if self._worker is not None:
                 self._worker.submit(self._job(obs, frame))
             return self.T, conf
+        T = self._reacquired_twin(obs, frame, T, stages)
+        if T is None:
+            self.stats.rejected_recoveries += 1
+            self._seed = None
+            if self._worker is not None:
+                self._worker.submit(self._job(obs, frame))
+            return self.T, conf
         self.stats.recoveries += 1
         self._low = 0
         self._set_state(TrackState.TRACKING, f"frame {frame.index}: re-acquired (confidence {conf:.2f}{why}) "
@@ -711,6 +722,35 @@ class Tracker:
         self.T_prev = None
         self._new_generation()
         return T, conf
+
+    def _reacquired_twin(self, obs: Observation, frame, T: np.ndarray, stages) -> np.ndarray | None:
+        """T, a pose that cleared the re-acquisition bar, checked against its symmetric twins on this frame (each
+        polished with the print): the twin where the twin check finds one clearly better, None (not yet) where a
+        twin scores clearly higher on the sparse score, which judges the frames after it, without winning the
+        check. A search over many rotations finds a can upside down as readily as upright: one cleared the dense
+        bar at 0.92 while the sparse score gave it 0.34 and its flips up to 0.64 (upright, at the next loss: 0.98
+        against at most 0.87)."""
+        if not self.cfg.twin_every:
+            return T
+        if self._twin_turns is None:
+            self._twin_turns = twin_candidates(self.model)
+        if not self._twin_turns[0]:
+            return T
+        t = time.perf_counter()
+        v = self._twin_verdict(TwinJob(self._generation, obs, frame.index, T.copy(), self.stage, *self._twin_turns,
+                                       printed=True))
+        stages["twins"] = stages.get("twins", 0.0) + (time.perf_counter() - t) * 1e3
+        if v.best:
+            self.stats.twin_switches += 1
+            log.info("frame %d: the re-acquired pose's symmetric twin is clearly better (score %.2f -> %.2f, "
+                     "appearance %.2f -> %.2f): taken", frame.index, v.scores[0], v.scores[v.best], v.app[0],
+                     v.app[v.best])
+            return v.P[v.best]
+        if float(v.scores[1:].max()) > float(v.scores[0]) + self.cfg.reacquire_twin_margin:
+            log.info("frame %d: recovery pose rejected: a symmetric twin scores %.2f, the pose %.2f", frame.index,
+                     float(v.scores[1:].max()), v.scores[0])
+            return None
+        return T
 
     def _search(self, job: Job, stop, hint_mask=None, newer=None) -> Result | None:
         """One recovery search on one frame (what the worker runs): hypotheses from where the object can

@@ -623,3 +623,25 @@ def test_the_velocity_centre_after_a_loss_is_where_a_spinning_object_went():
     # within a quarter of the 0.1 m diameter (the velocity is one frame's step per second: second order in the spin)
     assert np.linalg.norm(centres[1] - went) < 0.025
 
+
+
+def test_a_reacquired_pose_upside_down_is_turned_back_by_its_symmetric_twins(box_sequence):
+    # the rounded shape fits its flips alike; its print does not: a search can find a flip, which clears a dense
+    # bar on depth, so re-acquisition checks the found pose against its twins before it tracks it
+    from tracker.core.geometry import rotation_error_deg
+    from tracker.core.types import Observation
+    name, model = _model(box_sequence)
+    with open_source(f"replay:{box_sequence}:5:6") as src:
+        f = next(iter(src))
+    gt = f.gt[name]
+    obs = Observation.of(f.rgb, f.depth, f.intrinsics.K)
+    tr = Tracker(model, None, TrackerConfig(use_refiner=False, recovery="inline"))
+    turns, exact = tr._twin_turns
+    flips = [t for t, e in zip(turns, exact) if e and rotation_error_deg(t[:3, :3], np.eye(3)) > 170]
+    assert flips
+    kept = tr._reacquired_twin(obs, f, gt.copy(), {})
+    assert kept is not None and rotation_error_deg(kept[:3, :3], gt[:3, :3]) < 5.0
+    for turn in flips:
+        T = tr._reacquired_twin(obs, f, gt @ turn, {})
+        assert T is None or rotation_error_deg(T[:3, :3], gt[:3, :3]) < 10.0
+    assert tr.stats.twin_switches >= 1

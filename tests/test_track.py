@@ -602,3 +602,46 @@ def test_reacquisition_of_a_half_hidden_object_excuses_the_hand_but_not_a_pose_b
     edge = Observation.of(np.ascontiguousarray(sc.rgb[:, u:]), np.ascontiguousarray(sc.depth[:, u:]), K)
     conf, ok = clears(edge, sc.T_gt)
     assert conf > tr.cfg.reacquire_conf and not ok
+
+
+def test_the_velocity_centre_after_a_loss_is_where_a_spinning_object_went():
+    # the tracker's velocity moves a pose by a rotation about the camera's origin and a translation: for an object
+    # 0.6 m away spinning about itself, the translation alone points ~1 m/s the wrong way
+    from tracker.core.geometry import make_T, rotvec_to_mat
+    from tracker.core.types import Observation
+    from tracker.track.recovery import Job, hypothesis_centres
+    from tracker.track.tracker import _velocity
+    dt, lost_s = 1 / 30, 0.5
+    T0 = make_T(np.eye(3), [0.05, 0.0, 0.6])
+    T1 = make_T(rotvec_to_mat([0.0, 2.0 * dt, 0.0]), [0.05 + 0.1 * dt, 0.0, 0.6])   # 2 rad/s, 0.1 m/s along x
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    obs = Observation(np.zeros((480, 640, 3), np.uint8), np.zeros((480, 640), np.float32), K)
+    job = Job(1, obs, 0, 1, T1, _velocity(T0, T1, dt), lost_s, 1)
+    centres = hypothesis_centres(job, 0.1, 0.05, None, wide=False)
+    assert len(centres) == 2
+    went = T1[:3, 3] + np.array([0.1 * lost_s, 0.0, 0.0])
+    # within a quarter of the 0.1 m diameter (the velocity is one frame's step per second: second order in the spin)
+    assert np.linalg.norm(centres[1] - went) < 0.025
+
+
+
+def test_a_reacquired_pose_upside_down_is_turned_back_by_its_symmetric_twins(box_sequence):
+    # the rounded shape fits its flips alike; its print does not: a search can find a flip, which clears a dense
+    # bar on depth, so re-acquisition checks the found pose against its twins before it tracks it
+    from tracker.core.geometry import rotation_error_deg
+    from tracker.core.types import Observation
+    name, model = _model(box_sequence)
+    with open_source(f"replay:{box_sequence}:5:6") as src:
+        f = next(iter(src))
+    gt = f.gt[name]
+    obs = Observation.of(f.rgb, f.depth, f.intrinsics.K)
+    tr = Tracker(model, None, TrackerConfig(use_refiner=False, recovery="inline"))
+    turns, exact = tr._twin_turns
+    flips = [t for t, e in zip(turns, exact) if e and rotation_error_deg(t[:3, :3], np.eye(3)) > 170]
+    assert flips
+    kept = tr._reacquired_twin(obs, f, gt.copy(), {})
+    assert kept is not None and rotation_error_deg(kept[:3, :3], gt[:3, :3]) < 5.0
+    for turn in flips:
+        T = tr._reacquired_twin(obs, f, gt @ turn, {})
+        assert T is None or rotation_error_deg(T[:3, :3], gt[:3, :3]) < 10.0
+    assert tr.stats.twin_switches >= 1

@@ -210,3 +210,22 @@ def test_polish_holds_a_face_on_the_noisy_sensor(box_scene, renderer):
         T = polished(stage, obs, sc.T_gt[None], **kw)[0]
         assert np.linalg.norm(T[:3, 3] - sc.T_gt[:3, 3]) < 0.004, kw
         assert rotation_error_deg(T[:3, :3], sc.T_gt[:3, :3]) < 3, kw
+
+
+@pytest.mark.parametrize("seed", [2, 4])
+def test_appearance_leaves_out_an_occluding_hand_the_depth_shows(seed):
+    """A hand over ~40% of a printed box: compared with it, the true pose's appearance falls toward its flips';
+    with the frame's depth, the hand's pixels (in front of the render) are left out and the print decides."""
+    from tracker.bench._scenes import make_scene
+    from tracker.model.meshes import textured_ycb
+    from tracker.stage.render import Renderer
+    from tracker.stage.twins import appearance, box_turns
+    renderer = Renderer()
+    mesh = textured_ycb("003_cracker_box", seed=7)
+    model = ObjectModel("box", mesh)
+    sc = make_scene(mesh, np.random.default_rng(seed), renderer, occlusion=(0.35, 0.45))
+    P = np.stack([sc.T_gt] + [sc.T_gt @ f for f in box_turns(mesh)])
+    plain = [a.score for a in appearance(model, sc.rgb, sc.K, P, renderer)]
+    seen = [a.score for a in appearance(model, sc.rgb, sc.K, P, renderer, depth=sc.depth, tau=0.01)]
+    assert seen[0] > plain[0] + 0.1
+    assert seen[0] > max(seen[1:]) + 0.2

@@ -133,7 +133,10 @@ def test_refiner_retry_pulls_in_a_coarse_prediction(box_sequence, recovery):
     from tracker.bench._scenes import perturb
     from tracker.eval.metrics import add
     name, model = _model(box_sequence)
-    cfg = TrackerConfig(use_refiner=True, retry_conf=1.01, twin_every=0, recovery=recovery)
+    # this shape is a body of revolution and the prediction is 20 deg off about every axis: by default the stage
+    # drops the refiner's turn about the axis (tracker.refiner_spin), which leaves 0.046 d; the retry itself is
+    # what is tested here
+    cfg = TrackerConfig(use_refiner=True, retry_conf=1.01, twin_every=0, recovery=recovery, refiner_spin=True)
     with open_source(f"replay:{box_sequence}:0:2") as src:
         f0, f1 = list(src)
     rng = np.random.default_rng(5)
@@ -625,9 +628,10 @@ def test_the_velocity_centre_after_a_loss_is_where_a_spinning_object_went():
 
 
 
-def test_a_reacquired_pose_upside_down_is_turned_back_by_its_symmetric_twins(box_sequence):
+def test_a_reacquired_pose_upside_down_is_refused_for_its_symmetric_twins(box_sequence):
     # the rounded shape fits its flips alike; its print does not: a search can find a flip, which clears a dense
-    # bar on depth, so re-acquisition checks the found pose against its twins before it tracks it
+    # bar on depth, so re-acquisition checks the found pose against its twins before it tracks it (and refuses
+    # it rather than take the twin, which has not been through the bar)
     from tracker.core.geometry import rotation_error_deg
     from tracker.core.types import Observation
     name, model = _model(box_sequence)
@@ -642,6 +646,49 @@ def test_a_reacquired_pose_upside_down_is_turned_back_by_its_symmetric_twins(box
     kept = tr._reacquired_twin(obs, f, gt.copy(), {})
     assert kept is not None and rotation_error_deg(kept[:3, :3], gt[:3, :3]) < 5.0
     for turn in flips:
-        T = tr._reacquired_twin(obs, f, gt @ turn, {})
-        assert T is None or rotation_error_deg(T[:3, :3], gt[:3, :3]) < 10.0
-    assert tr.stats.twin_switches >= 1
+        assert tr._reacquired_twin(obs, f, gt @ turn, {}) is None
+
+
+def test_a_twin_is_switched_to_only_when_it_is_well_supported_itself(box_sequence):
+    # a flipped pose's true twin wins the check; a twin that scores below twin_min_conf (as under a hand, where
+    # both score low and a few pixels of print decide nothing) is not switched to
+    from tracker.core.geometry import rotation_error_deg
+    from tracker.core.types import Observation
+    from tracker.track.tracker import TwinJob
+    name, model = _model(box_sequence)
+    with open_source(f"replay:{box_sequence}:5:6") as src:
+        f = next(iter(src))
+    gt = f.gt[name]
+    obs = Observation.of(f.rgb, f.depth, f.intrinsics.K)
+    verdicts = []
+    for floor in (TrackerConfig().twin_min_conf, 1.01):
+        tr = Tracker(model, None, TrackerConfig(use_refiner=False, recovery="inline", twin_min_conf=floor))
+        turns, exact = tr._twin_turns
+        flip = next(t for t, e in zip(turns, exact) if e and rotation_error_deg(t[:3, :3], np.eye(3)) > 170)
+        v = tr._twin_verdict(TwinJob(0, obs, f.index, gt @ flip, tr.stage, turns, exact))
+        verdicts.append(v)
+    won, floored = verdicts
+    assert won.best and rotation_error_deg(won.P[won.best][:3, :3], gt[:3, :3]) < 5.0
+    assert won.scores[won.best] >= TrackerConfig().twin_min_conf
+    assert floored.best == 0
+
+
+def test_the_refiners_turn_about_an_axis_of_revolution_is_taken_out():
+    # the shape of a can does not show a turn about its axis: the stage keeps the swing the refiner found and
+    # drops its twist, with the axis line where the refiner put it; a box has no such axis
+    import trimesh
+    from tracker.core.geometry import make_T, rotation_error_deg, rotvec_to_mat
+    from tracker.stage.twins import revolution_axis, without_spin
+    can = trimesh.creation.cylinder(radius=0.033, height=0.1, sections=64)
+    a, c = revolution_axis(can)
+    assert abs(abs(a[2]) - 1.0) < 1e-6
+    assert revolution_axis(trimesh.creation.box([0.05, 0.08, 0.12])) is None
+    A = make_T(rotvec_to_mat([0.3, 0.2, 0.1]), [0.1, 0.0, 0.6])
+    swing = make_T(rotvec_to_mat([np.radians(5), 0.0, 0.0]), [0.0, 0.0, 0.0])
+    Rt = rotvec_to_mat(a * np.radians(40))
+    B = A @ swing @ make_T(Rt, c - Rt @ c)
+    B[:3, 3] += [0.004, -0.002, 0.003]
+    out = without_spin(A, B, (a, c))
+    assert rotation_error_deg(out[:3, :3], (A @ swing)[:3, :3]) < 1e-3
+    assert np.allclose(out[:3, :3] @ c + out[:3, 3], B[:3, :3] @ c + B[:3, 3])
+    assert np.allclose(without_spin(A, A, (a, c)), A)

@@ -19,6 +19,7 @@ from tracker.stage.score import ScoreConfig, score_poses
 from tracker.stage.sparse import (SparseConfig, ViewSphere, sparse_polish, sparse_polish_many, sparse_score,
                                    view_sphere)
 from tracker.stage.threads import LOOP_GATE
+from tracker.stage.twins import revolution_axis, without_spin
 from tracker.core.types import Observation
 
 # a quick (triage) polish: many hypotheses a few degrees off each need only a few steps to rank alike
@@ -35,6 +36,10 @@ class StageConfig:
     use_colour: bool = True        # texture terms inside the polish
     icp_iterations: int = IcpConfig.iterations
     point_weight: float = 0.0      # dense polish: point-to-point share (holds a face from sliding along itself)
+    # whether the refiner may turn a body of revolution about its axis: the shape does not show that turn, and
+    # the refiner's guess of it is noise that the score cannot catch (a can spun 40 deg after a re-acquisition);
+    # off, that turn is left to the polish's print term
+    refiner_spin: bool = True
 
     def __post_init__(self):
         if self.polish not in ("sparse", "dense"):
@@ -48,6 +53,7 @@ class StageResult:
     ms: dict = field(default_factory=dict)  # per step: refine, refiner_*, icp, score, score_dense
 
 
+_UNSET = object()
 SPARSE_FEW_POINTS = 40   # of the closest view's ~240 points in the image: the sparse score is re-checked densely
 
 
@@ -87,6 +93,7 @@ class Stage:
         self.sparse_cfg = sparse_cfg
         self._views = views
         self.counts = {"dense": 0} if counts is None else counts   # poses scored densely (shared by copies)
+        self._axis = _UNSET
 
     @property
     def views(self) -> ViewSphere:
@@ -94,6 +101,13 @@ class Stage:
         if self._views is None:
             self._views = view_sphere(self.model, self.sparse_cfg, self.renderer)
         return self._views
+
+    @property
+    def axis(self):
+        """The model's axis of revolution (object frame: unit axis, a point on it), or None; found on first use."""
+        if self._axis is _UNSET:
+            self._axis = revolution_axis(self.model.mesh)
+        return self._axis
 
     def with_model(self, model, views: ViewSphere | None = None) -> "Stage":
         """The same stage (config, refiner, renderer) for another model, e.g. a rescaled or grown one."""
@@ -122,7 +136,10 @@ class Stage:
         LOOP_GATE.give_way()
         t = time.perf_counter()
         before = dict(self.refiner.timings)
+        T_in = T
         T = self.refiner.refine(self.model, obs.rgb, obs.depth, obs.K, T, iterations=iters)
+        if not self.cfg.refiner_spin and (axis := self.axis) is not None:
+            T = without_spin(T_in, T, axis)
         for k, v in self.refiner.timings.items():
             ms[f"refiner_{k}"] = ms.get(f"refiner_{k}", 0.0) + (v - before[k]) * 1e3
         _add(ms, "refine", t)

@@ -37,6 +37,7 @@ class TwinConfig:
     square_tol: float = 0.15      # a cross-section this close to square also gets its 90 deg turns
     appearance_weight: float = 0.3  # share of the fine appearance term in choosing among twins
     local_sigma: float = 4.0      # local normalisation window (crop pixels at S = 96)
+    max_occluded: float = 0.5     # with a frame's depth: more of the silhouette behind an occluder cannot decide
 
 
 @dataclass(frozen=True)
@@ -111,6 +112,40 @@ def twin_transforms(mesh: trimesh.Trimesh, cfg: TwinConfig = TwinConfig()) -> tu
             out.append(S)
             ex.append(e)
     return out, np.array(ex, bool)
+
+
+def revolution_axis(mesh: trimesh.Trimesh, cfg: TwinConfig = TwinConfig()) -> tuple[np.ndarray, np.ndarray] | None:
+    """(unit axis, a point on it), object frame, of a body of revolution (the shape maps onto itself turned
+    45 deg about a principal axis, as `twin_transforms` tests); None for any other shape."""
+    from scipy.spatial import cKDTree
+    R_b, c, ext = principal_frame(mesh)
+    dense = np.asarray(trimesh.sample.sample_surface(mesh, 20000, seed=0)[0])
+    tree = cKDTree(dense)
+    tol = cfg.sym_tol * float(np.linalg.norm(ext))
+    for k in range(3):
+        R = rotvec_to_mat(R_b[:, k] * np.pi / 4)
+        if _self_match(dense[:800], tree, make_T(R, c - R @ c), tol):
+            return R_b[:, k].copy(), np.asarray(c, float)
+    return None
+
+
+def without_spin(T_from: np.ndarray, T_to: np.ndarray, axis: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """T_to with the turn about the object's axis of revolution since T_from taken out (swing-twist: the
+    swing is kept, the twist dropped), the axis line staying where T_to put it. For N x 4 x 4 or 4 x 4."""
+    from scipy.spatial.transform import Rotation
+    a, c = axis
+    A, B = np.asarray(T_from, float).reshape(-1, 4, 4), np.asarray(T_to, float).reshape(-1, 4, 4)
+    out = B.copy()
+    for i in range(len(B)):
+        D = A[i, :3, :3].T @ B[i, :3, :3]            # object-frame turn from T_from to T_to
+        x, y, z, w = Rotation.from_matrix(D).as_quat()
+        v = np.dot([x, y, z], a) * a                  # the twist: the quaternion's part about the axis
+        n = np.linalg.norm([w, *v])
+        twist = Rotation.from_quat([*v, w] / n if n > 1e-9 else [0, 0, 0, 1]).as_matrix()
+        R = A[i, :3, :3] @ D @ twist.T                # T_from's rotation times the swing alone
+        out[i, :3, :3] = R
+        out[i, :3, 3] = B[i, :3, :3] @ c + B[i, :3, 3] - R @ c
+    return out.reshape(np.shape(T_to))
 
 
 def box_turns(mesh: trimesh.Trimesh) -> list[np.ndarray]:
@@ -189,9 +224,12 @@ def appearance_crop(ren_rgb: np.ndarray, ren_mask: np.ndarray, obs_rgb: np.ndarr
 
 
 def appearance(model, rgb: np.ndarray, K: np.ndarray, T: np.ndarray, renderer, obs_mask: np.ndarray | None = None,
-               cfg: TwinConfig = TwinConfig()) -> list[Appearance]:
+               cfg: TwinConfig = TwinConfig(), depth: np.ndarray | None = None, tau: float = 0.0) -> list[Appearance]:
     """Appearance agreement of the model rendered at each pose (N x 4 x 4) with the frame's image.
-    obs_mask (H x W bool, optional): the object's mask in the frame; pixels outside it are not compared."""
+    obs_mask (H x W bool, optional): the object's mask in the frame; pixels outside it are not compared.
+    depth (optional, with tau): the frame's depth; pixels where it lies tau or more in front of the render (a
+    hand, a gripper) are not compared, and a pose with more than max_occluded of its silhouette behind
+    such an occluder gets no appearance at all (texture 0: it cannot decide)."""
     S = cfg.S
     T, win, ren = render_crops(renderer, model, rgb, K, T, S, cfg.crop_scale)
     out = []
@@ -199,6 +237,14 @@ def appearance(model, rgb: np.ndarray, K: np.ndarray, T: np.ndarray, renderer, o
     for i in range(len(T)):
         o = crop_image(rgb, win[i], S, cv2.INTER_AREA if win[i][2] > S else cv2.INTER_LINEAR)
         om = None if m8 is None else crop_image(m8, win[i], S) > 0
+        if depth is not None:
+            od = crop_image(depth, win[i], S)
+            front = ren.mask[i] & (od > 0) & (od <= ren.depth[i] - tau)
+            n = int(ren.mask[i].sum())
+            if n == 0 or front.sum() > cfg.max_occluded * n:
+                out.append(Appearance(0.0, 0.0, n))
+                continue
+            om = ~front if om is None else om & ~front
         out.append(appearance_crop(ren.rgb[i], ren.mask[i], o, om, cfg))
     return out
 

@@ -124,6 +124,8 @@ class TrackerConfig:
     twin_every: int = 30           # frames between checks of the pose's symmetric twins (0: never)
     twin_drop: float = 0.85        # ...and a check when the confidence falls below this x its running level
     twin_min_gap: int = 5          # frames between two checks at least
+    twin_min_conf: float = 0.5     # a twin is switched to only when it scores at least this
+    refiner_spin: bool = False     # the refiner may turn a body of revolution about its axis (StageConfig)
     seed: int = 0
     polish: str = "sparse"         # "sparse" (view-sphere points) | "dense" (rendered crops, ICP)
     score: str = "sparse"          # "sparse" (dense only near a threshold) | "dense"
@@ -150,7 +152,8 @@ class TrackerConfig:
     def stage(self) -> StageConfig:
         """The stage this tracker runs (refiner on/off, polish kind, colour) from its YAML keys."""
         return StageConfig(use_refiner=self.use_refiner, refine_iters=self.refine_iters, use_polish=self.use_icp,
-                           polish=self.polish, use_colour=self.use_colour, icp_iterations=self.icp_iterations)
+                           polish=self.polish, use_colour=self.use_colour, icp_iterations=self.icp_iterations,
+                           refiner_spin=self.refiner_spin)
 
 
 @dataclass
@@ -516,10 +519,15 @@ class Tracker:
         if len(moved):
             P[moved] = stage.polish(job.obs, P[moved], kind="sparse", colour=job.printed, quick=True)
         sc = stage.score(job.obs, P, dense=False)
-        app = np.array([a.score for a in appearance(stage.model, job.obs.rgb, job.obs.K, P, stage.renderer, cfg=tw)])
+        # a hand over the print would decide for the twin whose texture happens to match the hand
+        app = np.array([a.score for a in appearance(stage.model, job.obs.rgb, job.obs.K, P, stage.renderer, cfg=tw,
+                                                    depth=job.obs.depth,
+                                                    tau=stage.sparse_cfg.tau(stage.model.diameter))])
         self.stats.twin_checks += 1
         b = int(np.argmax(sc + tw.appearance_weight * np.clip(app, 0, 1)))
-        clear = b != 0 and sc[b] >= sc[0] + 0.05 and app[b] >= app[0] + tw.decide_margin
+        # the twin must also be well supported itself: under a hand both poses score low, and a few pixels of
+        # print decide nothing (a box held in a hand flipped at 0.34 -> 0.40, appearance -0.22 -> 0.03)
+        clear = b != 0 and sc[b] >= max(sc[0] + 0.05, self.cfg.twin_min_conf) and app[b] >= app[0] + tw.decide_margin
         return TwinCheck(job.generation, job.index, job, b if clear else 0, P, sc, app,
                            (time.perf_counter() - t) * 1e3)
 
@@ -725,11 +733,11 @@ class Tracker:
 
     def _reacquired_twin(self, obs: Observation, frame, T: np.ndarray, stages) -> np.ndarray | None:
         """T, a pose that cleared the re-acquisition bar, checked against its symmetric twins on this frame (each
-        polished with the print): the twin where the twin check finds one clearly better, None (not yet) where a
-        twin scores clearly higher on the sparse score, which judges the frames after it, without winning the
-        check. A search over many rotations finds a can upside down as readily as upright: one cleared the dense
-        bar at 0.92 while the sparse score gave it 0.34 and its flips up to 0.64 (upright, at the next loss: 0.98
-        against at most 0.87)."""
+        polished with the print): None (not yet: the search goes on) where a twin is clearly better or scores
+        clearly higher on the sparse score, which judges the frames after it. A search over many rotations finds
+        a can upside down as readily as upright: one cleared the dense bar at 0.92 while the sparse score gave it
+        0.34 and its flips up to 0.64. A better twin is not taken in its place: it has not been through the bar
+        (a can's twin taken so, score 0.35 -> 0.64, was 0.14 d off)."""
         if not self.cfg.twin_every:
             return T
         if self._twin_turns is None:
@@ -740,15 +748,11 @@ class Tracker:
         v = self._twin_verdict(TwinJob(self._generation, obs, frame.index, T.copy(), self.stage, *self._twin_turns,
                                        printed=True))
         stages["twins"] = stages.get("twins", 0.0) + (time.perf_counter() - t) * 1e3
-        if v.best:
-            self.stats.twin_switches += 1
-            log.info("frame %d: the re-acquired pose's symmetric twin is clearly better (score %.2f -> %.2f, "
-                     "appearance %.2f -> %.2f): taken", frame.index, v.scores[0], v.scores[v.best], v.app[0],
-                     v.app[v.best])
-            return v.P[v.best]
-        if float(v.scores[1:].max()) > float(v.scores[0]) + self.cfg.reacquire_twin_margin:
-            log.info("frame %d: recovery pose rejected: a symmetric twin scores %.2f, the pose %.2f", frame.index,
-                     float(v.scores[1:].max()), v.scores[0])
+        rival = int(np.argmax(v.scores[1:])) + 1
+        if v.best or float(v.scores[rival]) > float(v.scores[0]) + self.cfg.reacquire_twin_margin:
+            b = v.best or rival
+            log.info("frame %d: recovery pose rejected: its symmetric twin scores %.2f (appearance %.2f), the pose "
+                     "%.2f (%.2f)", frame.index, v.scores[b], v.app[b], v.scores[0], v.app[0])
             return None
         return T
 

@@ -643,10 +643,10 @@ def test_a_reacquired_pose_upside_down_is_refused_for_its_symmetric_twins(box_se
     turns, exact = tr._twin_turns
     flips = [t for t, e in zip(turns, exact) if e and rotation_error_deg(t[:3, :3], np.eye(3)) > 170]
     assert flips
-    kept = tr._reacquired_twin(obs, f, gt.copy(), {})
+    kept = tr._reacquired_twin(obs, f.index, gt.copy(), {})
     assert kept is not None and rotation_error_deg(kept[:3, :3], gt[:3, :3]) < 5.0
     for turn in flips:
-        assert tr._reacquired_twin(obs, f, gt @ turn, {}) is None
+        assert tr._reacquired_twin(obs, f.index, gt @ turn, {}) is None
 
 
 def test_a_twin_is_switched_to_only_when_it_is_well_supported_itself(box_sequence):
@@ -692,3 +692,12 @@ def test_the_refiners_turn_about_an_axis_of_revolution_is_taken_out():
     assert rotation_error_deg(out[:3, :3], (A @ swing)[:3, :3]) < 1e-3
     assert np.allclose(out[:3, :3] @ c + out[:3, 3], B[:3, :3] @ c + B[:3, 3])
     assert np.allclose(without_spin(A, A, (a, c)), A)
+
+
+def test_the_axis_of_revolution_is_found_when_the_tracker_is_made(box_sequence):
+    # found lazily on the loop, it stalled the first refined frame by ~140 ms
+    from tracker.stage.stage import _UNSET
+    name, model = _model(box_sequence)
+    tr = Tracker(model, None, TrackerConfig(use_refiner=False, recovery="inline"))
+    assert tr.stage._axis is not _UNSET
+    assert tr.stage.with_model(model, tr.views, tr.stage.axis)._axis is tr.stage.axis

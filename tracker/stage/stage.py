@@ -22,6 +22,8 @@ from tracker.stage.threads import LOOP_GATE
 from tracker.stage.twins import revolution_axis, without_spin
 from tracker.core.types import Observation
 
+_UNSET = object()   # Stage._axis not looked for yet
+
 # a quick (triage) polish: many hypotheses a few degrees off each need only a few steps to rank alike
 QUICK_ICP = IcpConfig(iterations=5, max_points=300, S=48)
 QUICK_SPARSE_ITERATIONS = 3
@@ -53,7 +55,6 @@ class StageResult:
     ms: dict = field(default_factory=dict)  # per step: refine, refiner_*, icp, score, score_dense
 
 
-_UNSET = object()
 SPARSE_FEW_POINTS = 40   # of the closest view's ~240 points in the image: the sparse score is re-checked densely
 
 
@@ -109,9 +110,12 @@ class Stage:
             self._axis = revolution_axis(self.model.mesh)
         return self._axis
 
-    def with_model(self, model, views: ViewSphere | None = None) -> "Stage":
-        """The same stage (config, refiner, renderer) for another model, e.g. a rescaled or grown one."""
-        return Stage(model, self.cfg, self.refiner, self.renderer, views, self.sparse_cfg, self.counts)
+    def with_model(self, model, views: ViewSphere | None = None, axis=_UNSET) -> "Stage":
+        """The same stage (config, refiner, renderer) for another model, e.g. a rescaled or grown one; views and
+        axis (the model's axis of revolution or None), when given, were made for that model ahead."""
+        stage = Stage(model, self.cfg, self.refiner, self.renderer, views, self.sparse_cfg, self.counts)
+        stage._axis = axis
+        return stage
 
     # ------------------------------------------------------------------ the verb
     def run(self, obs: Observation, poses: np.ndarray, refine_iters: int | None = None, quick: bool = False, score: str | None = "dense", near: tuple[float, ...] = (),

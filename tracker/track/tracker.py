@@ -38,6 +38,7 @@ from tracker.stage.score import ScoreConfig, score_poses
 from tracker.stage.sparse import SparseConfig, contour_agreement, view_sphere
 from tracker.stage.stage import Stage, StageConfig, StageResult
 from tracker.stage.threads import LOOP_GATE
+from tracker.stage.twins import revolution_axis
 from tracker.core.types import Observation, PoseEstimate, TrackState
 
 log = logging.getLogger(__name__)
@@ -288,6 +289,8 @@ class Tracker:
         self.stats = TrackerStats()
         self._rng = np.random.default_rng(cfg.seed)
         self.stage.views   # built once per mesh (~1 s), here rather than on the first frame
+        if not cfg.refiner_spin:
+            self.stage.axis   # ~0.1 s (it stalled a frame by 140 ms when found on the loop)
         self._twin_turns = twin_candidates(model) if cfg.twin_every else None   # ~0.1 s, not on the loop
         self._twin_ref: float | None = None     # running level of the confidence, for the twin check
         self._twin_last = -cfg.twin_min_gap     # frame of the last twin check
@@ -714,13 +717,6 @@ class Tracker:
             if self._worker is not None:
                 self._worker.submit(self._job(obs, frame))
             return self.T, conf
-        T = self._reacquired_twin(obs, frame, T, stages)
-        if T is None:
-            self.stats.rejected_recoveries += 1
-            self._seed = None
-            if self._worker is not None:
-                self._worker.submit(self._job(obs, frame))
-            return self.T, conf
         self.stats.recoveries += 1
         self._low = 0
         self._set_state(TrackState.TRACKING, f"frame {frame.index}: re-acquired (confidence {conf:.2f}{why}) "
@@ -731,7 +727,7 @@ class Tracker:
         self._new_generation()
         return T, conf
 
-    def _reacquired_twin(self, obs: Observation, frame, T: np.ndarray, stages) -> np.ndarray | None:
+    def _reacquired_twin(self, obs: Observation, index: int, T: np.ndarray, stages) -> np.ndarray | None:
         """T, a pose that cleared the re-acquisition bar, checked against its symmetric twins on this frame (each
         polished with the print): None (not yet: the search goes on) where a twin is clearly better or scores
         clearly higher on the sparse score, which judges the frames after it. A search over many rotations finds
@@ -745,14 +741,14 @@ class Tracker:
         if not self._twin_turns[0]:
             return T
         t = time.perf_counter()
-        v = self._twin_verdict(TwinJob(self._generation, obs, frame.index, T.copy(), self.stage, *self._twin_turns,
+        v = self._twin_verdict(TwinJob(self._generation, obs, index, T.copy(), self.stage, *self._twin_turns,
                                        printed=True))
         stages["twins"] = stages.get("twins", 0.0) + (time.perf_counter() - t) * 1e3
         rival = int(np.argmax(v.scores[1:])) + 1
         if v.best or float(v.scores[rival]) > float(v.scores[0]) + self.cfg.reacquire_twin_margin:
             b = v.best or rival
             log.info("frame %d: recovery pose rejected: its symmetric twin scores %.2f (appearance %.2f), the pose "
-                     "%.2f (%.2f)", frame.index, v.scores[b], v.app[b], v.scores[0], v.app[0])
+                     "%.2f (%.2f)", index, v.scores[b], v.app[b], v.scores[0], v.app[0])
             return None
         return T
 
@@ -856,6 +852,11 @@ class Tracker:
             k = int(np.argmax(np.where(ok, sc + 1.0, sc)))
             cleared = bool(ok[k])
         T, conf = top[k], float(sc[k])
+        # a pose that clears is checked against its symmetric twins here, off the frame loop (~10-20 ms)
+        if cleared and self._reacquired_twin(obs, job.index, T, st) is None:
+            self.stats.rejected_recoveries += 1
+            cleared = False
+            conf = min(conf, 0.99 * cfg.seed_conf)   # nor may it seed the next searches, which would follow it
         st["found"] = (time.perf_counter() - t0) * 1e3
         if cleared and newer is not None:
             # catch up: the search took frames; follow the pose over the newest frame handed over since,
@@ -1010,17 +1011,17 @@ class Tracker:
         ready = self.fusion.poll()
         if ready is None:
             return
-        model, (views, twins) = ready
-        self.stage = self.stage.with_model(model, views)
+        model, (views, twins, axis) = ready
+        self.stage = self.stage.with_model(model, views, axis)
         self._appearance = Appearance.from_rgb(self.views.rgb)
         self._twin_turns = twins
         self.stats.model_updates += 1
 
     @staticmethod
     def prepare_model(model: ObjectModel, renderer: Renderer):
-        """What a tracker builds per mesh (the sparse view sphere, the twins), for the fusion worker to make
-        ahead: (views, twins)."""
-        return view_sphere(model, SparseConfig(), renderer), twin_candidates(model)
+        """What a tracker builds per mesh (the sparse view sphere, the twins, the axis of revolution), for the
+        fusion worker to make ahead: (views, twins, axis)."""
+        return view_sphere(model, SparseConfig(), renderer), twin_candidates(model), revolution_axis(model.mesh)
 
     # ---------------------------------------------------------------- bookkeeping
     def _set_state(self, state: TrackState, why: str) -> None:

@@ -717,6 +717,14 @@ class Tracker:
             if self._worker is not None:
                 self._worker.submit(self._job(obs, frame))
             return self.T, conf
+        # on this frame, after its polish (~10-20 ms): on the search's frame, before it, it refused the demo's
+        # right pose at frame 113 (sparse 0.61 against a twin's 0.68) and re-acquired 8 frames later
+        if self._reacquired_twin(obs, frame.index, T, stages) is None:
+            self.stats.rejected_recoveries += 1
+            self._seed = None
+            if self._worker is not None:
+                self._worker.submit(self._job(obs, frame))
+            return self.T, conf
         self.stats.recoveries += 1
         self._low = 0
         self._set_state(TrackState.TRACKING, f"frame {frame.index}: re-acquired (confidence {conf:.2f}{why}) "
@@ -852,11 +860,6 @@ class Tracker:
             k = int(np.argmax(np.where(ok, sc + 1.0, sc)))
             cleared = bool(ok[k])
         T, conf = top[k], float(sc[k])
-        # a pose that clears is checked against its symmetric twins here, off the frame loop (~10-20 ms)
-        if cleared and self._reacquired_twin(obs, job.index, T, st) is None:
-            self.stats.rejected_recoveries += 1
-            cleared = False
-            conf = min(conf, 0.99 * cfg.seed_conf)   # nor may it seed the next searches, which would follow it
         st["found"] = (time.perf_counter() - t0) * 1e3
         if cleared and newer is not None:
             # catch up: the search took frames; follow the pose over the newest frame handed over since,

@@ -628,17 +628,21 @@ def test_the_velocity_centre_after_a_loss_is_where_a_spinning_object_went():
 
 
 
+def _frame_five(rec):
+    """(name, model, frame 5, its true pose, its Observation) of a recording."""
+    from tracker.core.types import Observation
+    name, model = _model(rec)
+    with open_source(f"replay:{rec}:5:6") as src:
+        f = next(iter(src))
+    return name, model, f, f.gt[name], Observation.of(f.rgb, f.depth, f.intrinsics.K)
+
+
 def test_a_reacquired_pose_upside_down_is_refused_for_its_symmetric_twins(box_sequence):
     # the rounded shape fits its flips alike; its print does not: a search can find a flip, which clears a dense
     # bar on depth, so re-acquisition checks the found pose against its twins before it tracks it (and refuses
     # it rather than take the twin, which has not been through the bar)
     from tracker.core.geometry import rotation_error_deg
-    from tracker.core.types import Observation
-    name, model = _model(box_sequence)
-    with open_source(f"replay:{box_sequence}:5:6") as src:
-        f = next(iter(src))
-    gt = f.gt[name]
-    obs = Observation.of(f.rgb, f.depth, f.intrinsics.K)
+    name, model, f, gt, obs = _frame_five(box_sequence)
     tr = Tracker(model, None, TrackerConfig(use_refiner=False, recovery="inline"))
     turns, exact = tr._twin_turns
     flips = [t for t, e in zip(turns, exact) if e and rotation_error_deg(t[:3, :3], np.eye(3)) > 170]
@@ -653,13 +657,8 @@ def test_a_twin_is_switched_to_only_when_it_is_well_supported_itself(box_sequenc
     # a flipped pose's true twin wins the check; a twin that scores below twin_min_conf (as under a hand, where
     # both score low and a few pixels of print decide nothing) is not switched to
     from tracker.core.geometry import rotation_error_deg
-    from tracker.core.types import Observation
     from tracker.track.tracker import TwinJob
-    name, model = _model(box_sequence)
-    with open_source(f"replay:{box_sequence}:5:6") as src:
-        f = next(iter(src))
-    gt = f.gt[name]
-    obs = Observation.of(f.rgb, f.depth, f.intrinsics.K)
+    name, model, f, gt, obs = _frame_five(box_sequence)
     verdicts = []
     for floor in (TrackerConfig().twin_min_conf, 1.01):
         tr = Tracker(model, None, TrackerConfig(use_refiner=False, recovery="inline", twin_min_conf=floor))

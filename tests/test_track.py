@@ -677,11 +677,11 @@ def test_the_refiners_turn_about_an_axis_of_revolution_is_taken_out():
     # drops its twist, with the axis line where the refiner put it; a box has no such axis
     import trimesh
     from tracker.core.geometry import make_T, rotation_error_deg, rotvec_to_mat
-    from tracker.stage.twins import revolution_axis, without_spin
+    from tracker.stage.twins import revolution_axis, twin_transforms, without_spin
     can = trimesh.creation.cylinder(radius=0.033, height=0.1, sections=64)
-    a, c = revolution_axis(can)
+    a, c = revolution_axis(*twin_transforms(can))
     assert abs(abs(a[2]) - 1.0) < 1e-6
-    assert revolution_axis(trimesh.creation.box([0.05, 0.08, 0.12])) is None
+    assert revolution_axis(*twin_transforms(trimesh.creation.box([0.05, 0.08, 0.12]))) is None
     A = make_T(rotvec_to_mat([0.3, 0.2, 0.1]), [0.1, 0.0, 0.6])
     swing = make_T(rotvec_to_mat([np.radians(5), 0.0, 0.0]), [0.0, 0.0, 0.0])
     Rt = rotvec_to_mat(a * np.radians(40))

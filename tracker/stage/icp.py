@@ -18,6 +18,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from tracker.stage.crop import crop_depth, crop_observed, crop_windows
+from tracker.stage.occlusion import in_front
+from tracker.stage.score import ScoreConfig
 from tracker.core.geometry import rotvec_to_mat
 from tracker.stage.render import Renderer, default_renderer
 
@@ -44,10 +46,8 @@ class IcpConfig:
     colour_weight: float = 0.3   # share of the colour (texture-flow) terms against the depth terms
     photo_scale_m: float = 2e-4  # metres of depth residual worth one grey level of texture residual
     point_weight: float = 0.0    # share of point-to-point terms: they hold a face from sliding along itself
-    # photometric samples whose observed depth is this much (x diameter, at least occluder_min_m) in front
-    # of the render lie on an occluder; with less than min_unoccluded of the mask left, no photometric term
-    occluder_frac: float = 0.03
-    occluder_min_m: float = 0.006
+    # photometric samples whose observed depth lies the score's tau in front of the render are on an occluder;
+    # with less than this share of the mask left, no photometric term
     min_unoccluded: float = 0.3
 
 
@@ -205,8 +205,8 @@ def icp(model, depth: np.ndarray, K: np.ndarray, T_init: np.ndarray, cfg: IcpCon
     if use_colour:
         o_rgb, o_xyz, o_valid, Kw = crop_observed(rgb, depth, K, win, cfg.S)
         # an occluder's texture would pull the print onto it, and its colours skew the crops' normalisation
-        tol = max(cfg.occluder_frac * diam, cfg.occluder_min_m)
-        clear = m & ~(o_valid[0] & (o_xyz[0][..., 2] < ren.depth[0] - tol))
+        front = in_front(o_xyz[0][..., 2], ren.depth[0], m & o_valid[0], np.zeros_like(m), ScoreConfig().tau(diam))
+        clear = m & ~front
         if clear.sum() >= cfg.min_unoccluded * m.sum():
             photo = photo_term(ren.rgb[0], ren.xyz[0], clear, o_rgb[0], Kw[0], T)
     dmask = depth if obs_mask is None else np.where(obs_mask, depth, 0).astype(np.float32)

@@ -42,6 +42,12 @@ def expected_px(rendered: np.ndarray, hidden: np.ndarray) -> int:
     return max(n - k, int(np.ceil(MIN_EXPECTED * n))) if k else n
 
 
+def in_front(d_obs, d_ren, both, hidden, tau: float):
+    """Where the observation lies clearly (by tau) in front of the rendered surface: an occluder the depth
+    shows (the known occluders' pixels, `hidden`, are left out: they are excused already)."""
+    return both & ~hidden & (d_obs - d_ren <= -tau)
+
+
 def occlusion_expected_px(rendered: np.ndarray, hidden: np.ndarray, in_front: np.ndarray) -> int:
     """`expected_px` with the pixels (or points) whose observed depth is clearly in front of the pose also
     left out (`in_front`: an occluder the depth shows), but never fewer than MIN_EXPECTED_UNKNOWN of all."""

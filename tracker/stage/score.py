@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 from tracker.stage.crop import crop_inside, crop_observed, render_crops
-from tracker.stage.occlusion import expected_px, known_occluded, occlusion_expected_px
+from tracker.stage.occlusion import expected_px, in_front, known_occluded, occlusion_expected_px
 from tracker.stage.render import Renderer, default_renderer
 from tracker.stage.twins import TwinConfig, appearance_crop
 
@@ -58,12 +58,6 @@ def depth_agreement(d_obs, d_ren, both, tau: float, n_ren: int, full_visibility:
     consistent = both & (np.abs(diff) < tau)
     n_con, n_contra = int(consistent.sum()), int((both & (diff >= tau)).sum())
     return consistent, n_con, n_con / (n_con + n_contra + 1.0), min(1.0, n_con / (full_visibility * n_ren))
-
-
-def in_front(d_obs, d_ren, both, hidden, tau: float):
-    """Where the observation lies clearly (by tau) in front of the rendered surface: an occluder the depth
-    shows (the known occluders' pixels, `hidden`, are left out: they are excused already)."""
-    return both & ~hidden & (d_obs - d_ren <= -tau)
 
 
 def occluded_visibility(n_con: int, n_expected: int, full_visibility: float) -> float:

@@ -22,10 +22,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from tracker.model.object_model import observed_vertices
-from tracker.stage.occlusion import expected_px, known_occluded, occlusion_expected_px
+from tracker.stage.occlusion import expected_px, in_front, known_occluded, occlusion_expected_px
 from tracker.stage.render import Renderer, default_renderer
 from tracker.stage.score import (CONTINUE_TAU, MIN_RENDERED_PX, NORMAL_AGREE_COS, confidence, depth_agreement,
-                                 in_front, occluded_visibility)
+                                 occluded_visibility)
 
 GREY = np.array([0.299, 0.587, 0.114])   # luma weights of RGB: the grey level albedo and image are compared on
 # the score on points: grey-level NCC on points runs higher than the dense score's blurred LNCC, so its

@@ -19,7 +19,7 @@ from tracker.stage.score import ScoreConfig, score_poses
 from tracker.stage.sparse import (SparseConfig, ViewSphere, sparse_polish, sparse_polish_many, sparse_score,
                                    view_sphere)
 from tracker.stage.threads import LOOP_GATE
-from tracker.stage.twins import revolution_axis, without_spin
+from tracker.stage.twins import revolution_axis, twin_transforms, without_spin
 from tracker.core.types import Observation
 
 _UNSET = object()   # Stage._axis not looked for yet
@@ -86,7 +86,8 @@ class Stage:
 
     def __init__(self, model, cfg: StageConfig = StageConfig(), refiner: Refiner | None = None,
                  renderer: Renderer | None = None, views: ViewSphere | None = None,
-                 sparse_cfg: SparseConfig = SparseConfig(), counts: dict | None = None):
+                 sparse_cfg: SparseConfig = SparseConfig(), counts: dict | None = None, axis=_UNSET):
+        """axis (optional): the model's axis of revolution or None, when made ahead (else found on first use)."""
         self.model = model
         self.cfg = cfg
         self.refiner = refiner if cfg.use_refiner else None
@@ -94,7 +95,7 @@ class Stage:
         self.sparse_cfg = sparse_cfg
         self._views = views
         self.counts = {"dense": 0} if counts is None else counts   # poses scored densely (shared by copies)
-        self._axis = _UNSET
+        self._axis = axis
 
     @property
     def views(self) -> ViewSphere:
@@ -107,15 +108,13 @@ class Stage:
     def axis(self):
         """The model's axis of revolution (object frame: unit axis, a point on it), or None; found on first use."""
         if self._axis is _UNSET:
-            self._axis = revolution_axis(self.model.mesh)
+            self._axis = revolution_axis(*twin_transforms(self.model.mesh))
         return self._axis
 
     def with_model(self, model, views: ViewSphere | None = None, axis=_UNSET) -> "Stage":
         """The same stage (config, refiner, renderer) for another model, e.g. a rescaled or grown one; views and
         axis (the model's axis of revolution or None), when given, were made for that model ahead."""
-        stage = Stage(model, self.cfg, self.refiner, self.renderer, views, self.sparse_cfg, self.counts)
-        stage._axis = axis
-        return stage
+        return Stage(model, self.cfg, self.refiner, self.renderer, views, self.sparse_cfg, self.counts, axis)
 
     # ------------------------------------------------------------------ the verb
     def run(self, obs: Observation, poses: np.ndarray, refine_iters: int | None = None, quick: bool = False, score: str | None = "dense", near: tuple[float, ...] = (),

@@ -21,7 +21,8 @@ import numpy as np
 import trimesh
 
 from tracker.stage.crop import crop_image, render_crops
-from tracker.core.geometry import make_T, rotvec_to_mat
+from tracker.stage.occlusion import in_front
+from tracker.core.geometry import make_T, mat_to_rotvec, rotvec_to_mat
 
 
 @dataclass(frozen=True)
@@ -114,18 +115,17 @@ def twin_transforms(mesh: trimesh.Trimesh, cfg: TwinConfig = TwinConfig()) -> tu
     return out, np.array(ex, bool)
 
 
-def revolution_axis(mesh: trimesh.Trimesh, cfg: TwinConfig = TwinConfig()) -> tuple[np.ndarray, np.ndarray] | None:
-    """(unit axis, a point on it), object frame, of a body of revolution (the shape maps onto itself turned
-    45 deg about a principal axis, as `twin_transforms` tests); None for any other shape."""
-    from scipy.spatial import cKDTree
-    R_b, c, ext = principal_frame(mesh)
-    dense = np.asarray(trimesh.sample.sample_surface(mesh, 20000, seed=0)[0])
-    tree = cKDTree(dense)
-    tol = cfg.sym_tol * float(np.linalg.norm(ext))
-    for k in range(3):
-        R = rotvec_to_mat(R_b[:, k] * np.pi / 4)
-        if _self_match(dense[:800], tree, make_T(R, c - R @ c), tol):
-            return R_b[:, k].copy(), np.asarray(c, float)
+def revolution_axis(turns: list[np.ndarray], exact: np.ndarray,
+                    cfg: TwinConfig = TwinConfig()) -> tuple[np.ndarray, np.ndarray] | None:
+    """(unit axis, a point on it), object frame, of a body of revolution, read from `twin_transforms`' output:
+    its exact turn of 360/revolution_steps deg; None for any other shape."""
+    step = 2 * np.pi / cfg.revolution_steps
+    for S, e in zip(turns, exact):
+        w = mat_to_rotvec(S[:3, :3])
+        if e and abs(np.linalg.norm(w) - step) < 1e-6:
+            # the turn's fixed points, (I - R) x = t, are its axis line
+            x = np.linalg.lstsq(np.eye(3) - S[:3, :3], S[:3, 3], rcond=None)[0]
+            return w / np.linalg.norm(w), x
     return None
 
 
@@ -239,7 +239,7 @@ def appearance(model, rgb: np.ndarray, K: np.ndarray, T: np.ndarray, renderer, o
         om = None if m8 is None else crop_image(m8, win[i], S) > 0
         if depth is not None:
             od = crop_image(depth, win[i], S)
-            front = ren.mask[i] & (od > 0) & (od <= ren.depth[i] - tau)
+            front = in_front(od, ren.depth[i], ren.mask[i] & (od > 0), np.zeros_like(ren.mask[i]), tau)
             n = int(ren.mask[i].sum())
             if n == 0 or front.sum() > cfg.max_occluded * n:
                 out.append(Appearance(0.0, 0.0, n))

@@ -38,7 +38,7 @@ from tracker.stage.score import ScoreConfig, score_poses
 from tracker.stage.sparse import SparseConfig, contour_agreement, view_sphere
 from tracker.stage.stage import Stage, StageConfig, StageResult
 from tracker.stage.threads import LOOP_GATE
-from tracker.stage.twins import revolution_axis
+from tracker.stage.twins import revolution_axis, twin_transforms
 from tracker.core.types import Observation, PoseEstimate, TrackState
 
 log = logging.getLogger(__name__)
@@ -246,13 +246,13 @@ def _turn_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.linalg.norm(mat_to_rotvec(R))))
 
 
-def twin_candidates(model: ObjectModel) -> tuple[list, np.ndarray]:
-    """The shape's symmetric twins the tracker checks: at most 8 (a body of revolution has ~47; every
-    k-th keeps the check cheap), with whether each symmetry is exact."""
-    from tracker.stage.twins import twin_transforms
+def symmetries(model: ObjectModel) -> tuple[tuple[list, np.ndarray], tuple | None]:
+    """From one symmetry analysis of the shape (~0.1 s): the symmetric twins the tracker checks, at most 8 (a
+    body of revolution has ~47; every k-th keeps the check cheap) with whether each is exact, and the axis of
+    revolution (or None) the stage keeps the refiner from turning about."""
     turns, exact = twin_transforms(model.mesh)
     k = max(1, -(-len(turns) // 8))
-    return turns[::k], exact[::k]
+    return (turns[::k], exact[::k]), revolution_axis(turns, exact)
 
 
 class Tracker:
@@ -269,7 +269,9 @@ class Tracker:
                              ("recovery", ("worker", "wait", "inline"))):
             if getattr(cfg, key) not in allowed:
                 raise ValueError(f"tracker.{key} must be one of {allowed}, not {getattr(cfg, key)!r}")
-        self.stage = stage or Stage(model, cfg.stage(), refiner, renderer)
+        # the twins and the axis are made here, not on the frame loop (found there, the axis stalled a frame 140 ms)
+        self._twin_turns, axis = symmetries(model)
+        self.stage = stage or Stage(model, cfg.stage(), refiner, renderer, axis=axis)
         self.T: np.ndarray | None = None          # last believed pose
         self.T_prev: np.ndarray | None = None
         self.prev_stamp: int | None = None
@@ -290,8 +292,7 @@ class Tracker:
         self._rng = np.random.default_rng(cfg.seed)
         self.stage.views   # built once per mesh (~1 s), here rather than on the first frame
         if not cfg.refiner_spin:
-            self.stage.axis   # ~0.1 s (it stalled a frame by 140 ms when found on the loop)
-        self._twin_turns = twin_candidates(model) if cfg.twin_every else None   # ~0.1 s, not on the loop
+            self.stage.axis   # an injected stage finds its own, here
         self._twin_ref: float | None = None     # running level of the confidence, for the twin check
         self._twin_last = -cfg.twin_min_gap     # frame of the last twin check
         self.twin_phase = 0   # frames the twin_every schedule is shifted by (a MultiTracker spreads its objects')
@@ -490,8 +491,6 @@ class Tracker:
         if n - self._twin_last < cfg.twin_min_gap or not (n % cfg.twin_every == 0 or conf < cfg.twin_drop * ref):
             return T, conf
         self._twin_last = n
-        if self._twin_turns is None:
-            self._twin_turns = twin_candidates(self.model)
         if not self._twin_turns[0]:
             return T, conf
         job = TwinJob(self._generation, obs, frame.index, T.copy(), self.stage, *self._twin_turns)
@@ -744,8 +743,6 @@ class Tracker:
         (a can's twin taken so, score 0.35 -> 0.64, was 0.14 d off)."""
         if not self.cfg.twin_every:
             return T
-        if self._twin_turns is None:
-            self._twin_turns = twin_candidates(self.model)
         if not self._twin_turns[0]:
             return T
         t = time.perf_counter()
@@ -1014,7 +1011,7 @@ class Tracker:
         ready = self.fusion.poll()
         if ready is None:
             return
-        model, (views, twins, axis) = ready
+        model, (views, (twins, axis)) = ready
         self.stage = self.stage.with_model(model, views, axis)
         self._appearance = Appearance.from_rgb(self.views.rgb)
         self._twin_turns = twins
@@ -1022,9 +1019,9 @@ class Tracker:
 
     @staticmethod
     def prepare_model(model: ObjectModel, renderer: Renderer):
-        """What a tracker builds per mesh (the sparse view sphere, the twins, the axis of revolution), for the
-        fusion worker to make ahead: (views, twins, axis)."""
-        return view_sphere(model, SparseConfig(), renderer), twin_candidates(model), revolution_axis(model.mesh)
+        """What a tracker builds per mesh (the sparse view sphere, the twins and the axis of revolution), for the
+        fusion worker to make ahead: (views, (twins, axis))."""
+        return view_sphere(model, SparseConfig(), renderer), symmetries(model)
 
     # ---------------------------------------------------------------- bookkeeping
     def _set_state(self, state: TrackState, why: str) -> None:

@@ -92,6 +92,7 @@ def test_other_commands_report_user_errors_the_same_way(tmp_path, capsys):
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("any6d ")]
     assert [ln.split(":")[0] for ln in err] == ["any6d register", "any6d estimate", "any6d synth", "any6d demo"]
     assert not (tmp_path / "m").exists()
+    assert not (tmp_path / "d").exists()   # the demo read its config before writing its shape
 
 
 def test_ycb_meshes_without_the_extra_name_the_extra(tmp_path):

@@ -38,11 +38,11 @@ def demo(config: str | Path, out: str | Path = "out", spec: str = "demo", zenoh:
     from tracker.pipeline import Pipeline, load_config, summary
     from tracker.sim.synthetic import resolve
     out = Path(out)
+    cfg = load_config(config)   # first: a bad config must leave nothing written under out
     rec = resolve(spec)
     meta = json.loads((rec / "meta.json").read_text())
     obj = next(iter(meta["objects"]))
     shape = damaged_shape(rec / "object.glb", out / "demo_shape_image_to_3d.glb")
-    cfg = load_config(config)
     sinks = replace(cfg.sinks, pose_log=str(out / "poses.jsonl"), video=str(out / "overlay.mp4"),
                     zenoh=cfg.sinks.zenoh and zenoh)
     cfg = replace(cfg, source=f"replay:{rec}", shape=f"mesh:{shape}", mask="recording", object=obj,

@@ -270,6 +270,31 @@ def test_depth_screen_ranks_the_true_pose_among_many_rotations(box_sequence):
 
 
 
+
+def test_depth_screen_excuses_an_occluder_and_misses_a_print_that_is_not_there(box_sequence):
+    """The true pose of a box half under a gripper scored below wrong poses that slid it out onto the table (the
+    gripper's points counted against its coverage), and below poses that laid its printed face on the plain table,
+    whose faint texture the grey-level correlation matched as well as a print (it is blind to the gain)."""
+    from tracker.stage.sparse import view_sphere
+    from tracker.track.recovery import depth_screen
+    name, model = _model(box_sequence)
+    with open_source(f"replay:{box_sequence}:5:6") as src:
+        f = next(iter(src))
+    gt, K, vs, tau = f.gt[name], f.intrinsics.K, view_sphere(model), 0.1 * model.diameter
+    assert vs.textured
+    full = depth_screen(vs, gt[None], f.depth, K, tau, rgb=f.rgb)[0]
+    m = f.mask & (f.depth > 0)
+    right = m.copy()
+    right[:, : int(np.median(np.nonzero(m.any(0))[0]))] = False
+    gripped = np.where(right, f.depth - 0.08, f.depth).astype(np.float32)   # a gripper 8 cm in front of half of it
+    half = depth_screen(vs, gt[None], gripped, K, tau, rgb=f.rgb)[0]
+    # the print at a seventh of its contrast (true poses: half or more): a plain surface with a faint match
+    faint = np.clip(128 + 0.15 * (f.rgb.astype(float) - f.rgb[m].mean()), 0, 255).astype(np.uint8)
+    faded = depth_screen(vs, gt[None], f.depth, K, tau, rgb=faint)[0]
+    assert full > 0.6 and half > 0.85 * full
+    assert faded < 0.75 * full   # the correlation alone gave both the same
+
+
 def test_reacquisition_colour_check_tells_the_model_from_a_surface_of_other_colours(box_sequence):
     from tracker.stage.sparse import view_sphere
     from tracker.track.recovery import chroma_agreement
@@ -281,7 +306,7 @@ def test_reacquisition_colour_check_tells_the_model_from_a_surface_of_other_colo
     darker = chroma_agreement(vs, gt, (f.rgb * 0.6).astype(np.uint8), f.depth, K, tau)   # exposure drift
     recoloured = chroma_agreement(vs, gt, np.ascontiguousarray(f.rgb[..., ::-1]), f.depth, K, tau)
     hidden = chroma_agreement(vs, gt, f.rgb, np.where(f.depth > 0, f.depth - 0.1, 0).astype(np.float32), K, tau)
-    assert right > 0.35 and darker > 0.35   # the default threshold is 0.25
+    assert right > 0.4 and darker > 0.4   # the default threshold is 0.35
     assert recoloured < 0.5 * right and hidden == 0.0   # other colours; nothing where the depth puts the surface
 
 
@@ -700,3 +725,59 @@ def test_the_axis_of_revolution_is_found_when_the_tracker_is_made(box_sequence):
     tr = Tracker(model, None, TrackerConfig(use_refiner=False, recovery="inline"))
     assert tr.stage._axis is not _UNSET
     assert tr.stage.with_model(model, tr.views, tr.stage.axis)._axis is tr.stage.axis
+
+
+@pytest.mark.parametrize("doubt", [8, 0])
+def test_a_pose_tracked_at_low_confidence_is_replaced_by_a_search_that_finds_a_better_one(box_sequence, doubt):
+    """A box tracked turned onto a symmetric twin (the shape fits, the print does not: a low score that neither
+    loses it nor gets better) is righted by the doubt search, with the twin check off so that nothing else would;
+    with doubt_frames 0 it stays wrong."""
+    from dataclasses import replace
+    from tracker.track.tracker import symmetries
+    name, model = _model(box_sequence)
+    (turns, exact), _ = symmetries(model)
+    cfg = replace(TrackerConfig(use_refiner=USE_REFINER, recovery="wait", twin_every=0), doubt_frames=doubt)
+    tr = Tracker(model, _refiner(), cfg)
+    errs = []
+    with open_source(f"replay:{box_sequence}") as src:
+        for f in src:
+            if tr.T is None:
+                tr.init(f.gt[name] @ turns[int(np.argmax(exact))], f.stamp_ns)
+                continue
+            est = tr.step(f)
+            errs.append(np.linalg.norm(est.T_cam_obj[:3, 3] - f.gt[name][:3, 3]) +
+                        np.linalg.norm(est.T_cam_obj[:3, :3] - f.gt[name][:3, :3]))
+    tr.close()
+    # errs: translation (m) plus the rotation's Frobenius distance (2.83 at 180 deg, 0.25 at ~10 deg)
+    if doubt:
+        assert tr.stats.doubt_searches >= 1 and tr.stats.doubt_corrections >= 1
+        assert errs[0] > 2.5 and errs[-1] < 0.25 and tr.state == TrackState.TRACKING
+    else:
+        assert tr.stats.doubt_searches == 0 and min(errs) > 2.5
+
+
+def test_a_held_frame_carries_on_only_a_confident_frames_velocity(box_sequence):
+    """Across frames held without depth, the velocity of a low-confidence frame (an occluder's drag) is not carried
+    on: the last confident frame's is (a can dragged 0.05 d on the frame before a gripper covered it was walked
+    0.23 d off in two held frames)."""
+    name, model = _model(box_sequence)
+    with open_source(f"replay:{box_sequence}") as src:
+        frames = list(src)[:8]
+    tr = Tracker(model, None, TrackerConfig(use_refiner=False))
+    tr.init(frames[0].gt[name], frames[0].stamp_ns)
+    for f in frames[1:6]:
+        tr.step(f)
+    assert tr._velocity_trusted and tr._good_velocity is not None
+    good_step = np.linalg.norm(tr._good_velocity[0][3:]) * (frames[7].stamp_ns - frames[6].stamp_ns) * 1e-9
+    # the next frame's pose accepted at a low score, dragged 2 cm sideways: its velocity is the drag's
+    dragged = tr.T.copy()
+    dragged[0, 3] += 0.02
+    tr._accept(dragged, frames[6].stamp_ns)
+    tr._velocity_trusted = False
+    f = frames[7]
+    near = f.gt[name][2, 3] - model.diameter / 2 - 0.05   # a gripper over all of it, 5 cm in front of its nearest point
+    covered = np.where(f.depth > 0, np.minimum(f.depth, near), 0).astype(np.float32)
+    est = tr.step(Frame(f.rgb, covered, f.intrinsics, f.stamp_ns, f.index))
+    assert est.confidence == 0.0 and tr._held == 1 and est.state == TrackState.TRACKING
+    moved = np.linalg.norm(est.T_cam_obj[:3, 3] - dragged[:3, 3])
+    assert moved < good_step + 0.004 < 0.015   # the drag's velocity would have moved it another 1.8 cm

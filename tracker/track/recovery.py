@@ -31,6 +31,15 @@ from tracker.stage.sparse import GREY
 log = logging.getLogger(__name__)
 
 SCREEN_DEPTH_SHARE = 0.3   # of the screen's plausibility a textured model earns on depth alone; its print the rest
+# grey levels of albedo spread (std) over a pose's consistent points below which its print says nothing: a
+# plain-coloured face correlates with image noise (~4-5 levels) at random, and the true pose of a box half under
+# a gripper, its plain end in view, scored 0.0 there against wrong poses' 0.7
+SCREEN_FLAT_ALBEDO = 10.0
+# ...and the image's grey-level spread there against the albedo's, below which the print is not there at all:
+# correlation ignores the gain, so a pose that lays a printed face on a plain table correlates with its noise. At
+# true poses the ratio is 0.48-0.82 (exposure, shading, blur; the track bench's five sequences, every 7th frame), at
+# the wrong poses that outranked a true one 0.1-0.25
+SCREEN_CONTRAST = 0.35
 WORKER_NICE = 2   # a little behind the frame loop; more starves the search on a busy machine
 
 
@@ -344,14 +353,20 @@ def depth_screen(vs, H: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float
     the sensor sees behind the surface), times how much of the silhouette that covers. Loose by design
     (tau wide enough for a centre a fraction of the diameter off): it only ranks hypotheses for the polish.
     With `rgb` (and a textured model) also times how the observed grey level on the consistent points
-    correlates with the model's albedo there: the depth of a box fits four turns of it alike, its print not."""
+    correlates with the model's albedo there: the depth of a box fits four turns of it alike, its print not. That
+    correlation counts for less where the image shows less contrast than the albedo (SCREEN_CONTRAST) and is neutral
+    where the albedo there is plain (SCREEN_FLAT_ALBEDO); an occluder in front excuses up to half the points."""
     p, c, albedo, known = _view_points(vs, H, points, colour=True)
     z, d, inside, u, v = _observed_at(p, depth, K)
     seen = inside & (d > 0)
     ok = seen & (np.abs(d - z) < tau)
     con = ok.sum(1)
     contra = (seen & (d - z >= tau)).sum(1)
-    s = con / (con + contra + 1.0) * np.minimum(1.0, con / (0.5 * np.maximum(inside.sum(1), 1)))
+    # the consistent share of the silhouette, an occluder in front excused for up to half of it: a box half under a
+    # gripper is as plausible as one in full view, and slid out onto the table beside it, less
+    front = (seen & (z - d >= tau)).sum(1)
+    n_in = inside.sum(1)
+    s = con / (con + contra + 1.0) * np.minimum(1.0, con / (0.5 * np.maximum(np.maximum(n_in - front, 0.5 * n_in), 1)))
     if rgb is None or not vs.textured:
         return s
     g = rgb[v, u].astype(np.float64) @ GREY
@@ -361,6 +376,10 @@ def depth_screen(vs, H: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float
     b = np.where(ok_c, albedo - (albedo * ok_c).sum(1, keepdims=True) / n[:, None], 0.0)
     ncc = np.clip((a * b).sum(1) / np.maximum(np.sqrt((a * a).sum(1) * (b * b).sum(1)), 1e-9), 0.0, 1.0)
     ncc = ncc * (ok_c.sum(1) >= 8)
+    s_alb, s_img = np.sqrt((b * b).sum(1) / n), np.sqrt((a * a).sum(1) / n)
+    ncc = ncc * np.clip(s_img / np.maximum(s_alb, 1e-9) / SCREEN_CONTRAST, 0.0, 1.0)
+    flat = np.clip(s_alb / SCREEN_FLAT_ALBEDO, 0.0, 1.0)   # 1: print enough to judge
+    ncc = flat * ncc + (1 - flat) * UNTEXTURED_COLOUR
     if known is not None:   # ...and counts as the score counts a plain model's colour: neither for nor against
         share = ok_c.sum(1) / np.maximum(con, 1)
         ncc = share * ncc + (1 - share) * UNTEXTURED_COLOUR

@@ -77,8 +77,9 @@ class TrackerConfig:
     lost_frames: int = 3           # M
     reacquire_conf: float = 0.75   # refined recovery hypotheses score higher: 0.7 let a wrong one in
     # ...and of the surface the depth confirms, at least this share has the model's colours (a striped plane
-    # under a box face scored 0.93 with none; right poses >= 30% visible have 0.47 and more; 0: off)
-    reacquire_chroma: float = 0.25
+    # under a box face scored 0.93 with none; right poses >= 30% visible have 0.47 and more, the demo's dark blob
+    # 0.43; 0.25 let in a box re-acquired on another box 1.5 d away at 0.28, depth and sparse score 0.9; 0: off)
+    reacquire_chroma: float = 0.35
     # ...or, a partly hidden object (a hand still over it), its score with an occluder the depth shows in front
     # excused at least reacquire_occluded, and the plain score at least reacquire_occluded_min (its consistent
     # surface a fair share of the silhouette: a pose mostly "behind" the hand does not pass); 0: off
@@ -143,6 +144,13 @@ class TrackerConfig:
     # takes a frame's time (the loop steps several objects) would chase the camera for good; the loop's
     # re-verification takes the pose from there
     recovery_follow_max: int = 3
+    # a pose tracked below retry_conf for doubt_frames frames in a row is doubted: the recovery search runs for it
+    # (on the worker, as for a loss) while tracking goes on, and a pose it finds that clears the re-acquisition bar
+    # on a later frame and outscores the tracked pose there by doubt_margin (dense) replaces it. A gripper that
+    # dragged a can 0.25 d off left it scoring 0.4-0.5 for 20 frames while the true pose scored 0.97; nothing
+    # below retry_conf and above soft_conf otherwise looks for another pose (0: off)
+    doubt_frames: int = 8
+    doubt_margin: float = 0.15
 
     @property
     def thresholds(self) -> tuple[float, ...]:
@@ -173,6 +181,8 @@ class TrackerStats:
     twin_switches: int = 0
     background_retries: int = 0    # refiner retries run off the loop (of refiner_retries)...
     retry_corrections: int = 0     # ...whose better pose a later frame took
+    doubt_searches: int = 0        # searches for a pose tracked at low confidence (TrackerConfig.doubt_frames)...
+    doubt_corrections: int = 0     # ...whose pose replaced the tracked one
     state_changes: list = field(default_factory=list)
 
 
@@ -285,6 +295,11 @@ class Tracker:
         self._searches = 0
         self._seed: np.ndarray | None = None       # the best plausible pose recovery has found for this loss
         self._good_velocity = None                 # (velocity, stamp) of the last confidently tracked frame
+        self._held = 0                             # frames held without depth since the last accepted pose
+        self._velocity_trusted = True              # the last accepted pose scored at least retry_conf
+        self._doubt = 0                            # tracked frames in a row below retry_conf
+        self._doubt_pending = False                # a doubt search is on the worker
+        self._colours_ok = True                    # the last verified search pose's colours agreed
         self._lost_velocity: np.ndarray | None = None   # ...as it was when the object was lost (for the search)
         self._confident: list = []                 # (stamp, pose) of the confident frames of the last SPIN_HISTORY_NS
         self._lost_spin = None                     # (rotation vector per second, its last rotation, its stamp) or None
@@ -395,12 +410,19 @@ class Tracker:
     # ---------------------------------------------------------------- tracking
     def _predict(self, stamp_ns: int) -> np.ndarray:
         """Constant velocity over the stamp gap since the last accepted pose (two frames if one was dropped)."""
-        if self.velocity is None or self.prev_stamp is None:
+        v = self.velocity
+        if self._held and not self._velocity_trusted:
+            # across frames held without depth (a gripper over the object), a velocity measured on a low-confidence
+            # frame is not carried on: it is the occluder's drag (0.05 d on the frame before a hold walked the pose
+            # 0.23 d off over two held frames, and the polish kept it there); the last confident frame's is
+            good, at = self._good_velocity or (None, None)
+            v = good if at is not None and 0 <= stamp_ns - at < LOST_VELOCITY_MAX_AGE_NS else None
+        if v is None or self.prev_stamp is None:
             return self.T.copy()
         dt = (stamp_ns - self.prev_stamp) * 1e-9
         if not 0 < dt < 1.0:
             return self.T.copy()
-        xi = self.velocity * dt * self.cfg.velocity_damping
+        xi = v * dt * self.cfg.velocity_damping
         return make_T(rotvec_to_mat(xi[:3]), xi[3:]) @ self.T
 
     def _run(self, obs: Observation, T: np.ndarray, stages, net: bool = True, dense: bool = False,
@@ -424,6 +446,8 @@ class Tracker:
         if depth_evidence(self.views, T_pred, obs.depth, obs.K, tau) < self.cfg.min_depth_evidence:
             # no depth that could judge the predicted pose (none, or only an occluder's): hold the prediction (the
             # velocity carries on) rather than call it wrong; M such frames in a row still mean LOST
+            self._held += 1
+            T_pred = self._predict(frame.stamp_ns)   # held: with the velocity a hold may carry on
             self._low_confidence(frame, f"no depth to judge the pose for {self.cfg.lost_frames} frames")
             return (T_pred if self.state == TrackState.TRACKING else self.T), 0.0
         T, conf = self._refine(obs, frame, T_pred, stages)
@@ -437,9 +461,11 @@ class Tracker:
                 return T, conf
         else:
             self._low = 0
-        if self.cfg.twin_every:
+        T, conf, found = self._doubted(obs, frame, T, conf, stages)
+        if self.cfg.twin_every and not found:
             T, conf = self._check_twins(obs, frame, T, conf, stages)
-        self._accept(T, frame.stamp_ns)
+        self._accept(T, frame.stamp_ns, reset=found)
+        self._velocity_trusted = conf >= self.cfg.retry_conf
         if conf >= self.cfg.retry_conf:
             self._good_velocity = (self.velocity, frame.stamp_ns)
             self._confident = [(s, P) for s, P in self._confident if 0 <= frame.stamp_ns - s <= SPIN_HISTORY_NS]
@@ -477,6 +503,87 @@ class Tracker:
         if (conf2 > conf) != first:   # the refined pose won
             self._hold = cfg.refine_hold
         return (T2, conf2) if conf2 > conf else (T, conf)
+
+    def _doubted(self, obs: Observation, frame, T: np.ndarray, conf: float, stages):
+        """(T, conf, False), or (a pose a search found, its dense confidence, True) where this frame's pose has been
+        doubted (TrackerConfig.doubt_frames) and the search's pose, verified on this frame, clears the re-acquisition
+        bar and outscores T by doubt_margin. The search runs on the recovery worker (here with recovery "wait" or
+        "inline"); its result is taken up on the frame it arrives."""
+        cfg = self.cfg
+        if not cfg.doubt_frames:
+            return T, conf, False
+        if conf >= cfg.retry_conf:
+            self._doubt = 0
+            if self._doubt_pending:   # believed again: the search would only take CPU from the loop
+                self._worker.cancel()
+                self._doubt_pending = False
+            return T, conf, False
+        self._doubt += 1
+        res = None
+        if self._doubt_pending:
+            res = self._worker.poll(self._generation)
+            self._doubt_pending = res is None and not self._worker.idle()
+        elif self._doubt >= cfg.doubt_frames:
+            self._doubt = 0   # the next one after as many low frames again
+            self.stats.doubt_searches += 1
+            job = Job(self._generation, obs, frame.stamp_ns, frame.index, T.copy(), None, 0.0, frame.index)
+            if cfg.recovery == "inline" or self._closed:
+                res = self._search(job, None)
+            else:
+                if self._worker is None:
+                    self._worker = RecoveryWorker(self._search, name=f"any6d-recovery-{self.model.name}",
+                                                  slots=self.recovery_slots)
+                self._worker.submit(job)
+                if cfg.recovery == "wait":
+                    self._worker.wait_idle()
+                    res = self._worker.poll(self._generation)
+                else:
+                    self._doubt_pending = True
+        if res is None or not res.cleared:
+            return T, conf, False
+        t = time.perf_counter()
+        # the bar's expected turn (a fused model's) is from the tracked pose, not from an earlier loss
+        here = Job(self._generation, obs, frame.stamp_ns, frame.index, T.copy(), None, 0.0, frame.index)
+        T2, conf2, ok, why = self._verified(obs, frame, res.T, stages, here)
+        now = float(self.stage.score(obs, T[None], dense=True)[0])
+        stages["doubt"] = (time.perf_counter() - t) * 1e3
+        if not ok or conf2 < now + cfg.doubt_margin or self._reacquired_twin(obs, frame.index, T2, stages) is None:
+            log.debug("frame %d: doubt search's pose from frame %d not taken (%.2f against %.2f%s)", frame.index,
+                      res.index, conf2, now, why)
+            return T, conf, False
+        self.stats.doubt_corrections += 1
+        log.info("frame %d: the pose tracked at %.2f replaced by the doubt search's from frame %d (%.2f%s), %.0f mm "
+                 "and %.0f deg from it", frame.index, now, res.index, conf2, why,
+                 np.linalg.norm(T2[:3, 3] - T[:3, 3]) * 1e3, _turn_deg(T2[:3, :3] @ T[:3, :3].T))
+        self._confident = []
+        self._twin_ref = None
+        return T2, conf2, True
+
+    def _verified(self, obs: Observation, frame, T0: np.ndarray, stages,
+                  job: Job | None = None) -> tuple[np.ndarray, float, bool, str]:
+        """T0, a pose a search found on an earlier frame, polished on this one and put to the re-acquisition bar:
+        (pose, dense confidence, whether it clears and settles, a note for the log). A pose the polish still pulls
+        (a partly visible object coming out from behind a hand) is not yet the object's: it is polished once more
+        and passes only when that moves it little. job: the bar's (default: this loss's, `_job`)."""
+        cfg = self.cfg
+        fused = self.views.observed is not None   # its bar renders the dense score's terms itself (_evidence)
+        T = self.stage.run(obs, T0, refine_iters=0, score=None, ms=stages).poses[0]
+        ev = self._evidence(obs, T) if fused else None
+        occ = None
+        if fused:
+            conf = ev["confidence"]
+        else:
+            conf, occ = (float(x[0]) for x in self.stage.dense_pair(obs, T[None], stages))
+        cleared, colours_ok, why = self._clears(obs, T, conf, job or self._job(obs, frame), ev, occ)
+        self._colours_ok = colours_ok
+        if not cleared:
+            return T, conf, False, why
+        T2 = self.stage.polish(obs, T[None], kind="sparse", colour=True)[0]
+        moved = np.linalg.norm(T2[:3, 3] - T[:3, 3]) / self.model.diameter
+        turned = _turn_deg(T2[:3, :3] @ T[:3, :3].T)
+        if moved > cfg.reacquire_settle_frac or turned > cfg.reacquire_settle_deg:
+            return T2, conf, False, why + ", still moving under the polish"
+        return T2, conf, True, why
 
     def _check_twins(self, obs: Observation, frame, T: np.ndarray, conf: float, stages):
         """Every twin_every frames, or when the confidence drops below twin_drop x its running level,
@@ -594,6 +701,8 @@ class Tracker:
             self.velocity = None
         self.T_prev, self.T = self.T, T
         self.prev_stamp = stamp_ns
+        self._held = 0
+        self._velocity_trusted = True   # _track says otherwise for a low-confidence frame
         self._dt = dt if self.velocity is not None else None
 
     def _correct_last(self, T: np.ndarray) -> None:
@@ -644,6 +753,7 @@ class Tracker:
         """A new loss (or init): results of searches for an earlier one can never be applied."""
         self._generation += 1
         self._seed = None
+        self._doubt, self._doubt_pending = 0, False
         if self._worker is not None:
             self._worker.cancel()
 
@@ -689,30 +799,13 @@ class Tracker:
         # re-verify on this frame: the object may have moved since the worker's frame (no velocity is
         # known after a loss, so the prediction is the found pose), polish, then the dense score decides
         t = time.perf_counter()
-        fused = self.views.observed is not None   # its bar renders the dense score's terms itself (_evidence)
-        T = self.stage.run(obs, res.T, refine_iters=0, score=None, ms=stages).poses[0]
-        ev = self._evidence(obs, T) if fused else None
-        occ = None
-        if fused:
-            conf = ev["confidence"]
-        else:
-            conf, occ = (float(x[0]) for x in self.stage.dense_pair(obs, T[None], stages))
-        cleared, colours_ok, why = self._clears(obs, T, conf, self._job(obs, frame), ev, occ)
-        settled = True
-        if cleared:
-            # a pose the polish still pulls (a partly visible object coming out from behind a hand) is not yet
-            # the object's: polish once more and accept only when that moves it little; else the next frame
-            T2 = self.stage.polish(obs, T[None], kind="sparse", colour=True)[0]
-            moved = np.linalg.norm(T2[:3, 3] - T[:3, 3]) / self.model.diameter
-            turned = _turn_deg(T2[:3, :3] @ T[:3, :3].T)
-            settled = moved <= cfg.reacquire_settle_frac and turned <= cfg.reacquire_settle_deg
-            T = T2
+        T, conf, ok, why = self._verified(obs, frame, res.T, stages)
         stages["verify"] = (time.perf_counter() - t) * 1e3
-        if not cleared or not settled:
+        if not ok:
             self.stats.rejected_recoveries += 1
-            self._seed = T.copy() if conf >= cfg.seed_conf and colours_ok else None
-            log.info("frame %d: recovery pose from frame %d rejected on re-verification (%.2f%s%s)",
-                     frame.index, res.index, conf, why, "" if settled else ", still moving under the polish")
+            self._seed = T.copy() if conf >= cfg.seed_conf and self._colours_ok else None
+            log.info("frame %d: recovery pose from frame %d rejected on re-verification (%.2f%s)",
+                     frame.index, res.index, conf, why)
             if self._worker is not None:
                 self._worker.submit(self._job(obs, frame))
             return self.T, conf
@@ -895,6 +988,10 @@ class Tracker:
         # as the sparse score for this cut, at a tenth of its cost)
         H = depth_snap(self.views, H, obs.depth, obs.K, 6 * tau)
         if len(H) > 2 * keep:
+            # a centre from a colour region or a depth segment is that of the part in view: an object half under
+            # a gripper has its centre a third of its diameter away, under the gripper, beyond the fine
+            # alignment's reach; every pose tries a coarse step across the ray before the cut
+            H = align_translation(self.views, H, obs.depth, obs.K, tau, step=3 * tau, rounds=1)
             loose = depth_screen(self.views, H, obs.depth, obs.K, tau, rgb=obs.rgb)
             H = H[np.sort(np.argsort(-loose, kind="stable")[:2 * keep])]
         if stop is not None and stop.is_set():
@@ -942,7 +1039,12 @@ class Tracker:
                     return False, True, ""
                 note = f", {occ:.2f} with the occluder in front excused"
             chroma = self._chroma(obs, T)
-            return chroma >= cfg.reacquire_chroma, chroma >= cfg.reacquire_chroma, f"{note}, colours {chroma:.2f}"
+            if chroma < cfg.reacquire_chroma:
+                return False, False, f"{note}, colours {chroma:.2f}"
+            # in full view, the sparse score that judges the frames after it must agree: a box turned 180 deg and
+            # 0.36 d off cleared the dense bar at 0.77 (its plain green faces on the true ones) with a sparse 0.57
+            sparse = float(self.stage.score(obs, T[None], dense=False)[0]) if not note else 1.0
+            return sparse >= cfg.reacquire_sparse, True, f"{note}, colours {chroma:.2f}, sparse {sparse:.2f}"
         ev = ev or self._evidence(obs, T)
         R_exp = job.T_last[:3, :3]
         if job.expected is not None:

@@ -189,13 +189,14 @@ def test_a_lost_object_searches_on_the_worker_while_the_others_track(crossing):
 
 def test_the_objects_periodic_twin_checks_fall_on_different_frames(crossing):
     """Every twin_every frames each object checks its pose's symmetric twins (~10 ms on a worker): the
-    MultiTracker shifts each object's schedule, so no frame carries two objects' checks."""
+    MultiTracker shifts each object's schedule, so no frame carries two objects' checks. The checks a confidence
+    drop calls for (twin_drop) are not on a schedule: off here."""
     models = load_models(crossing)
     names = list(models)
     with open_source(f"replay:{crossing}:0:31") as src:
         frames = list(src)
     checked = {nm: [] for nm in names}
-    with MultiTracker.build(models, _refiner(), TrackerConfig(recovery="wait", twin_every=12)) as mt:
+    with MultiTracker.build(models, _refiner(), TrackerConfig(recovery="wait", twin_every=12, twin_drop=0.0)) as mt:
         for nm in names:
             mt.init(nm, frames[0].gt[nm], frames[0].stamp_ns)
         for f in frames[1:]:

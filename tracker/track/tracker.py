@@ -988,10 +988,6 @@ class Tracker:
         # as the sparse score for this cut, at a tenth of its cost)
         H = depth_snap(self.views, H, obs.depth, obs.K, 6 * tau)
         if len(H) > 2 * keep:
-            # a centre from a colour region or a depth segment is that of the part in view: an object half under
-            # a gripper has its centre a third of its diameter away, under the gripper, beyond the fine
-            # alignment's reach; every pose tries a coarse step across the ray before the cut
-            H = align_translation(self.views, H, obs.depth, obs.K, tau, step=3 * tau, rounds=1)
             loose = depth_screen(self.views, H, obs.depth, obs.K, tau, rgb=obs.rgb)
             H = H[np.sort(np.argsort(-loose, kind="stable")[:2 * keep])]
         if stop is not None and stop.is_set():

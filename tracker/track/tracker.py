@@ -299,7 +299,6 @@ class Tracker:
         self._velocity_trusted = True              # the last accepted pose scored at least retry_conf
         self._doubt = 0                            # tracked frames in a row below retry_conf
         self._doubt_pending = False                # a doubt search is on the worker
-        self._colours_ok = True                    # the last verified search pose's colours agreed
         self._lost_velocity: np.ndarray | None = None   # ...as it was when the object was lost (for the search)
         self._confident: list = []                 # (stamp, pose) of the confident frames of the last SPIN_HISTORY_NS
         self._lost_spin = None                     # (rotation vector per second, its last rotation, its stamp) or None
@@ -544,7 +543,7 @@ class Tracker:
         t = time.perf_counter()
         # the bar's expected turn (a fused model's) is from the tracked pose, not from an earlier loss
         here = Job(self._generation, obs, frame.stamp_ns, frame.index, T.copy(), None, 0.0, frame.index)
-        T2, conf2, ok, why = self._verified(obs, frame, res.T, stages, here)
+        T2, conf2, ok, _, why = self._verified(obs, frame, res.T, stages, here)
         now = float(self.stage.score(obs, T[None], dense=True)[0])
         stages["doubt"] = (time.perf_counter() - t) * 1e3
         if not ok or conf2 < now + cfg.doubt_margin or self._reacquired_twin(obs, frame.index, T2, stages) is None:
@@ -560,9 +559,9 @@ class Tracker:
         return T2, conf2, True
 
     def _verified(self, obs: Observation, frame, T0: np.ndarray, stages,
-                  job: Job | None = None) -> tuple[np.ndarray, float, bool, str]:
+                  job: Job | None = None) -> tuple[np.ndarray, float, bool, bool, str]:
         """T0, a pose a search found on an earlier frame, polished on this one and put to the re-acquisition bar:
-        (pose, dense confidence, whether it clears and settles, a note for the log). A pose the polish still pulls
+        (pose, dense confidence, whether it clears and settles, whether its colours agree, a note for the log). A pose the polish still pulls
         (a partly visible object coming out from behind a hand) is not yet the object's: it is polished once more
         and passes only when that moves it little. job: the bar's (default: this loss's, `_job`)."""
         cfg = self.cfg
@@ -575,15 +574,14 @@ class Tracker:
         else:
             conf, occ = (float(x[0]) for x in self.stage.dense_pair(obs, T[None], stages))
         cleared, colours_ok, why = self._clears(obs, T, conf, job or self._job(obs, frame), ev, occ)
-        self._colours_ok = colours_ok
         if not cleared:
-            return T, conf, False, why
+            return T, conf, False, colours_ok, why
         T2 = self.stage.polish(obs, T[None], kind="sparse", colour=True)[0]
         moved = np.linalg.norm(T2[:3, 3] - T[:3, 3]) / self.model.diameter
         turned = _turn_deg(T2[:3, :3] @ T[:3, :3].T)
         if moved > cfg.reacquire_settle_frac or turned > cfg.reacquire_settle_deg:
-            return T2, conf, False, why + ", still moving under the polish"
-        return T2, conf, True, why
+            return T2, conf, False, colours_ok, why + ", still moving under the polish"
+        return T2, conf, True, colours_ok, why
 
     def _check_twins(self, obs: Observation, frame, T: np.ndarray, conf: float, stages):
         """Every twin_every frames, or when the confidence drops below twin_drop x its running level,
@@ -799,11 +797,11 @@ class Tracker:
         # re-verify on this frame: the object may have moved since the worker's frame (no velocity is
         # known after a loss, so the prediction is the found pose), polish, then the dense score decides
         t = time.perf_counter()
-        T, conf, ok, why = self._verified(obs, frame, res.T, stages)
+        T, conf, ok, colours_ok, why = self._verified(obs, frame, res.T, stages)
         stages["verify"] = (time.perf_counter() - t) * 1e3
         if not ok:
             self.stats.rejected_recoveries += 1
-            self._seed = T.copy() if conf >= cfg.seed_conf and self._colours_ok else None
+            self._seed = T.copy() if conf >= cfg.seed_conf and colours_ok else None
             log.info("frame %d: recovery pose from frame %d rejected on re-verification (%.2f%s)",
                      frame.index, res.index, conf, why)
             if self._worker is not None:

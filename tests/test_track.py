@@ -767,13 +767,12 @@ def test_a_held_frame_carries_on_only_a_confident_frames_velocity(box_sequence):
     tr.init(frames[0].gt[name], frames[0].stamp_ns)
     for f in frames[1:6]:
         tr.step(f)
-    assert tr._velocity_trusted and tr._good_velocity is not None
+    assert tr._good_velocity is not None and tr._good_velocity[1] == tr.prev_stamp   # the last frame was confident
     good_step = np.linalg.norm(tr._good_velocity[0][3:]) * (frames[7].stamp_ns - frames[6].stamp_ns) * 1e-9
     # the next frame's pose accepted at a low score, dragged 2 cm sideways: its velocity is the drag's
     dragged = tr.T.copy()
     dragged[0, 3] += 0.02
     tr._accept(dragged, frames[6].stamp_ns)
-    tr._velocity_trusted = False
     f = frames[7]
     near = f.gt[name][2, 3] - model.diameter / 2 - 0.05   # a gripper over all of it, 5 cm in front of its nearest point
     covered = np.where(f.depth > 0, np.minimum(f.depth, near), 0).astype(np.float32)

@@ -296,7 +296,6 @@ class Tracker:
         self._seed: np.ndarray | None = None       # the best plausible pose recovery has found for this loss
         self._good_velocity = None                 # (velocity, stamp) of the last confidently tracked frame
         self._held = 0                             # frames held without depth since the last accepted pose
-        self._velocity_trusted = True              # the last accepted pose scored at least retry_conf
         self._doubt = 0                            # tracked frames in a row below retry_conf
         self._doubt_pending = False                # a doubt search is on the worker
         self._lost_velocity: np.ndarray | None = None   # ...as it was when the object was lost (for the search)
@@ -410,11 +409,11 @@ class Tracker:
     def _predict(self, stamp_ns: int) -> np.ndarray:
         """Constant velocity over the stamp gap since the last accepted pose (two frames if one was dropped)."""
         v = self.velocity
-        if self._held and not self._velocity_trusted:
+        good, at = self._good_velocity or (None, None)
+        if self._held and v is not None and at != self.prev_stamp:
             # across frames held without depth (a gripper over the object), a velocity measured on a low-confidence
             # frame is not carried on: it is the occluder's drag (0.05 d on the frame before a hold walked the pose
             # 0.23 d off over two held frames, and the polish kept it there); the last confident frame's is
-            good, at = self._good_velocity or (None, None)
             v = good if at is not None and 0 <= stamp_ns - at < LOST_VELOCITY_MAX_AGE_NS else None
         if v is None or self.prev_stamp is None:
             return self.T.copy()
@@ -464,7 +463,6 @@ class Tracker:
         if self.cfg.twin_every and not found:
             T, conf = self._check_twins(obs, frame, T, conf, stages)
         self._accept(T, frame.stamp_ns, reset=found)
-        self._velocity_trusted = conf >= self.cfg.retry_conf
         if conf >= self.cfg.retry_conf:
             self._good_velocity = (self.velocity, frame.stamp_ns)
             self._confident = [(s, P) for s, P in self._confident if 0 <= frame.stamp_ns - s <= SPIN_HISTORY_NS]
@@ -529,10 +527,7 @@ class Tracker:
             if cfg.recovery == "inline" or self._closed:
                 res = self._search(job, None)
             else:
-                if self._worker is None:
-                    self._worker = RecoveryWorker(self._search, name=f"any6d-recovery-{self.model.name}",
-                                                  slots=self.recovery_slots)
-                self._worker.submit(job)
+                self._recovery_worker().submit(job)
                 if cfg.recovery == "wait":
                     self._worker.wait_idle()
                     res = self._worker.poll(self._generation)
@@ -544,7 +539,7 @@ class Tracker:
         # the bar's expected turn (a fused model's) is from the tracked pose, not from an earlier loss
         here = Job(self._generation, obs, frame.stamp_ns, frame.index, T.copy(), None, 0.0, frame.index)
         T2, conf2, ok, _, why = self._verified(obs, frame, res.T, stages, here)
-        now = float(self.stage.score(obs, T[None], dense=True)[0])
+        now = float(self.stage.score(obs, T[None], dense=True)[0]) if ok else float("nan")
         stages["doubt"] = (time.perf_counter() - t) * 1e3
         if not ok or conf2 < now + cfg.doubt_margin or self._reacquired_twin(obs, frame.index, T2, stages) is None:
             log.debug("frame %d: doubt search's pose from frame %d not taken (%.2f against %.2f%s)", frame.index,
@@ -557,6 +552,13 @@ class Tracker:
         self._confident = []
         self._twin_ref = None
         return T2, conf2, True
+
+    def _recovery_worker(self) -> RecoveryWorker:
+        """The recovery worker, started on first use (a loss or a doubt)."""
+        if self._worker is None:
+            self._worker = RecoveryWorker(self._search, name=f"any6d-recovery-{self.model.name}",
+                                          slots=self.recovery_slots)
+        return self._worker
 
     def _verified(self, obs: Observation, frame, T0: np.ndarray, stages,
                   job: Job | None = None) -> tuple[np.ndarray, float, bool, bool, str]:
@@ -700,7 +702,6 @@ class Tracker:
         self.T_prev, self.T = self.T, T
         self.prev_stamp = stamp_ns
         self._held = 0
-        self._velocity_trusted = True   # _track says otherwise for a low-confidence frame
         self._dt = dt if self.velocity is not None else None
 
     def _correct_last(self, T: np.ndarray) -> None:
@@ -772,9 +773,7 @@ class Tracker:
             res = self._search(self._job(obs, frame), None, hint_mask=hint_mask)
             stages["search"] = (time.perf_counter() - t) * 1e3
         else:
-            if self._worker is None:
-                self._worker = RecoveryWorker(self._search, name=f"any6d-recovery-{self.model.name}",
-                                              slots=self.recovery_slots)
+            self._recovery_worker()
             if cfg.recovery == "wait":   # offline evaluation: search this very frame, then go on
                 self._worker.submit(self._job(obs, frame))
                 self._worker.wait_idle()

@@ -652,6 +652,32 @@ def test_the_velocity_centre_after_a_loss_is_where_a_spinning_object_went():
     assert np.linalg.norm(centres[1] - went) < 0.025
 
 
+def test_an_object_found_near_its_last_place_but_turned_gets_the_dense_rotations_there():
+    # a depth segment within 0.3 d of the last place is a centre of its own, not a duplicate of the last place:
+    # only found centres get the dense rotation set, and an object turned while hidden needs it where it is
+    # (the old dedup left the 180-degree twin at 0.37 as the best pose)
+    from tracker.bench._scenes import make_scene
+    from tracker.core.geometry import make_T, rotvec_to_mat
+    from tracker.core.types import Observation
+    from tracker.model.meshes import HELDOUT_SEED0, textured_shape
+    from tracker.stage.render import Renderer
+    from tracker.track.recovery import Job, hypothesis_centres
+    renderer = Renderer()
+    mesh = textured_shape("box", HELDOUT_SEED0)
+    sc = make_scene(mesh, np.random.default_rng(3), renderer, occlusion=(0.0, 0.0))
+    tr = Tracker(ObjectModel("box", mesh), _refiner(), TrackerConfig(use_refiner=True, twin_every=0),
+                 renderer=renderer)
+    d = tr.model.diameter
+    c_true = sc.T_gt[:3, :3] @ tr.views.centre + sc.T_gt[:3, 3]
+    last = make_T(rotvec_to_mat([np.radians(130), 0.0, 0.0]) @ sc.T_gt[:3, :3], sc.T_gt[:3, 3] + [0.16 * d, 0, 0])
+    job = Job(1, Observation.of(sc.rgb, sc.depth, sc.K), 0, 0, last, None, 1.0, 1)
+    found = hypothesis_centres(job, d, tr.model.hull_radius, tr._appearance)[1:]
+    assert min((np.linalg.norm(c - c_true) for c in found), default=np.inf) < 0.12 * d
+    tr._searches = 0   # the next search is a wide one
+    res = tr._search(job, None)
+    turn = np.degrees(np.arccos(np.clip((np.trace(res.T[:3, :3].T @ sc.T_gt[:3, :3]) - 1) / 2, -1, 1)))
+    assert res.cleared and np.linalg.norm(res.T[:3, 3] - sc.T_gt[:3, 3]) < 0.05 * d and turn < 5
+
 
 def _frame_five(rec):
     """(name, model, frame 5, its true pose, its Observation) of a recording."""

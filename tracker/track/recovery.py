@@ -302,11 +302,14 @@ def hypothesis_centres(job: Job, diameter: float, hull_radius: float, app: Appea
     coloured.sort(key=dist)   # a colourful distractor far away comes after the one near the object's last place
     segments.sort(key=dist)
     found = coloured + segments
-    out = list(preds)
+    # a found centre beside a prediction is kept too: it is where the object is measured to be, and only found
+    # centres get the dense rotation set (an object fully in view 0.16 d from its last place, turned while hidden,
+    # had its depth segment dropped as a duplicate of the last place, and no rotation near its own was tried)
+    out: list[np.ndarray] = []
     for c in found:
         if all(np.linalg.norm(c - o) > 0.3 * diameter for o in out):
             out.append(c)
-    return out[:max_centres]
+    return (preds + out)[:max_centres]
 
 
 def rotations_at(c: np.ndarray, R_last: np.ndarray, views: list[np.ndarray], turns: int = 4) -> list[np.ndarray]:

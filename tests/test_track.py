@@ -678,6 +678,33 @@ def test_an_object_found_near_its_last_place_but_turned_gets_the_dense_rotations
     turn = np.degrees(np.arccos(np.clip((np.trace(res.T[:3, :3].T @ sc.T_gt[:3, :3]) - 1) / 2, -1, 1)))
     assert res.cleared and np.linalg.norm(res.T[:3, 3] - sc.T_gt[:3, 3]) < 0.05 * d and turn < 5
 
+def test_a_search_that_ends_on_a_symmetric_twin_tries_the_twins_of_its_best_pose():
+    # the screen ranks a box's turned poses by a faint print and the polish keeps the shape's fit, so a search can
+    # end on a twin scoring low (here 0.27, 179 deg off); its best pose's twins, polished with the print, find it
+    from tracker.bench._scenes import make_scene
+    from tracker.core.geometry import mat_to_rotvec
+    from tracker.core.types import Observation
+    from tracker.model.meshes import HELDOUT_SEED0, textured_shape
+    from tracker.stage.render import Renderer
+    from tracker.track.recovery import Job
+    renderer = Renderer()
+    mesh = textured_shape("box", HELDOUT_SEED0)
+    sc = make_scene(mesh, np.random.default_rng(3), renderer, occlusion=(0.0, 0.0))
+    tr = Tracker(ObjectModel("box", mesh), _refiner(), TrackerConfig(use_refiner=True, twin_every=0),
+                 renderer=renderer)
+    ray = sc.T_gt[:3, 3] / np.linalg.norm(sc.T_gt[:3, 3])
+
+    def along_ray(S):   # the twin's turn axis in the camera frame against the viewing ray
+        a = mat_to_rotvec(S[:3, :3])
+        return abs(float(sc.T_gt[:3, :3] @ (a / np.linalg.norm(a)) @ ray))
+    # the twin turned about the axis most across the view: no turn about the ray reaches the object from it
+    twin = sc.T_gt @ min(tr._twin_turns[0], key=along_ray)
+    job = Job(1, Observation.of(sc.rgb, sc.depth, sc.K), 0, 0, twin, None, 1.0, 1)
+    tr._searches = 1   # the next search is a narrow one: the last pose, moves of it and turns about the ray
+    res = tr._search(job, None)
+    turn = np.degrees(np.arccos(np.clip((np.trace(res.T[:3, :3].T @ sc.T_gt[:3, :3]) - 1) / 2, -1, 1)))
+    assert res.cleared and np.linalg.norm(res.T[:3, 3] - sc.T_gt[:3, 3]) < 0.05 * tr.model.diameter and turn < 5
+
 
 def _frame_five(rec):
     """(name, model, frame 5, its true pose, its Observation) of a recording."""

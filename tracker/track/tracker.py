@@ -38,7 +38,7 @@ from tracker.stage.score import ScoreConfig, score_poses
 from tracker.stage.sparse import SparseConfig, contour_agreement, view_sphere
 from tracker.stage.stage import Stage, StageConfig, StageResult
 from tracker.stage.threads import LOOP_GATE
-from tracker.stage.twins import revolution_axis, twin_transforms
+from tracker.stage.twins import revolution_axis, twin_transforms, twins_of
 from tracker.core.types import Observation, PoseEstimate, TrackState
 
 log = logging.getLogger(__name__)
@@ -109,6 +109,12 @@ class TrackerConfig:
     # a fused model's pose cleared on its colours also needs this sparse score (what judges the next frames): the
     # symmetric twin of a mostly yellow bottle passed dense 0.77 and colours 0.30 with sparse 0.42 (right: 0.75)
     reacquire_sparse: float = 0.6
+    # a known model's pose in full view needs reacquire_sparse too, and reacquire_sparse_faint where its colours are
+    # below reacquire_chroma_sure:
+    # marginal on both bars is not a pose (a bottle turned 127 deg passed colours 0.37 and sparse 0.60; right poses
+    # in full view had colours 0.59-0.92 and sparse 0.78-1.0 over 50 re-acquisitions on three seed sets)
+    reacquire_chroma_sure: float = 0.5
+    reacquire_sparse_faint: float = 0.8
     # ...and no symmetric twin of it (polished with the print) may score this much higher on the sparse score
     reacquire_twin_margin: float = 0.05
     reacquire_settle_frac: float = 0.02   # ...and a second polish moves it at most this x the diameter...
@@ -934,18 +940,32 @@ class Tracker:
         res = stage.run(obs, top, score=None, ms=st)
         top = res.poses
         st["refined"] = (time.perf_counter() - t0) * 1e3
-        if known:   # a fully known surface: the score alone ranks and clears (or, partly hidden, the occluded bar)
-            sc, occ = stage.dense_pair(obs, top, st)
-            ok = (sc >= cfg.reacquire_conf) | (self._clears_occluded(sc, occ) if cfg.reacquire_occluded else False)
-            ok &= np.array([self._in_view(obs, x) for x in top])
-            k = int(np.argmax(np.where(ok, sc + 1.0, sc)))
-            cleared = bool(ok[k])
-        else:   # a fused model: the best pose that clears the bar (a never-seen side scores lower), else the best
-            evs = [self._evidence(obs, x) for x in top]   # the dense score's terms, rendered once per pose
+
+        def judge(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            """(dense scores, which clear the re-acquisition bar) of poses P."""
+            if known:   # a fully known surface: the score alone clears (or, partly hidden, the occluded bar)
+                sc, occ = stage.dense_pair(obs, P, st)
+                ok = (sc >= cfg.reacquire_conf) | (self._clears_occluded(sc, occ) if cfg.reacquire_occluded else False)
+                return sc, ok & np.array([self._in_view(obs, x) for x in P])
+            # a fused model: the bar per pose (a never-seen side scores lower), on the dense terms rendered once
+            evs = [self._evidence(obs, x) for x in P]
             sc = np.array([e["confidence"] for e in evs])
-            ok = np.array([self._clears(obs, x, float(c), job, e)[0] for x, c, e in zip(top, sc, evs)])
-            k = int(np.argmax(np.where(ok, sc + 1.0, sc)))
-            cleared = bool(ok[k])
+            return sc, np.array([self._clears(obs, x, float(c), job, e)[0] for x, c, e in zip(P, sc, evs)])
+        sc, ok = judge(top)
+        if not ok.any() and self._twin_turns[0] and not (stop is not None and stop.is_set()):
+            # the refined poses may all lie on a symmetric twin of the object: the screen ranks a can's or a box's
+            # turned poses by a faint print, and the polish keeps the shape's fit. The best one's twins, polished
+            # with the print, are scored too (a can in full view ended 179 deg off at 0.29, its twin the truth).
+            # Only one that clears is kept: an uncleared twin scoring above seed_conf would seed the next searches
+            # towards itself (a bottle's 127-degree turn, so seeded, was re-acquired at colours 0.37, sparse 0.60)
+            P = twins_of(top[int(np.argmax(sc))], self._twin_turns[0])[1:]
+            P = stage.polish(obs, P, kind="sparse", colour=True, quick=True)
+            sc2, ok2 = judge(P)
+            if ok2.any():
+                top, sc, ok = np.concatenate([top, P]), np.concatenate([sc, sc2]), np.concatenate([ok, ok2])
+            st["twins"] = (time.perf_counter() - t0) * 1e3
+        k = int(np.argmax(np.where(ok, sc + 1.0, sc)))
+        cleared = bool(ok[k])
         T, conf = top[k], float(sc[k])
         st["found"] = (time.perf_counter() - t0) * 1e3
         if cleared and newer is not None:
@@ -1037,7 +1057,8 @@ class Tracker:
             # in full view, the sparse score that judges the frames after it must agree: a box turned 180 deg and
             # 0.36 d off cleared the dense bar at 0.77 (its plain green faces on the true ones) with a sparse 0.57
             sparse = float(self.stage.score(obs, T[None], dense=False)[0]) if not note else 1.0
-            return sparse >= cfg.reacquire_sparse, True, f"{note}, colours {chroma:.2f}, sparse {sparse:.2f}"
+            need = cfg.reacquire_sparse if chroma >= cfg.reacquire_chroma_sure else cfg.reacquire_sparse_faint
+            return sparse >= need, True, f"{note}, colours {chroma:.2f}, sparse {sparse:.2f}"
         ev = ev or self._evidence(obs, T)
         R_exp = job.T_last[:3, :3]
         if job.expected is not None:

@@ -127,6 +127,9 @@ class TrackerConfig:
     seed_rot_deg: float = 15.0     # ...which try it and small moves of it (they follow it onto newer frames)
     local_trans_frac: float = 0.5
     global_every: int = 2          # every this many recovery searches, one is wide (the others stay local)
+    # ...and every one once the object has been lost this long: the last pose is stale by then, and a search
+    # on a camera's pace costs 4-10 frames, local or wide
+    wide_after_s: float = 0.5
     global_viewpoints: int = 8
     velocity_damping: float = 0.9
     twin_every: int = 30           # frames between checks of the pose's symmetric twins (0: never)
@@ -875,7 +878,7 @@ class Tracker:
         # every search: the last pose and small perturbations of it; every global_every-th (the first
         # included): the wide search over depth segments, colour regions and viewpoints
         self._searches += 1
-        wide = cfg.global_every <= 1 or self._searches % cfg.global_every == 1
+        wide = cfg.global_every <= 1 or self._searches % cfg.global_every == 1 or job.lost_s >= cfg.wide_after_s
         if wide:
             self.stats.global_searches += 1
         centres = hypothesis_centres(job, d, self.model.hull_radius, self._appearance, wide=wide)

@@ -572,27 +572,38 @@ class Tracker:
     def _verified(self, obs: Observation, frame, T0: np.ndarray, stages,
                   job: Job | None = None) -> tuple[np.ndarray, float, bool, bool, str]:
         """T0, a pose a search found on an earlier frame, polished on this one and put to the re-acquisition bar:
-        (pose, dense confidence, whether it clears and settles, whether its colours agree, a note for the log). A pose the polish still pulls
-        (a partly visible object coming out from behind a hand) is not yet the object's: it is polished once more
-        and passes only when that moves it little. job: the bar's (default: this loss's, `_job`)."""
+        (pose, dense confidence, whether it clears and settles, whether its colours agree, a note for the log). A pose the
+        polish still pulls (a partly visible object coming out from behind a hand) is not yet the object's: it is
+        polished once more and passes only when that moves it little; one that moved, polished again, settles there and
+        clears the bar there too passes (a pose found frames before, 0.06 d behind the object, converges over three
+        polishes: it was refused at 0.98 on the same frame). job: the bar's (default: this loss's, `_job`)."""
         cfg = self.cfg
+        job = job or self._job(obs, frame)
         fused = self.views.observed is not None   # its bar renders the dense score's terms itself (_evidence)
+
+        def bar(T):
+            ev, occ = (self._evidence(obs, T), None) if fused else (None, None)
+            if fused:
+                conf = ev["confidence"]
+            else:
+                conf, occ = (float(x[0]) for x in self.stage.dense_pair(obs, T[None], stages))
+            return (conf, *self._clears(obs, T, conf, job, ev, occ))
+
+        def settled(A, B):
+            return (np.linalg.norm(B[:3, 3] - A[:3, 3]) / self.model.diameter <= cfg.reacquire_settle_frac
+                    and _turn_deg(B[:3, :3] @ A[:3, :3].T) <= cfg.reacquire_settle_deg)
         T = self.stage.run(obs, T0, refine_iters=0, score=None, ms=stages).poses[0]
-        ev = self._evidence(obs, T) if fused else None
-        occ = None
-        if fused:
-            conf = ev["confidence"]
-        else:
-            conf, occ = (float(x[0]) for x in self.stage.dense_pair(obs, T[None], stages))
-        cleared, colours_ok, why = self._clears(obs, T, conf, job or self._job(obs, frame), ev, occ)
+        conf, cleared, colours_ok, why = bar(T)
         if not cleared:
             return T, conf, False, colours_ok, why
         T2 = self.stage.polish(obs, T[None], kind="sparse", colour=True)[0]
-        moved = np.linalg.norm(T2[:3, 3] - T[:3, 3]) / self.model.diameter
-        turned = _turn_deg(T2[:3, :3] @ T[:3, :3].T)
-        if moved > cfg.reacquire_settle_frac or turned > cfg.reacquire_settle_deg:
-            return T2, conf, False, colours_ok, why + ", still moving under the polish"
-        return T2, conf, True, colours_ok, why
+        if settled(T, T2):
+            return T2, conf, True, colours_ok, why
+        T3 = self.stage.polish(obs, T2[None], kind="sparse", colour=True)[0]
+        if not settled(T2, T3):
+            return T3, conf, False, colours_ok, why + ", still moving under the polish"
+        conf, cleared, colours_ok, why = bar(T3)
+        return T3, conf, cleared, colours_ok, why + ", settled on a third polish"
 
     def _check_twins(self, obs: Observation, frame, T: np.ndarray, conf: float, stages):
         """Every twin_every frames, or when the confidence drops below twin_drop x its running level,

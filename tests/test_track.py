@@ -699,11 +699,29 @@ def test_a_search_that_ends_on_a_symmetric_twin_tries_the_twins_of_its_best_pose
         return abs(float(sc.T_gt[:3, :3] @ (a / np.linalg.norm(a)) @ ray))
     # the twin turned about the axis most across the view: no turn about the ray reaches the object from it
     twin = sc.T_gt @ min(tr._twin_turns[0], key=along_ray)
-    job = Job(1, Observation.of(sc.rgb, sc.depth, sc.K), 0, 0, twin, None, 1.0, 1)
-    tr._searches = 1   # the next search is a narrow one: the last pose, moves of it and turns about the ray
+    job = Job(1, Observation.of(sc.rgb, sc.depth, sc.K), 0, 0, twin, None, 0.2, 1)
+    tr._searches = 1   # the next search, 0.2 s into the loss, is a narrow one: the last pose, moves and turns of it
     res = tr._search(job, None)
+    assert tr.stats.global_searches == 0
     turn = np.degrees(np.arccos(np.clip((np.trace(res.T[:3, :3].T @ sc.T_gt[:3, :3]) - 1) / 2, -1, 1)))
     assert res.cleared and np.linalg.norm(res.T[:3, 3] - sc.T_gt[:3, 3]) < 0.05 * tr.model.diameter and turn < 5
+
+def test_every_search_is_wide_once_the_object_has_been_lost_a_while():
+    from tracker.core.geometry import make_T
+    from tracker.core.types import Observation
+    from tracker.model.meshes import HELDOUT_SEED0, textured_shape
+    from tracker.track.recovery import Job
+    tr = Tracker(ObjectModel("box", textured_shape("box", HELDOUT_SEED0)), None,
+                 TrackerConfig(use_refiner=False, twin_every=0))
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    obs = Observation(np.zeros((480, 640, 3), np.uint8), np.full((480, 640), 0.8, np.float32), K)
+    T = make_T(np.eye(3), [0.0, 0.0, 0.6])
+    wide = []
+    for k, lost_s in enumerate((0.1, 0.2, 0.3, tr.cfg.wide_after_s, tr.cfg.wide_after_s + 1.0)):
+        before = tr.stats.global_searches
+        tr._search(Job(1, obs, 0, k, T, None, lost_s, k), None)
+        wide.append(tr.stats.global_searches > before)
+    assert wide == [True, False, True, True, True]   # global_every 2 until wide_after_s, then every one
 
 
 def _frame_five(rec):

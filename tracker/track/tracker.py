@@ -110,9 +110,9 @@ class TrackerConfig:
     # symmetric twin of a mostly yellow bottle passed dense 0.77 and colours 0.30 with sparse 0.42 (right: 0.75)
     reacquire_sparse: float = 0.6
     # a known model's pose in full view needs reacquire_sparse too, and reacquire_sparse_faint where its colours are
-    # below reacquire_chroma_sure:
-    # marginal on both bars is not a pose (a bottle turned 127 deg passed colours 0.37 and sparse 0.60; right poses
-    # in full view had colours 0.59-0.92 and sparse 0.78-1.0 over 50 re-acquisitions on three seed sets)
+    # below reacquire_chroma_sure: marginal on both bars is not a pose (a bottle turned 127 deg passed colours 0.37
+    # and sparse 0.60; right poses in full view had colours 0.59-0.92 and sparse 0.78-1.0 over 50 re-acquisitions on
+    # three seed sets)
     reacquire_chroma_sure: float = 0.5
     reacquire_sparse_faint: float = 0.8
     # ...and no symmetric twin of it (polished with the print) may score this much higher on the sparse score

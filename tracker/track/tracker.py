@@ -572,22 +572,21 @@ class Tracker:
     def _verified(self, obs: Observation, frame, T0: np.ndarray, stages,
                   job: Job | None = None) -> tuple[np.ndarray, float, bool, bool, str]:
         """T0, a pose a search found on an earlier frame, polished on this one and put to the re-acquisition bar:
-        (pose, dense confidence, whether it clears and settles, whether its colours agree, a note for the log). A pose the
-        polish still pulls (a partly visible object coming out from behind a hand) is not yet the object's: it is
-        polished once more and passes only when that moves it little; one that moved, polished again, settles there and
-        clears the bar there too passes (a pose found frames before, 0.06 d behind the object, converges over three
-        polishes: it was refused at 0.98 on the same frame). job: the bar's (default: this loss's, `_job`)."""
+        (pose, dense confidence, whether it clears and settles, whether its colours agree, a note for the log).
+        A pose the polish still pulls (a partly visible object coming out from behind a hand) is not yet the
+        object's: it is polished once more and passes only when that moves it little. One that moved is polished a
+        third time and passes where that settles it and it clears the bar there (a pose found 0.06 d behind the
+        object eight frames before converges over three polishes; it was refused at 0.98).
+        job: the bar's (default: this loss's, `_job`)."""
         cfg = self.cfg
         job = job or self._job(obs, frame)
-        fused = self.views.observed is not None   # its bar renders the dense score's terms itself (_evidence)
 
-        def bar(T):
-            ev, occ = (self._evidence(obs, T), None) if fused else (None, None)
-            if fused:
-                conf = ev["confidence"]
-            else:
-                conf, occ = (float(x[0]) for x in self.stage.dense_pair(obs, T[None], stages))
-            return (conf, *self._clears(obs, T, conf, job, ev, occ))
+        def bar(T):   # (dense confidence, cleared, colours agree, note)
+            if self.views.observed is not None:   # a fused model's bar renders the dense score's terms (_evidence)
+                ev = self._evidence(obs, T)
+                return (ev["confidence"], *self._clears(obs, T, ev["confidence"], job, ev))
+            conf, occ = (float(x[0]) for x in self.stage.dense_pair(obs, T[None], stages))
+            return (conf, *self._clears(obs, T, conf, job, None, occ))
 
         def settled(A, B):
             return (np.linalg.norm(B[:3, 3] - A[:3, 3]) / self.model.diameter <= cfg.reacquire_settle_frac

@@ -851,3 +851,50 @@ def test_a_held_frame_carries_on_only_a_confident_frames_velocity(box_sequence):
     assert est.confidence == 0.0 and tr._held == 1 and est.state == TrackState.TRACKING
     moved = np.linalg.norm(est.T_cam_obj[:3, 3] - dragged[:3, 3])
     assert moved < good_step + 0.004 < 0.015   # the drag's velocity would have moved it another 1.8 cm
+
+
+def test_the_loop_reacquires_near_the_carried_on_pose_while_the_worker_is_busy(occlusion_sequence, caplog):
+    """With the recovery worker stuck in a search, an object that comes back where its motion carried it is
+    tracked again by the loop's own look, within a few frames of showing, at the right pose."""
+    import threading
+    name, model = _model(occlusion_sequence)
+    meta = json.loads((occlusion_sequence / "meta.json").read_text())
+    _, occ_stop = meta["full_occlusion"][0]
+    tr = Tracker(model, _refiner(), TrackerConfig(use_refiner=USE_REFINER))
+    gate = threading.Event()
+    tr._search = lambda job, stop, hint_mask=None, newer=None: gate.wait(60) and None
+    states = {}
+    with (caplog.at_level(logging.INFO, logger="tracker.track.tracker"),
+          open_source(f"replay:{occlusion_sequence}") as src):
+        for f in src:
+            if tr.T is None:
+                tr.init(f.gt[name], f.stamp_ns)
+                continue
+            states[f.index] = (tr.step(f), f.gt[name])
+    gate.set()
+    tr.close()
+    assert tr.stats.losses >= 1 and tr.stats.looks >= 1
+    back = [i for i in range(occ_stop, occ_stop + 8) if states[i][0].state == TrackState.TRACKING]
+    assert back, "the loop must re-acquire on its own within 8 frames of reappearance"
+    est, gt = states[back[0]]
+    assert np.linalg.norm(est.T_cam_obj[:3, 3] - gt[:3, 3]) < 0.1 * model.diameter
+    assert any("loop's look" in r.getMessage() for r in caplog.records)
+    # and never while the object is hidden
+    assert all(states[i][0].state == TrackState.LOST for i in range(occ_stop - 6, occ_stop - 3))
+
+
+def test_fit_plane_finds_the_support_among_clutter():
+    from tracker.core.geometry import fit_plane
+    rng = np.random.default_rng(3)
+    n_true = np.array([0.1, -0.9, 0.3]) / np.linalg.norm([0.1, -0.9, 0.3])
+    e1 = np.cross(n_true, [1.0, 0, 0]); e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n_true, e1)
+    uv = rng.uniform(-0.4, 0.4, (3000, 2))
+    table = uv[:, :1] * e1 + uv[:, 1:] * e2 + n_true * (0.6 + rng.normal(0, 0.002, (3000, 1)))
+    clutter = rng.uniform(-0.4, 0.4, (1500, 3)) + [0, 0, 0.6]
+    n, d = fit_plane(np.r_[table, clutter], rng)
+    if n @ n_true < 0:
+        n, d = -n, -d
+    assert np.degrees(np.arccos(min(1.0, n @ n_true))) < 2.0 and abs(d + 0.6) < 0.005
+    assert fit_plane(rng.uniform(-1, 1, (2000, 3)), rng) is None   # no plane holds a fifth of a cloud
+    assert fit_plane(table[:20], rng) is None

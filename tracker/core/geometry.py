@@ -138,22 +138,26 @@ def viewpoint_rotations(n: int, inplane: int) -> list[np.ndarray]:
 
 
 def fit_plane(pts: np.ndarray, rng: np.random.Generator, iters: int = 200, tol: float = 0.008):
-    """RANSAC plane (n, d) with n.p + d = 0, or None when there are too few points."""
+    """RANSAC plane (n, d) with n.p + d = 0, or None when there are too few points. All `iters` samples are
+    drawn at once and scored on 400 of the points, the best 8 on all (a wide recovery search fits one per
+    frame: 13 ms in a Python loop)."""
     if len(pts) < 50:
         return None
-    best, best_n = None, 0
-    for _ in range(iters):
-        a, b, c = pts[rng.choice(len(pts), 3, replace=False)]
-        e, f = b - a, c - a
-        n = np.array([e[1] * f[2] - e[2] * f[1], e[2] * f[0] - e[0] * f[2], e[0] * f[1] - e[1] * f[0]])   # np.cross
-        nn = np.linalg.norm(n)
-        if nn < 1e-9:
-            continue
-        n /= nn
-        d = -n @ a
-        cnt = int((np.abs(pts @ n + d) < tol).sum())
-        if cnt > best_n:
-            best, best_n = (n, d), cnt
-    if best is None or best_n < 0.2 * len(pts):
+    a, b, c = (pts[i] for i in rng.integers(0, len(pts), size=(3, iters)))
+    n = np.cross(b - a, c - a)
+    nn = np.linalg.norm(n, axis=1)
+    keep = nn > 1e-9          # a repeated or collinear sample spans no plane
+    if not keep.any():
         return None
-    return best
+    n = n[keep] / nn[keep, None]
+    d = -np.einsum("ij,ij->i", n, a[keep])
+    # preemptive scoring: every sample on a subset, the best few on all points
+    sub = pts[rng.integers(0, len(pts), size=min(len(pts), 400))]
+    pre = (np.abs(sub @ n.T + d) < tol).sum(0)
+    best = np.sort(np.argsort(-pre, kind="stable")[:8])
+    n, d = n[best], d[best]
+    counts = (np.abs(pts @ n.T + d) < tol).sum(0)
+    k = int(np.argmax(counts))   # the first best sample, as a loop keeping strict improvements would
+    if counts[k] < 0.2 * len(pts):
+        return None
+    return n[k], float(d[k])

@@ -40,6 +40,9 @@ SCREEN_FLAT_ALBEDO = 10.0
 # true poses the ratio is 0.48-0.82 (exposure, shading, blur; the track bench's five sequences, every 7th frame), at
 # the wrong poses that outranked a true one 0.1-0.25
 SCREEN_CONTRAST = 0.35
+# a found centre's distance to the predictions counts this much for a colour region (against 1 for a depth segment)
+# when the centres are ranked
+COLOUR_NEARER = 0.5
 WORKER_NICE = 2   # a little behind the frame loop; more starves the search on a busy machine
 
 
@@ -290,7 +293,9 @@ def hypothesis_centres(job: Job, diameter: float, hull_radius: float, app: Appea
 
     def dist(c):
         return min(np.linalg.norm(c - p) for p in preds)
-    # colour regions first (they say "looks like the model"), then depth segments nearest the prediction
+    # colour regions and depth segments nearest the prediction first, a colour region (it says "looks like the
+    # model") as if half as far: a yellow distractor 3.9 d from a bottle's last place came before the bottle's own
+    # segment 0.5 d from it, and took the dense rotations for the 36 frames the bottle came out from under a hand
     coloured, segments = [], []
     if app is not None:
         z_ref = max(float(c_last[2]), 0.1)
@@ -299,9 +304,8 @@ def hypothesis_centres(job: Job, diameter: float, hull_radius: float, app: Appea
             coloured.append(_ray_point(K, u, v, z + hull_radius * 0.5))
     for u, v, z in depth_segments(depth, K, diameter, seed=job.round, step=4):
         segments.append(_ray_point(K, u, v, z + hull_radius * 0.5))
-    coloured.sort(key=dist)   # a colourful distractor far away comes after the one near the object's last place
-    segments.sort(key=dist)
-    found = coloured + segments
+    ranked = [(dist(c) * COLOUR_NEARER, c) for c in coloured] + [(dist(c), c) for c in segments]
+    found = [c for _, c in sorted(ranked, key=lambda kc: kc[0])]
     # a found centre beside a prediction is kept too: it is where the object is measured to be, and only found
     # centres get the dense rotation set (an object fully in view 0.16 d from its last place, turned while hidden,
     # had its depth segment dropped as a duplicate of the last place, and no rotation near its own was tried)
@@ -418,10 +422,19 @@ def depth_snap(vs, H: np.ndarray, depth: np.ndarray, K: np.ndarray, gate: float,
         enough = np.sum(np.isfinite(r), axis=1) >= max(5, points // 8)
         shift = np.zeros(len(H))
         if enough.any():
-            shift[enough] = np.nanmedian(r[enough], axis=1)
+            shift[enough] = _row_nanmedian(r[enough])
         ray = c / np.maximum(np.linalg.norm(c, axis=1, keepdims=True), 1e-9)
         H[:, :3, 3] += ray * (shift / np.maximum(ray[:, 2], 1e-3))[:, None]
     return H
+
+
+def _row_nanmedian(r: np.ndarray) -> np.ndarray:
+    """np.nanmedian(r, axis=1) for rows with a finite entry, by one sort (numpy's goes through masked arrays
+    for short rows: 7 ms of a recovery search)."""
+    s = np.sort(r, axis=1)               # NaN sorts last
+    k = np.isfinite(r).sum(1)
+    i = np.arange(len(r))
+    return 0.5 * (s[i, (k - 1) // 2] + s[i, k // 2])
 
 
 def align_translation(vs, H: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float, step: float,

@@ -130,6 +130,10 @@ class TrackerConfig:
     # ...and every one once the object has been lost this long: the last pose is stale by then, and a search
     # on a camera's pace costs 4-10 frames, local or wide
     wide_after_s: float = 0.5
+    # for this long after a loss, each LOST frame the worker has nothing for is tracked by the loop from the last
+    # pose carried on by the motion at the loss (and from the seed, at any time) (0: never); after that the
+    # carried-on pose is too stale to be in the polish's reach
+    look_s: float = 0.5
     global_viewpoints: int = 8
     velocity_damping: float = 0.9
     twin_every: int = 30           # frames between checks of the pose's symmetric twins (0: never)
@@ -192,6 +196,7 @@ class TrackerStats:
     retry_corrections: int = 0     # ...whose better pose a later frame took
     doubt_searches: int = 0        # searches for a pose tracked at low confidence (TrackerConfig.doubt_frames)...
     doubt_corrections: int = 0     # ...whose pose replaced the tracked one
+    looks: int = 0                 # LOST frames the loop tracked from the carried-on pose or the seed (_look)
     state_changes: list = field(default_factory=list)
 
 
@@ -800,6 +805,10 @@ class Tracker:
             if cfg.recovery == "worker" and (res is None or not res.cleared):
                 # the worker always takes the newest frame; the loop never waits for it
                 self._worker.submit(self._job(obs, frame))
+        if res is None and cfg.recovery == "worker" and cfg.look_s > 0:
+            T = self._look(obs, frame, stages)
+            if T is not None:
+                return self._take_found(obs, frame, T, "by the loop's look near its carried-on pose", stages)
         if res is None:
             return self.T, 0.0
         log.debug("frame %d: search on frame %d: %d hypotheses, best %.2f, %.0f ms", frame.index, res.index,
@@ -812,16 +821,21 @@ class Tracker:
         self._seed = res.T.copy() if res.confidence >= cfg.seed_conf else None
         if not res.cleared:
             return self.T, res.confidence
-        # re-verify on this frame: the object may have moved since the worker's frame (no velocity is
-        # known after a loss, so the prediction is the found pose), polish, then the dense score decides
+        return self._take_found(obs, frame, res.T, f"found on frame {res.index} in {res.search_ms:.0f} ms", stages)
+
+    def _take_found(self, obs: Observation, frame, T_found: np.ndarray, how: str, stages):
+        """(pose, confidence) of a LOST frame given a pose found for it or an earlier frame (a search's, or the
+        loop's own look): re-verified on this frame and checked against its twins; TRACKING again where it passes.
+        The object may have moved since the search's frame, and no velocity is known after a loss: the
+        prediction is the found pose, polished here, and the dense score decides."""
+        cfg = self.cfg
         t = time.perf_counter()
-        T, conf, ok, colours_ok, why = self._verified(obs, frame, res.T, stages)
+        T, conf, ok, colours_ok, why = self._verified(obs, frame, T_found, stages)
         stages["verify"] = (time.perf_counter() - t) * 1e3
         if not ok:
             self.stats.rejected_recoveries += 1
             self._seed = T.copy() if conf >= cfg.seed_conf and colours_ok else None
-            log.info("frame %d: recovery pose from frame %d rejected on re-verification (%.2f%s)",
-                     frame.index, res.index, conf, why)
+            log.info("frame %d: recovery pose (%s) rejected on re-verification (%.2f%s)", frame.index, how, conf, why)
             if self._worker is not None:
                 self._worker.submit(self._job(obs, frame))
             return self.T, conf
@@ -836,12 +850,42 @@ class Tracker:
         self.stats.recoveries += 1
         self._low = 0
         self._set_state(TrackState.TRACKING, f"frame {frame.index}: re-acquired (confidence {conf:.2f}{why}) "
-                                             f"after {self._lost_for} frames, found on frame {res.index} in "
-                                             f"{res.search_ms:.0f} ms")
+                                             f"after {self._lost_for} frames, {how}")
         self._accept(T, frame.stamp_ns, reset=True)
         self.T_prev = None
         self._new_generation()
         return T, conf
+
+    def _look(self, obs: Observation, frame, stages) -> np.ndarray | None:
+        """A pose for this LOST frame tracked like any other from where the object would be had it kept the motion
+        it had at the loss (and from the seed a search left): the loop otherwise only waits for the worker, whose
+        search costs 4-10 frames on a camera's pace, while an object that came out from under a gripper is often
+        still in the polish's reach of its carried-on pose. None unless one scores reacquire_conf; the
+        re-verification (_take_found) decides. Skipped where no depth can judge the carried-on pose (the object
+        still hidden) and after look_s lost."""
+        cfg = self.cfg
+        lost_s = (frame.stamp_ns - self._lost_since) * 1e-9 if self._lost_since is not None else np.inf
+        cand = [self._seed] if self._seed is not None else []
+        if lost_s <= cfg.look_s and self.prev_stamp is not None:
+            # the last pose, and carried on: a velocity a few frames old, extrapolated as a turn about the camera,
+            # often puts it farther off than where the object stopped (a box slowed under a board, 0.3 d against 0.1)
+            cand.append(self.T)
+            v = self._lost_velocity
+            dt = (frame.stamp_ns - self.prev_stamp) * 1e-9
+            if v is not None and 0 < dt < 1.0:
+                xi = v * dt * cfg.velocity_damping
+                cand.append(make_T(rotvec_to_mat(xi[:3]), xi[3:]) @ self.T)
+        tau = self.stage.sparse_cfg.tau(self.model.diameter)
+        cand = [T for T in cand if self._in_image(T, obs.K, obs.depth.shape) >= cfg.min_visible_in_image
+                and depth_evidence(self.views, T, obs.depth, obs.K, tau) >= cfg.min_depth_evidence]
+        if not cand:
+            return None
+        self.stats.looks += 1
+        t = time.perf_counter()
+        res = self._run(obs, np.stack(cand), stages, iters=cfg.loop_iters, near=(cfg.reacquire_conf,))
+        stages["look"] = (time.perf_counter() - t) * 1e3
+        k = int(np.argmax(res.scores))
+        return res.poses[k] if float(res.scores[k]) >= cfg.reacquire_conf else None
 
     def _reacquired_twin(self, obs: Observation, index: int, T: np.ndarray, stages) -> np.ndarray | None:
         """T, a pose that cleared the re-acquisition bar, checked against its symmetric twins on this frame (each

@@ -898,3 +898,34 @@ def test_fit_plane_finds_the_support_among_clutter():
     assert np.degrees(np.arccos(min(1.0, n @ n_true))) < 2.0 and abs(d + 0.6) < 0.005
     assert fit_plane(rng.uniform(-1, 1, (2000, 3)), rng) is None   # no plane holds a fifth of a cloud
     assert fit_plane(table[:20], rng) is None
+
+
+def test_recovery_lag_hands_each_result_over_lag_frames_later_and_repeats_exactly(occlusion_sequence):
+    """recovery "lag" (the bench's stand-in for the paced worker): one search per recovery_lag_frames LOST frames,
+    its result taken up that many frames after its own, and two runs give the same poses."""
+    name, model = _model(occlusion_sequence)
+    with open_source(f"replay:{occlusion_sequence}") as src:
+        frames = list(src)
+
+    def run():
+        tr = Tracker(model, _refiner(), TrackerConfig(use_refiner=USE_REFINER, recovery="lag", recovery_lag_frames=4,
+                                                      look_s=0.0))
+        searched = []
+        real = tr._search
+
+        def search(job, stop, hint_mask=None, newer=None):
+            if tr.state == TrackState.LOST:   # not a doubt search's
+                searched.append(job.index)
+            return real(job, stop, hint_mask, newer)
+        tr._search = search
+        tr.init(frames[0].gt[name], frames[0].stamp_ns)
+        out = [tr.step(f) for f in frames[1:]]
+        tr.close()
+        return out, searched
+    a, searched = run()
+    b, _ = run()
+    assert [e.state for e in a] == [e.state for e in b]
+    assert all(np.array_equal(x.T_cam_obj, y.T_cam_obj) for x, y in zip(a, b))
+    assert len(searched) >= 2 and all(j - i == 4 for i, j in zip(searched, searched[1:]))
+    back = next(e for e in a if e.frame_index > searched[0] and e.state == TrackState.TRACKING)
+    assert (back.frame_index - searched[0]) % 4 == 0   # taken up on a frame a result was due

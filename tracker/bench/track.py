@@ -284,6 +284,11 @@ def run(args) -> int:
     # offline evaluation: each LOST frame waits for its search (what the tracker can do when time is free)
     w, _, _ = _case(recs, lambda m: Tracker(m, refiner, replace(tcfg, recovery="wait")), None, "register", False)
     results["accuracy_offline_wait"] = w
+    # the worker at a fixed cost (each search's result handed over recovery_lag_frames frames after its own frame):
+    # what the paced case measures, without its dependence on the machine's load, the same run to run
+    g, _, _ = _case(recs, lambda m: Tracker(m, refiner, replace(tcfg, recovery="lag")), None, "register", False)
+    g["lag_frames"] = tcfg.recovery_lag_frames
+    results["accuracy_lag"] = g
     if "difficulty" not in args.sim:
         # the easy simulator (difficulty=easy, the figures before the realistic one) on the same objects and seeds,
         # so that the old figures sit beside the new ones in one run

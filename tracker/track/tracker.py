@@ -11,9 +11,10 @@ thread too. A frame below the hard threshold, or M frames below the soft one, or
 image, means LOST.
 
 A LOST tracker never searches on the frame loop: it hands the newest frame to a recovery worker thread
-(tracker/track/recovery.py) and publishes LOST with the last believed pose at the camera's rate. A pose the
-worker finds is re-verified on the current frame (polish, dense score) and only then returns the state
-to TRACKING. `polish="dense"` / `score="dense"` / `recovery="inline"` keep the previous paths for
+(tracker/track/recovery.py) and publishes LOST with the last believed pose at the camera's rate; on a frame
+the worker has nothing for, it only tracks from the last pose (carried on) and the seed once (_look). A pose
+the worker or the look finds is re-verified on the current frame (polish, dense score) and only then returns
+the state to TRACKING. `polish="dense"` / `score="dense"` / `recovery="inline"` keep the previous paths for
 ablation and offline use. A pose the tracker does not believe is never reported as TRACKING.
 """
 from __future__ import annotations
@@ -146,8 +147,11 @@ class TrackerConfig:
     score: str = "sparse"          # "sparse" (dense only near a threshold) | "dense"
     score_margin: float = 0.1      # a sparse score this close to a threshold is re-checked densely
     # "worker": search off the frame loop, which never waits; "wait": the same worker, but each LOST frame
-    # waits for its search (offline evaluation of recordings); "inline": search on the loop's thread
+    # waits for its search (offline evaluation of recordings); "inline": search on the loop's thread; "lag": the
+    # worker's timing at a fixed cost, for repeatable figures: each search's result is handed over
+    # recovery_lag_frames frames after its own, and the next search starts on that frame
     recovery: str = "worker"
+    recovery_lag_frames: int = 5   # a wide search takes ~150 ms on the 2-core bench machine, 4-5 frames at 30 fps
     recovery_hypotheses: int = 32  # polished and scored per search (the best of the screened pool), before
     recovery_dense_centres: int = 1  # ...the refiner sees the best few; found centres with the dense rotations
     recovery_dense_views: int = 80   # viewpoints x recovery_dense_turns turns about the ray at those centres
@@ -290,7 +294,7 @@ class Tracker:
         self.cfg = cfg
         self.state = TrackState.INIT
         for key, allowed in (("polish", ("sparse", "dense")), ("score", ("sparse", "dense")),
-                             ("recovery", ("worker", "wait", "inline"))):
+                             ("recovery", ("worker", "wait", "inline", "lag"))):
             if getattr(cfg, key) not in allowed:
                 raise ValueError(f"tracker.{key} must be one of {allowed}, not {getattr(cfg, key)!r}")
         # the twins and the axis are made here, not on the frame loop (found there, the axis stalled a frame 140 ms)
@@ -312,6 +316,8 @@ class Tracker:
         self._held = 0                             # frames held without depth since the last accepted pose
         self._doubt = 0                            # tracked frames in a row below retry_conf
         self._doubt_pending = False                # a doubt search is on the worker
+        self._lag_due: tuple[int, int] | None = None   # recovery "lag": (generation, frame index) of the pending result
+        self._lag_start = False                        # ...and whether the next search starts at this frame's end
         self._lost_velocity: np.ndarray | None = None   # ...as it was when the object was lost (for the search)
         self._confident: list = []                 # (stamp, pose) of the confident frames of the last SPIN_HISTORY_NS
         self._lost_spin = None                     # (rotation vector per second, its last rotation, its stamp) or None
@@ -417,6 +423,8 @@ class Tracker:
                 self.fusion.offer(obs, T, conf)
         else:
             T, conf = self._recover(obs, frame, stages, hint_mask)
+            if self._lag_start:
+                self._lag_search(obs, frame)
         return self._estimate(frame, T, conf, t0, stages)
 
     # ---------------------------------------------------------------- tracking
@@ -542,7 +550,7 @@ class Tracker:
                 res = self._search(job, None)
             else:
                 self._recovery_worker().submit(job)
-                if cfg.recovery == "wait":
+                if cfg.recovery in ("wait", "lag"):
                     self._worker.wait_idle()
                     res = self._worker.poll(self._generation)
                 else:
@@ -798,14 +806,17 @@ class Tracker:
             stages["search"] = (time.perf_counter() - t) * 1e3
         else:
             self._recovery_worker()
-            if cfg.recovery == "wait":   # offline evaluation: search this very frame, then go on
-                self._worker.submit(self._job(obs, frame))
-                self._worker.wait_idle()
-            res = self._worker.poll(self._generation)
-            if cfg.recovery == "worker" and (res is None or not res.cleared):
-                # the worker always takes the newest frame; the loop never waits for it
-                self._worker.submit(self._job(obs, frame))
-        if res is None and cfg.recovery == "worker" and cfg.look_s > 0:
+            if cfg.recovery == "lag":
+                res = self._lagged(obs, frame)
+            else:
+                if cfg.recovery == "wait":   # offline evaluation: search this very frame, then go on
+                    self._worker.submit(self._job(obs, frame))
+                    self._worker.wait_idle()
+                res = self._worker.poll(self._generation)
+                if cfg.recovery == "worker" and (res is None or not res.cleared):
+                    # the worker always takes the newest frame; the loop never waits for it
+                    self._worker.submit(self._job(obs, frame))
+        if res is None and cfg.recovery in ("worker", "lag") and cfg.look_s > 0:
             T = self._look(obs, frame, stages)
             if T is not None:
                 return self._take_found(obs, frame, T, "by the loop's look near its carried-on pose", stages)
@@ -836,16 +847,14 @@ class Tracker:
             self.stats.rejected_recoveries += 1
             self._seed = T.copy() if conf >= cfg.seed_conf and colours_ok else None
             log.info("frame %d: recovery pose (%s) rejected on re-verification (%.2f%s)", frame.index, how, conf, why)
-            if self._worker is not None:
-                self._worker.submit(self._job(obs, frame))
+            self._search_again(obs, frame)
             return self.T, conf
         # on this frame, after its polish (~10-20 ms): on the search's frame, before it, it refused the demo's
         # right pose at frame 113 (sparse 0.61 against a twin's 0.68) and re-acquired 8 frames later
         if self._reacquired_twin(obs, frame.index, T, stages) is None:
             self.stats.rejected_recoveries += 1
             self._seed = None
-            if self._worker is not None:
-                self._worker.submit(self._job(obs, frame))
+            self._search_again(obs, frame)
             return self.T, conf
         self.stats.recoveries += 1
         self._low = 0
@@ -855,6 +864,40 @@ class Tracker:
         self.T_prev = None
         self._new_generation()
         return T, conf
+
+    def _search_again(self, obs: Observation, frame) -> None:
+        """A found pose was refused on this frame: the worker searches this frame next (with "lag", the next
+        search starts on its schedule)."""
+        if self._worker is not None and self.cfg.recovery != "lag":
+            self._worker.submit(self._job(obs, frame))
+
+    def _lagged(self, obs: Observation, frame) -> Result | None:
+        """recovery "lag": the result of the pending search once recovery_lag_frames frames have passed since its
+        frame (a found pose followed onto this frame), else None; the next search starts at the end of the frame that takes a result (_lag_start), with
+        what the frame made of it (the seed), as the worker is handed the newest frame."""
+        due = self._lag_due
+        if due is not None and due[0] == self._generation:
+            if frame.index < due[1]:
+                return None
+            self._lag_due = None
+            self._lag_start = True
+            res = self._worker.poll(self._generation)
+            if res is not None and res.cleared:
+                # the worker follows a found pose onto the newest frame handed over while it searched: here, this one
+                T, conf = self._follow(obs, res.T)
+                res = replace(res, T=T, confidence=conf, index=frame.index, stamp_ns=frame.stamp_ns)
+            return res
+        self._lag_start = True
+        return None
+
+    def _lag_search(self, obs: Observation, frame) -> None:
+        """recovery "lag": the next search, run to its end on this frame; its result is due lag frames later."""
+        self._lag_start = False
+        if self.state != TrackState.LOST:
+            return
+        self._worker.submit(self._job(obs, frame))
+        self._worker.wait_idle()
+        self._lag_due = (self._generation, frame.index + max(self.cfg.recovery_lag_frames, 1))
 
     def _look(self, obs: Observation, frame, stages) -> np.ndarray | None:
         """A pose for this LOST frame tracked like any other from where the object would be had it kept the motion

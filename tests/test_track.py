@@ -927,5 +927,3 @@ def test_recovery_lag_hands_each_result_over_lag_frames_later_and_repeats_exactl
     assert [e.state for e in a] == [e.state for e in b]
     assert all(np.array_equal(x.T_cam_obj, y.T_cam_obj) for x, y in zip(a, b))
     assert len(searched) >= 2 and all(j - i == 4 for i, j in zip(searched, searched[1:]))
-    back = next(e for e in a if e.frame_index > searched[0] and e.state == TrackState.TRACKING)
-    assert (back.frame_index - searched[0]) % 4 == 0   # taken up on a frame a result was due

@@ -853,6 +853,45 @@ def test_a_held_frame_carries_on_only_a_confident_frames_velocity(box_sequence):
     assert moved < good_step + 0.004 < 0.015   # the drag's velocity would have moved it another 1.8 cm
 
 
+@pytest.mark.parametrize("scant", [True, False])
+def test_a_prediction_with_scant_depth_is_tracked_where_the_stage_reaches_enough(box_sequence, scant):
+    """An object a gripper mostly covers, its prediction lagging a few millimetres towards the gripper: the
+    prediction has too little depth to judge it (held, it stays behind), but the stage from it reaches the
+    object's visible third, which has: the frame is tracked, at the right place. With scant_depth_evidence 1 it
+    is held."""
+    from dataclasses import replace
+    from tracker.track.recovery import depth_evidence
+    name, model = _model(box_sequence)
+    with open_source(f"replay:{box_sequence}") as src:
+        frames = list(src)[:8]
+    cfg = TrackerConfig(use_refiner=False)
+    tr = Tracker(model, None, cfg if scant else replace(cfg, scant_depth_evidence=1.0))
+    tr.init(frames[0].gt[name], frames[0].stamp_ns)
+    for f in frames[1:6]:
+        tr.step(f)
+    f = frames[7]
+    gt = f.gt[name]
+    ys, xs = np.nonzero(f.mask)
+    # a gripper 5 cm in front of the object over the left 65% of it
+    rows = (np.arange(f.depth.shape[0])[:, None] >= ys.min() - 5) & (np.arange(f.depth.shape[0])[:, None] <= ys.max() + 5)
+    cover = rows & (np.arange(f.depth.shape[1])[None, :] < xs.min() + 0.65 * (xs.max() - xs.min()))
+    near = gt[2, 3] - model.diameter / 2 - 0.05
+    depth = np.where(cover & (f.depth > 0), np.minimum(f.depth, near), f.depth).astype(np.float32)
+    lagging = gt.copy()
+    lagging[0, 3] -= 0.004
+    tr.T, tr.T_prev, tr.velocity = lagging, None, None
+    tau = tr.stage.sparse_cfg.tau(model.diameter)
+    ev = [depth_evidence(tr.views, P, depth, f.intrinsics.K, tau) for P in (lagging, gt)]
+    assert cfg.scant_depth_evidence <= ev[0] < cfg.min_depth_evidence <= ev[1]
+    est = tr.step(Frame(f.rgb, depth, f.intrinsics, f.stamp_ns, f.index))
+    err = np.linalg.norm(est.T_cam_obj[:3, 3] - gt[:3, 3])
+    if scant:
+        assert tr.stats.scant_tracked == 1 and tr._held == 0 and est.confidence >= cfg.soft_conf
+        assert err < 0.0025 and est.state == TrackState.TRACKING
+    else:
+        assert tr.stats.scant_frames == 0 and tr._held == 1 and est.confidence == 0.0 and err > 0.0035
+
+
 def test_the_loop_reacquires_near_the_carried_on_pose_while_the_worker_is_busy(occlusion_sequence, caplog):
     """With the recovery worker stuck in a search, an object that comes back where its motion carried it is
     tracked again by the loop's own look, within a few frames of showing, at the right pose."""

@@ -122,6 +122,7 @@ class TrackerConfig:
     reacquire_settle_deg: float = 3.0     # ...and turns it at most this much
     min_visible_in_image: float = 0.25
     min_depth_evidence: float = 0.2   # below this share of the predicted surface with depth to judge it: hold
+    scant_depth_evidence: float = 0.1   # ...unless it has this much and the stage's pose from it reaches the above
     local_hypotheses: int = 10
     local_rot_deg: float = 40.0
     seed_conf: float = 0.35        # a search's best pose at least this plausible seeds the next searches...
@@ -201,6 +202,8 @@ class TrackerStats:
     doubt_searches: int = 0        # searches for a pose tracked at low confidence (TrackerConfig.doubt_frames)...
     doubt_corrections: int = 0     # ...whose pose replaced the tracked one
     looks: int = 0                 # LOST frames the loop tracked from the carried-on pose or the seed (_look)
+    scant_frames: int = 0          # frames whose prediction had scant depth to judge it, tracked anyway (_scant)
+    scant_tracked: int = 0         # ...whose pose reached enough depth and scored: not held
     state_changes: list = field(default_factory=list)
 
 
@@ -463,14 +466,16 @@ class Tracker:
             self._go_lost(frame, "object left the image")
             return T_pred, 0.0
         tau = self.stage.sparse_cfg.tau(self.model.diameter)
-        if depth_evidence(self.views, T_pred, obs.depth, obs.K, tau) < self.cfg.min_depth_evidence:
+        evidence = depth_evidence(self.views, T_pred, obs.depth, obs.K, tau)
+        scant = self._scant(obs, T_pred, evidence, tau, stages) if evidence < self.cfg.min_depth_evidence else None
+        if evidence < self.cfg.min_depth_evidence and scant is None:
             # no depth that could judge the predicted pose (none, or only an occluder's): hold the prediction (the
             # velocity carries on) rather than call it wrong; M such frames in a row still mean LOST
             self._held += 1
             T_pred = self._predict(frame.stamp_ns)   # held: with the velocity a hold may carry on
             self._low_confidence(frame, f"no depth to judge the pose for {self.cfg.lost_frames} frames")
             return (T_pred if self.state == TrackState.TRACKING else self.T), 0.0
-        T, conf = self._refine(obs, frame, T_pred, stages)
+        T, conf = scant if scant is not None else self._refine(obs, frame, T_pred, stages)
         if conf < self.cfg.hard_conf:
             self._go_lost(frame, f"confidence {conf:.2f} below {self.cfg.hard_conf}")
             return T, conf
@@ -489,6 +494,25 @@ class Tracker:
             self._good_velocity = (self.velocity, frame.stamp_ns)
             self._confident = [(s, P) for s, P in self._confident if 0 <= frame.stamp_ns - s <= SPIN_HISTORY_NS]
             self._confident.append((frame.stamp_ns, T.copy()))
+        return T, conf
+
+    def _scant(self, obs: Observation, T_pred: np.ndarray, evidence: float, tau: float,
+               stages) -> tuple[np.ndarray, float] | None:
+        """(pose, confidence) of a frame whose prediction has too little depth to judge it but some
+        (scant_depth_evidence or more): the stage from the prediction, kept where the pose it reaches has
+        min_depth_evidence and scores soft_conf; else None (the frame is held). An object a gripper carries off
+        shows a third of its surface, and a prediction that lags its sudden start loses even that; held on the
+        old velocity, it is lost within lost_frames."""
+        cfg = self.cfg
+        if evidence < cfg.scant_depth_evidence:
+            return None
+        self.stats.scant_frames += 1
+        res = self._run(obs, T_pred, stages, net=self.stage.refiner is not None, iters=cfg.loop_iters,
+                        near=(cfg.soft_conf,))
+        T, conf = res.poses[0], float(res.scores[0])
+        if conf < cfg.soft_conf or depth_evidence(self.views, T, obs.depth, obs.K, tau) < cfg.min_depth_evidence:
+            return None
+        self.stats.scant_tracked += 1
         return T, conf
 
     def _refine(self, obs: Observation, frame, T_pred: np.ndarray, stages) -> tuple[np.ndarray, float]:

@@ -157,7 +157,7 @@ class TrackerConfig:
     recovery_dense_centres: int = 1  # ...the refiner sees the best few; found centres with the dense rotations
     recovery_dense_views: int = 80   # viewpoints x recovery_dense_turns turns about the ray at those centres
     recovery_dense_turns: int = 6
-    recovery_refine_top: int = 2
+    recovery_refine_top: int = 3
     # a found pose follows the newest frame handed over since its search at most this many times: a follow that
     # takes a frame's time (the loop steps several objects) would chase the camera for good; the loop's
     # re-verification takes the pose from there

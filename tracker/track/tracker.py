@@ -1082,8 +1082,11 @@ class Tracker:
             # with the print, are scored too (a can in full view ended 179 deg off at 0.29, its twin the truth).
             # Only one that clears is kept: an uncleared twin scoring above seed_conf would seed the next searches
             # towards itself (a bottle's 127-degree turn, so seeded, was re-acquired at colours 0.37, sparse 0.60)
-            P = twins_of(top[int(np.argmax(sc))], self._twin_turns[0])[1:]
+            # The twins of every refined pose, the best few by the sparse score judged: of three refined poses the
+            # best-scoring one may be a wrong turn of the shape while another is the truth's twin
+            P = np.concatenate([twins_of(x, self._twin_turns[0])[1:] for x in top])
             P = stage.polish(obs, P, kind="sparse", colour=True, quick=True)
+            P = P[np.argsort(-stage.score(obs, P, dense=False), kind="stable")[:cfg.recovery_refine_top]]
             sc2, ok2 = judge(P)
             if ok2.any():
                 top, sc, ok = np.concatenate([top, P]), np.concatenate([sc, sc2]), np.concatenate([ok, ok2])

@@ -136,6 +136,7 @@ class TrackerConfig:
     # pose carried on by the motion at the loss (and from the seed, at any time) (0: never); after that the
     # carried-on pose is too stale to be in the polish's reach
     look_s: float = 0.5
+    look_refiner: bool = True   # the look's candidates through the refiner: twice the polish's time, its reach
     global_viewpoints: int = 8
     velocity_damping: float = 0.9
     twin_every: int = 30           # frames between checks of the pose's symmetric twins (0: never)
@@ -949,7 +950,8 @@ class Tracker:
             return None
         self.stats.looks += 1
         t = time.perf_counter()
-        res = self._run(obs, np.stack(cand), stages, iters=cfg.loop_iters, near=(cfg.reacquire_conf,))
+        res = self._run(obs, np.stack(cand), stages, net=cfg.look_refiner and self.stage.refiner is not None,
+                        iters=cfg.loop_iters, near=(cfg.reacquire_conf,))
         stages["look"] = (time.perf_counter() - t) * 1e3
         k = int(np.argmax(res.scores))
         return res.poses[k] if float(res.scores[k]) >= cfg.reacquire_conf else None

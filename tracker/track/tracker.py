@@ -154,6 +154,7 @@ class TrackerConfig:
     # recovery_lag_frames frames after its own, and the next search starts on that frame
     recovery: str = "worker"
     recovery_lag_frames: int = 5   # a wide search takes ~150 ms on the 2-core bench machine, 4-5 frames at 30 fps
+    recovery_centres: int = 5      # object centres a wide search tries: the predicted ones, then found ones
     recovery_hypotheses: int = 32  # polished and scored per search (the best of the screened pool), before
     recovery_dense_centres: int = 1  # ...the refiner sees the best few; found centres with the dense rotations
     recovery_dense_views: int = 80   # viewpoints x recovery_dense_turns turns about the ray at those centres
@@ -1004,7 +1005,8 @@ class Tracker:
         wide = cfg.global_every <= 1 or self._searches % cfg.global_every == 1 or job.lost_s >= cfg.wide_after_s
         if wide:
             self.stats.global_searches += 1
-        centres = hypothesis_centres(job, d, self.model.hull_radius, self._appearance, wide=wide)
+        centres = hypothesis_centres(job, d, self.model.hull_radius, self._appearance, wide=wide,
+                                     max_centres=cfg.recovery_centres)
         st["centres"] = (time.perf_counter() - t0) * 1e3
         rng = np.random.default_rng(job.round + cfg.seed)
         for c in centres[:2]:

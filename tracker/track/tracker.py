@@ -120,6 +120,7 @@ class TrackerConfig:
     reacquire_twin_margin: float = 0.05
     reacquire_settle_frac: float = 0.02   # ...and a second polish moves it at most this x the diameter...
     reacquire_settle_deg: float = 3.0     # ...and turns it at most this much
+    reacquire_settle_refiner: bool = True   # ...where the second pass is the refiner and the polish
     min_visible_in_image: float = 0.25
     min_depth_evidence: float = 0.2   # below this share of the predicted surface with depth to judge it: hold
     scant_depth_evidence: float = 0.1   # ...unless it has this much and the stage's pose from it reaches the above
@@ -634,7 +635,12 @@ class Tracker:
         conf, cleared, colours_ok, why = bar(T)
         if not cleared:
             return T, conf, False, colours_ok, why
-        T2 = self.stage.polish(obs, T[None], kind="sparse", colour=True)[0]
+        if cfg.reacquire_settle_refiner and self.stage.refiner is not None:
+            # the refiner first: the polish settles in a wrong pose's own minimum as in a right one's, the refiner
+            # pulls a pose 0.16 d off (a bottle re-acquired at 0.81, colours 0.66, sparse 0.82) towards the object
+            T2 = self.stage.run(obs, T[None], refine_iters=cfg.loop_iters, score=None, ms=stages).poses[0]
+        else:
+            T2 = self.stage.polish(obs, T[None], kind="sparse", colour=True)[0]
         if settled(T, T2):
             return T2, conf, True, colours_ok, why
         T3 = self.stage.polish(obs, T2[None], kind="sparse", colour=True)[0]

@@ -706,6 +706,36 @@ def test_a_search_that_ends_on_a_symmetric_twin_tries_the_twins_of_its_best_pose
     turn = np.degrees(np.arccos(np.clip((np.trace(res.T[:3, :3].T @ sc.T_gt[:3, :3]) - 1) / 2, -1, 1)))
     assert res.cleared and np.linalg.norm(res.T[:3, 3] - sc.T_gt[:3, 3]) < 0.05 * tr.model.diameter and turn < 5
 
+@pytest.mark.parametrize("settle_refiner", [True, False])
+def test_the_settling_pass_of_a_found_pose_runs_the_refiner_and_a_right_pose_still_passes(settle_refiner):
+    """A pose found 10 deg and 0.1 d off a box in full view is verified, re-acquired within 0.01 d, with the settling
+    pass through the refiner (its stages timed) or the polish alone (none)."""
+    from types import SimpleNamespace
+    from tracker.bench._scenes import make_scene
+    from tracker.core.geometry import rotvec_to_mat
+    from tracker.core.types import Observation
+    from tracker.eval.metrics import add
+    from tracker.model.meshes import HELDOUT_SEED0, textured_shape
+    from tracker.stage.render import Renderer
+    renderer = Renderer()
+    mesh = textured_shape("box", HELDOUT_SEED0)
+    sc = make_scene(mesh, np.random.default_rng(3), renderer, occlusion=(0.0, 0.0))
+    model = ObjectModel("box", mesh)
+    tr = Tracker(model, _refiner(), TrackerConfig(use_refiner=True, reacquire_settle_refiner=settle_refiner),
+                 renderer=renderer)
+    tr.init(sc.T_gt, 0)
+    tr._lost_since = 0
+    T0 = sc.T_gt.copy()
+    T0[:3, :3] = rotvec_to_mat(np.radians(10.0) * np.array([0.6, 0.0, 0.8])) @ T0[:3, :3]
+    T0[:3, 3] += 0.1 * model.diameter * np.array([0.6, -0.8, 0.0])
+    stages = {}
+    T, conf, ok, colours_ok, _ = tr._verified(Observation.of(sc.rgb, sc.depth, sc.K),
+                                             SimpleNamespace(index=0, stamp_ns=0), T0, stages)
+    assert ok and colours_ok and conf >= tr.cfg.reacquire_conf
+    assert add(T, sc.T_gt, model.sample_points(500)) < 0.01 * model.diameter
+    assert ("refiner_infer" in stages) == settle_refiner
+
+
 def test_every_search_is_wide_once_the_object_has_been_lost_a_while():
     from tracker.core.geometry import make_T
     from tracker.core.types import Observation

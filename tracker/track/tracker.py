@@ -470,14 +470,16 @@ class Tracker:
             return T_pred, 0.0
         tau = self.stage.sparse_cfg.tau(self.model.diameter)
         evidence = depth_evidence(self.views, T_pred, obs.depth, obs.K, tau)
-        scant = self._scant(obs, T_pred, evidence, tau, stages) if evidence < self.cfg.min_depth_evidence else None
-        if evidence < self.cfg.min_depth_evidence and scant is None:
-            # no depth that could judge the predicted pose (none, or only an occluder's): hold the prediction (the
-            # velocity carries on) rather than call it wrong; M such frames in a row still mean LOST
-            self._held += 1
-            T_pred = self._predict(frame.stamp_ns)   # held: with the velocity a hold may carry on
-            self._low_confidence(frame, f"no depth to judge the pose for {self.cfg.lost_frames} frames")
-            return (T_pred if self.state == TrackState.TRACKING else self.T), 0.0
+        scant = None
+        if evidence < self.cfg.min_depth_evidence:
+            scant = self._scant(obs, T_pred, evidence, tau, stages)
+            if scant is None:
+                # no depth that could judge the predicted pose (none, or only an occluder's): hold the prediction
+                # (the velocity carries on) rather than call it wrong; M such frames in a row still mean LOST
+                self._held += 1
+                T_pred = self._predict(frame.stamp_ns)   # held: with the velocity a hold may carry on
+                self._low_confidence(frame, f"no depth to judge the pose for {self.cfg.lost_frames} frames")
+                return (T_pred if self.state == TrackState.TRACKING else self.T), 0.0
         T, conf = scant if scant is not None else self._refine(obs, frame, T_pred, stages)
         if conf < self.cfg.hard_conf:
             self._go_lost(frame, f"confidence {conf:.2f} below {self.cfg.hard_conf}")
@@ -504,7 +506,7 @@ class Tracker:
         """(pose, confidence) of a frame whose prediction has too little depth to judge it but some
         (scant_depth_evidence or more): the stage from the prediction, kept where the pose it reaches has
         min_depth_evidence and scores soft_conf; else None (the frame is held). An object a gripper carries off
-        shows a third of its surface, and a prediction that lags its sudden start loses even that; held on the
+        shows a quarter of its surface, and a prediction that lags its sudden start loses even that; held on the
         old velocity, it is lost within lost_frames."""
         cfg = self.cfg
         if evidence < cfg.scant_depth_evidence:
@@ -1088,12 +1090,11 @@ class Tracker:
         sc, ok = judge(top)
         if not ok.any() and self._twin_turns[0] and not (stop is not None and stop.is_set()):
             # the refined poses may all lie on a symmetric twin of the object: the screen ranks a can's or a box's
-            # turned poses by a faint print, and the polish keeps the shape's fit. The best one's twins, polished
-            # with the print, are scored too (a can in full view ended 179 deg off at 0.29, its twin the truth).
-            # Only one that clears is kept: an uncleared twin scoring above seed_conf would seed the next searches
-            # towards itself (a bottle's 127-degree turn, so seeded, was re-acquired at colours 0.37, sparse 0.60)
-            # The twins of every refined pose, the best few by the sparse score judged: of three refined poses the
-            # best-scoring one may be a wrong turn of the shape while another is the truth's twin
+            # turned poses by a faint print, and the polish keeps the shape's fit. The twins of every refined pose
+            # (the best-scoring one may be a wrong turn while another is the truth's twin), polished with the print,
+            # the best few by the sparse score are judged too (a can in full view ended 179 deg off at 0.29, its twin
+            # the truth). Only one that clears is kept: an uncleared twin scoring above seed_conf would seed the next
+            # searches towards itself (a bottle's 127-degree turn, so seeded, was re-acquired at colours 0.37)
             P = np.concatenate([twins_of(x, self._twin_turns[0])[1:] for x in top])
             P = stage.polish(obs, P, kind="sparse", colour=True, quick=True)
             P = P[np.argsort(-stage.score(obs, P, dense=False), kind="stable")[:cfg.recovery_refine_top]]

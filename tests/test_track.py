@@ -22,6 +22,15 @@ def _model(rec):
 USE_REFINER = TrackerConfig().use_refiner  # follow the shipped default
 
 
+def _after_gt_init(tr, src, name):
+    """The frames of src after the first, on which tracker tr is started at the object's GT pose."""
+    for f in src:
+        if tr.T is None:
+            tr.init(f.gt[name], f.stamp_ns)
+            continue
+        yield f
+
+
 def _refiner():
     from tracker.stage.refiner import Refiner
     return Refiner()
@@ -50,10 +59,7 @@ def test_tracks_a_short_sequence_within_tolerance(box_sequence):
     pts = model.sample_points(500)
     errs = []
     with open_source(f"replay:{short_sequence}") as src:
-        for f in src:
-            if tr.T is None:
-                tr.init(f.gt[name], f.stamp_ns)
-                continue
+        for f in _after_gt_init(tr, src, name):
             est = tr.step(f)
             T = f.gt[name]
             errs.append(np.linalg.norm((pts @ est.T_cam_obj[:3, :3].T + est.T_cam_obj[:3, 3]) -
@@ -71,10 +77,7 @@ def test_loss_is_detected_and_recovered(occlusion_sequence, caplog):
     states = {}
     with (caplog.at_level(logging.INFO, logger="tracker.track.tracker"),
           open_source(f"replay:{occlusion_sequence}") as src):
-        for f in src:
-            if tr.T is None:
-                tr.init(f.gt[name], f.stamp_ns)
-                continue
+        for f in _after_gt_init(tr, src, name):
             est = tr.step(f)
             states[f.index] = est
             # offline evaluation: let the recovery worker finish its search before the next frame (the
@@ -583,10 +586,7 @@ def test_the_turn_expected_after_a_loss_comes_from_the_spin_over_the_last_confid
         return float(np.degrees(np.linalg.norm(mat_to_rotvec(A @ B.T))))
     errs, unturned = [], 0.0
     with open_source(f"replay:{rec}") as src:
-        for f in src:
-            if tr.T is None:
-                tr.init(f.gt[name], f.stamp_ns)
-                continue
+        for f in _after_gt_init(tr, src, name):
             tr.step(f)
             if tr.state == TrackState.LOST:
                 job = tr._job(Observation.of(f.rgb, f.depth, f.intrinsics.K), f)
@@ -935,10 +935,7 @@ def test_the_loop_reacquires_near_the_carried_on_pose_while_the_worker_is_busy(o
     states = {}
     with (caplog.at_level(logging.INFO, logger="tracker.track.tracker"),
           open_source(f"replay:{occlusion_sequence}") as src):
-        for f in src:
-            if tr.T is None:
-                tr.init(f.gt[name], f.stamp_ns)
-                continue
+        for f in _after_gt_init(tr, src, name):
             states[f.index] = (tr.step(f), f.gt[name])
     gate.set()
     tr.close()

@@ -275,6 +275,15 @@ def _velocity(T_from: np.ndarray, T_to: np.ndarray, dt: float) -> np.ndarray:
     return np.concatenate([mat_to_rotvec(delta[:3, :3]), delta[:3, 3]]) / dt
 
 
+def _carried_on(T: np.ndarray, v: np.ndarray | None, dt: float, damping: float) -> np.ndarray:
+    """T moved on by the motion v (_velocity's) over dt seconds, damped; T itself (a copy) without a motion or
+    across a gap that is no frame step (dt not in (0, 1) s)."""
+    if v is None or not 0 < dt < 1.0:
+        return T.copy()
+    xi = v * dt * damping
+    return make_T(rotvec_to_mat(xi[:3]), xi[3:]) @ T
+
+
 def _turn_deg(R: np.ndarray) -> float:
     """The angle of rotation R, in degrees."""
     return float(np.degrees(np.linalg.norm(mat_to_rotvec(R))))
@@ -443,13 +452,9 @@ class Tracker:
             # frame is not carried on: it is the occluder's drag (0.05 d on the frame before a hold walked the pose
             # 0.23 d off over two held frames, and the polish kept it there); the last confident frame's is
             v = good if at is not None and 0 <= stamp_ns - at < LOST_VELOCITY_MAX_AGE_NS else None
-        if v is None or self.prev_stamp is None:
+        if self.prev_stamp is None:
             return self.T.copy()
-        dt = (stamp_ns - self.prev_stamp) * 1e-9
-        if not 0 < dt < 1.0:
-            return self.T.copy()
-        xi = v * dt * self.cfg.velocity_damping
-        return make_T(rotvec_to_mat(xi[:3]), xi[3:]) @ self.T
+        return _carried_on(self.T, v, (stamp_ns - self.prev_stamp) * 1e-9, self.cfg.velocity_damping)
 
     def _run(self, obs: Observation, T: np.ndarray, stages, net: bool = True, dense: bool = False,
              stage: Stage | None = None, iters: int | None = None,
@@ -512,8 +517,7 @@ class Tracker:
         if evidence < cfg.scant_depth_evidence:
             return None
         self.stats.scant_frames += 1
-        res = self._run(obs, T_pred, stages, net=self.stage.refiner is not None, iters=cfg.loop_iters,
-                        near=(cfg.soft_conf,))
+        res = self._run(obs, T_pred, stages, iters=cfg.loop_iters, near=(cfg.soft_conf,))
         T, conf = res.poses[0], float(res.scores[0])
         if conf < cfg.soft_conf or depth_evidence(self.views, T, obs.depth, obs.K, tau) < cfg.min_depth_evidence:
             return None
@@ -907,8 +911,9 @@ class Tracker:
 
     def _lagged(self, obs: Observation, frame) -> Result | None:
         """recovery "lag": the result of the pending search once recovery_lag_frames frames have passed since its
-        frame (a found pose followed onto this frame), else None; the next search starts at the end of the frame that takes a result (_lag_start), with
-        what the frame made of it (the seed), as the worker is handed the newest frame."""
+        frame (a found pose followed onto this frame), else None. The next search starts at the end of the frame
+        that takes a result (_lag_start), with what the frame made of it (the seed), as the worker is handed the
+        newest frame."""
         due = self._lag_due
         if due is not None and due[0] == self._generation:
             if frame.index < due[1]:
@@ -947,11 +952,9 @@ class Tracker:
             # the last pose, and carried on: a velocity a few frames old, extrapolated as a turn about the camera,
             # often puts it farther off than where the object stopped (a box slowed under a board, 0.3 d against 0.1)
             cand.append(self.T)
-            v = self._lost_velocity
             dt = (frame.stamp_ns - self.prev_stamp) * 1e-9
-            if v is not None and 0 < dt < 1.0:
-                xi = v * dt * cfg.velocity_damping
-                cand.append(make_T(rotvec_to_mat(xi[:3]), xi[3:]) @ self.T)
+            if self._lost_velocity is not None and 0 < dt < 1.0:   # else it would be the last pose again
+                cand.append(_carried_on(self.T, self._lost_velocity, dt, cfg.velocity_damping))
         tau = self.stage.sparse_cfg.tau(self.model.diameter)
         cand = [T for T in cand if self._in_image(T, obs.K, obs.depth.shape) >= cfg.min_visible_in_image
                 and depth_evidence(self.views, T, obs.depth, obs.K, tau) >= cfg.min_depth_evidence]
@@ -959,8 +962,8 @@ class Tracker:
             return None
         self.stats.looks += 1
         t = time.perf_counter()
-        res = self._run(obs, np.stack(cand), stages, net=cfg.look_refiner and self.stage.refiner is not None,
-                        iters=cfg.loop_iters, near=(cfg.reacquire_conf,))
+        res = self._run(obs, np.stack(cand), stages, net=cfg.look_refiner, iters=cfg.loop_iters,
+                        near=(cfg.reacquire_conf,))
         stages["look"] = (time.perf_counter() - t) * 1e3
         k = int(np.argmax(res.scores))
         return res.poses[k] if float(res.scores[k]) >= cfg.reacquire_conf else None

@@ -10,7 +10,7 @@ from devices import Frame, open_source
 from tracker.model.object_model import ObjectModel, load_mesh
 from tracker.sim.synthetic import SimSpec, generate
 from tracker.track.tracker import Tracker, TrackerConfig
-from tracker.core.types import TrackState
+from tracker.core.types import Observation, TrackState
 
 
 def _model(rec):
@@ -993,3 +993,23 @@ def test_recovery_lag_hands_each_result_over_lag_frames_later_and_repeats_exactl
     assert [e.state for e in a] == [e.state for e in b]
     assert all(np.array_equal(x.T_cam_obj, y.T_cam_obj) for x, y in zip(a, b))
     assert len(searched) >= 2 and all(j - i == 4 for i, j in zip(searched, searched[1:]))
+
+
+def test_the_loop_looks_from_a_seed_once(box_sequence):
+    """Long after a loss the loop's look tracks from a search's seed on the next frame only: tracked from again
+    on every frame, a stale seed cost the loop a stage run per frame and starved the worker of the cores."""
+    name, model = _model(box_sequence)
+    with open_source(f"replay:{box_sequence}") as src:
+        frames = list(src)[:3]
+    tr = Tracker(model, None, TrackerConfig(use_refiner=False))
+    tr.init(frames[0].gt[name], frames[0].stamp_ns)
+    tr.state, tr._lost_since = TrackState.LOST, frames[0].stamp_ns - 10 * 10**9   # lost 10 s: past look_s
+    tr._seed = frames[1].gt[name].copy()
+    obs = [Observation.of(f.rgb, f.depth, f.intrinsics.K) for f in frames[1:]]
+    T = tr._look(obs[0], frames[1], {})
+    assert tr.stats.looks == 1 and T is not None
+    assert np.linalg.norm(T[:3, 3] - frames[1].gt[name][:3, 3]) < 0.01
+    assert tr._look(obs[1], frames[2], {}) is None and tr.stats.looks == 1   # the same seed: no second look
+    tr._seed = frames[2].gt[name].copy()                                     # a new seed is looked from
+    assert tr._look(obs[1], frames[2], {}) is not None and tr.stats.looks == 2
+    tr.close()

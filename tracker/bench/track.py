@@ -249,7 +249,7 @@ def run(args) -> int:
     from dataclasses import replace
     from tracker.pipeline import Pipeline, PipelineConfig, SinkConfig
     from tracker.stage.refiner import Refiner
-    from tracker.sim.synthetic import resolve
+    from tracker.sim.synthetic import EFFECT_KEYS, resolve
     from tracker.stage.threads import pin_threads
     from tracker.track.tracker import Tracker, TrackerConfig
     pinned = pin_threads()
@@ -289,9 +289,11 @@ def run(args) -> int:
     g, _, _ = _case(recs, lambda m: Tracker(m, refiner, replace(tcfg, recovery="lag")), None, "register", False)
     g["lag_frames"] = tcfg.recovery_lag_frames
     results["accuracy_lag"] = g
-    if "difficulty" not in args.sim:
+    sim_keys = {item.split("=", 1)[0].strip() for item in args.sim.split(",") if item.strip()}
+    if "difficulty" not in sim_keys and not sim_keys & set(EFFECT_KEYS):
         # the easy simulator (difficulty=easy, the figures before the realistic one) on the same objects and seeds,
-        # so that the old figures sit beside the new ones in one run
+        # so that the old figures sit beside the new ones in one run; not where --sim sets an effect the easy
+        # simulator does not have (shadow=0: the effect table's rows)
         easy = [resolve(spec_for(name, args.frames, seed=100 + i, extra=f"{args.sim},difficulty=easy"))
                 for i, name in enumerate(OBJECTS[: args.objects])]
         e, _, _ = _case(easy, lambda m: Tracker(m, refiner, tcfg), None, "register", pace)

@@ -327,6 +327,7 @@ class Tracker:
         self._generation = 0
         self._searches = 0
         self._seed: np.ndarray | None = None       # the best plausible pose recovery has found for this loss
+        self._looked_seed: np.ndarray | None = None  # ...the one the loop's look last tracked from
         self._good_velocity = None                 # (velocity, stamp) of the last confidently tracked frame
         self._held = 0                             # frames held without depth since the last accepted pose
         self._doubt = 0                            # tracked frames in a row below retry_conf
@@ -947,7 +948,10 @@ class Tracker:
         still hidden) and after look_s lost."""
         cfg = self.cfg
         lost_s = (frame.stamp_ns - self._lost_since) * 1e-9 if self._lost_since is not None else np.inf
-        cand = [self._seed] if self._seed is not None else []
+        # a seed once: tracked from again on every frame, a stale one cost the loop 30-50 ms a frame and starved
+        # the worker of the cores (searches 3x their CPU time, found poses stale: the easy sugar box never re-acquired)
+        cand = [self._seed] if self._seed is not None and self._seed is not self._looked_seed else []
+        self._looked_seed = self._seed
         if lost_s <= cfg.look_s and self.prev_stamp is not None:
             # the last pose, and carried on: a velocity a few frames old, extrapolated as a turn about the camera,
             # often puts it farther off than where the object stopped (a box slowed under a board, 0.3 d against 0.1)

@@ -195,7 +195,6 @@ def test_worker_results_never_land_on_another_loss():
         seen.append(job.index)
         return Result(job.generation, job.T_last, 0.9, job.stamp_ns, job.index, 1, 0.0)
     w = RecoveryWorker(search)
-    from tracker.core.types import Observation
     obs = Observation(np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.float32), np.eye(3))
     job = Job(1, obs, 0, 7, np.eye(4), None, 0.0, 1)
     w.submit(job)
@@ -332,7 +331,6 @@ def test_reacquisition_colour_check_survives_sensor_noise_on_a_dark_print(tmp_pa
 def test_cancel_stops_the_running_search():
     """A re-acquisition cancels the worker: a search still running must give up, not take the CPU on."""
     import threading
-    from tracker.core.types import Observation
     from tracker.track.recovery import Job, RecoveryWorker, Result
     started, gave_up = threading.Event(), threading.Event()
 
@@ -422,7 +420,6 @@ def test_depth_evidence_tells_an_unjudgeable_frame_from_a_wrong_pose(box_sequenc
 
 
 def test_a_quick_search_does_not_hide_a_wide_ones_better_result():
-    from tracker.core.types import Observation
     from tracker.track.recovery import Job, RecoveryWorker, Result
     conf = {1: 0.6, 2: 0.0}
     w = RecoveryWorker(lambda j, s, newer=None: Result(j.generation, np.eye(4), conf[j.index], 0, j.index, 1, 0.0))
@@ -438,7 +435,6 @@ def test_a_found_pose_follows_at_most_recovery_follow_max_newer_frames(box_seque
     """A search that found the object follows it onto the newest frames handed over since, but stops after
     recovery_follow_max of them: when every follow takes a frame's time, new frames keep coming and the chase
     would never hand the pose to the loop."""
-    from tracker.core.types import Observation
     from tracker.track.recovery import Job
     name, model = _model(box_sequence)
     cfg = TrackerConfig(use_refiner=USE_REFINER, recovery="inline", recovery_follow_max=2)
@@ -489,7 +485,6 @@ def _gate_scene(R_true=None):
     size) in front of a wall: (model, frame's Observation, true pose, distractor centre)."""
     import trimesh
     from tracker.core.geometry import make_T, rotvec_to_mat
-    from tracker.core.types import Observation
     from tracker.stage.render import Renderer
     from tracker.track.fusion import TsdfMap
     K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
@@ -575,7 +570,6 @@ def test_reacquisition_on_a_fused_models_colours_also_needs_the_sparse_score_and
 
 def test_the_turn_expected_after_a_loss_comes_from_the_spin_over_the_last_confident_frames(tmp_path):
     from tracker.core.geometry import mat_to_rotvec
-    from tracker.core.types import Observation
     spec = SimSpec(object="shape:box:5", frames=50, width=320, height=240, fx=300.0, profile="turn",
                    occluders=0, full_occlusion=15, seed=4, hand=0)
     rec = generate(spec, tmp_path / "rec")
@@ -603,7 +597,6 @@ def test_reacquisition_of_a_half_hidden_object_excuses_the_hand_but_not_a_pose_b
     the same object pushed back behind what the depth shows, or with less of it in the image than
     reacquire_in_image, does not."""
     from tracker.bench._scenes import make_scene
-    from tracker.core.types import Observation
     from tracker.model.meshes import HELDOUT_SEED0, textured_shape
     from tracker.stage.render import Renderer
     from tracker.track.recovery import Job
@@ -636,7 +629,6 @@ def test_the_velocity_centre_after_a_loss_is_where_a_spinning_object_went():
     # the tracker's velocity moves a pose by a rotation about the camera's origin and a translation: for an object
     # 0.6 m away spinning about itself, the translation alone points ~1 m/s the wrong way
     from tracker.core.geometry import make_T, rotvec_to_mat
-    from tracker.core.types import Observation
     from tracker.track.recovery import Job, hypothesis_centres
     from tracker.track.tracker import _velocity
     dt, lost_s = 1 / 30, 0.5
@@ -658,7 +650,6 @@ def test_an_object_found_near_its_last_place_but_turned_gets_the_dense_rotations
     # (the old dedup left the 180-degree twin at 0.37 as the best pose)
     from tracker.bench._scenes import make_scene
     from tracker.core.geometry import make_T, rotvec_to_mat
-    from tracker.core.types import Observation
     from tracker.model.meshes import HELDOUT_SEED0, textured_shape
     from tracker.stage.render import Renderer
     from tracker.track.recovery import Job, hypothesis_centres
@@ -683,7 +674,6 @@ def test_a_search_that_ends_on_a_symmetric_twin_tries_the_twins_of_its_best_pose
     # end on a twin scoring low (here 0.27, 179 deg off); its best pose's twins, polished with the print, find it
     from tracker.bench._scenes import make_scene
     from tracker.core.geometry import mat_to_rotvec
-    from tracker.core.types import Observation
     from tracker.model.meshes import HELDOUT_SEED0, textured_shape
     from tracker.stage.render import Renderer
     from tracker.track.recovery import Job
@@ -713,7 +703,6 @@ def test_the_settling_pass_of_a_found_pose_runs_the_refiner_and_a_right_pose_sti
     from types import SimpleNamespace
     from tracker.bench._scenes import make_scene
     from tracker.core.geometry import rotvec_to_mat
-    from tracker.core.types import Observation
     from tracker.eval.metrics import add
     from tracker.model.meshes import HELDOUT_SEED0, textured_shape
     from tracker.stage.render import Renderer
@@ -738,7 +727,6 @@ def test_the_settling_pass_of_a_found_pose_runs_the_refiner_and_a_right_pose_sti
 
 def test_every_search_is_wide_once_the_object_has_been_lost_a_while():
     from tracker.core.geometry import make_T
-    from tracker.core.types import Observation
     from tracker.model.meshes import HELDOUT_SEED0, textured_shape
     from tracker.track.recovery import Job
     tr = Tracker(ObjectModel("box", textured_shape("box", HELDOUT_SEED0)), None,
@@ -756,7 +744,6 @@ def test_every_search_is_wide_once_the_object_has_been_lost_a_while():
 
 def _frame_five(rec):
     """(name, model, frame 5, its true pose, its Observation) of a recording."""
-    from tracker.core.types import Observation
     name, model = _model(rec)
     with open_source(f"replay:{rec}:5:6") as src:
         f = next(iter(src))

@@ -249,7 +249,8 @@ def run(args) -> int:
     from dataclasses import replace
     from tracker.pipeline import Pipeline, PipelineConfig, SinkConfig
     from tracker.stage.refiner import Refiner
-    from tracker.sim.synthetic import EFFECT_KEYS, resolve
+    from tracker.core.config import SpecError
+    from tracker.sim.synthetic import resolve
     from tracker.stage.threads import pin_threads
     from tracker.track.tracker import Tracker, TrackerConfig
     pinned = pin_threads()
@@ -289,15 +290,18 @@ def run(args) -> int:
     g, _, _ = _case(recs, lambda m: Tracker(m, refiner, replace(tcfg, recovery="lag")), None, "register", False)
     g["lag_frames"] = tcfg.recovery_lag_frames
     results["accuracy_lag"] = g
-    sim_keys = {item.split("=", 1)[0].strip() for item in args.sim.split(",") if item.strip()}
-    if "difficulty" not in sim_keys and not sim_keys & set(EFFECT_KEYS):
+    if "difficulty" not in args.sim:
         # the easy simulator (difficulty=easy, the figures before the realistic one) on the same objects and seeds,
         # so that the old figures sit beside the new ones in one run; not where --sim sets an effect the easy
-        # simulator does not have (shadow=0: the effect table's rows)
-        easy = [resolve(spec_for(name, args.frames, seed=100 + i, extra=f"{args.sim},difficulty=easy"))
-                for i, name in enumerate(OBJECTS[: args.objects])]
-        e, _, _ = _case(easy, lambda m: Tracker(m, refiner, tcfg), None, "register", pace)
-        results["accuracy_easy"] = e
+        # simulator does not have (shadow=0: the effect table's rows), which its spec parser refuses
+        try:
+            easy = [resolve(spec_for(name, args.frames, seed=100 + i, extra=f"{args.sim},difficulty=easy"))
+                    for i, name in enumerate(OBJECTS[: args.objects])]
+        except SpecError:
+            easy = None
+        if easy is not None:
+            e, _, _ = _case(easy, lambda m: Tracker(m, refiner, tcfg), None, "register", pace)
+            results["accuracy_easy"] = e
     p, _, speed_p = _case(recs, IcpTracker, None, "gt", False)
     p["speed"] = {"latency_ms": speed_p["latency_ms"], "cpu_ms_per_frame": speed_p["cpu_ms_per_frame"]}
     results["peer_icp"] = p

@@ -275,11 +275,11 @@ def _velocity(T_from: np.ndarray, T_to: np.ndarray, dt: float) -> np.ndarray:
     return np.concatenate([mat_to_rotvec(delta[:3, :3]), delta[:3, 3]]) / dt
 
 
-def _carried_on(T: np.ndarray, v: np.ndarray | None, dt: float, damping: float) -> np.ndarray:
-    """T moved on by the motion v (_velocity's) over dt seconds, damped; T itself (a copy) without a motion or
-    across a gap that is no frame step (dt not in (0, 1) s)."""
+def _carried_on(T: np.ndarray, v: np.ndarray | None, dt: float, damping: float) -> np.ndarray | None:
+    """T moved on by the motion v (_velocity's) over dt seconds, damped; None without a motion or across a gap
+    that is no frame step (dt not in (0, 1) s)."""
     if v is None or not 0 < dt < 1.0:
-        return T.copy()
+        return None
     xi = v * dt * damping
     return make_T(rotvec_to_mat(xi[:3]), xi[3:]) @ T
 
@@ -327,7 +327,7 @@ class Tracker:
         self._generation = 0
         self._searches = 0
         self._seed: np.ndarray | None = None       # the best plausible pose recovery has found for this loss
-        self._looked_seed: np.ndarray | None = None  # ...the one the loop's look last tracked from
+        self._looked_seed: np.ndarray | None = None  # ...the one the loop's look last had (tracked from or not in reach)
         self._good_velocity = None                 # (velocity, stamp) of the last confidently tracked frame
         self._held = 0                             # frames held without depth since the last accepted pose
         self._doubt = 0                            # tracked frames in a row below retry_conf
@@ -455,7 +455,8 @@ class Tracker:
             v = good if at is not None and 0 <= stamp_ns - at < LOST_VELOCITY_MAX_AGE_NS else None
         if self.prev_stamp is None:
             return self.T.copy()
-        return _carried_on(self.T, v, (stamp_ns - self.prev_stamp) * 1e-9, self.cfg.velocity_damping)
+        T = _carried_on(self.T, v, (stamp_ns - self.prev_stamp) * 1e-9, self.cfg.velocity_damping)
+        return T if T is not None else self.T.copy()
 
     def _run(self, obs: Observation, T: np.ndarray, stages, net: bool = True, dense: bool = False,
              stage: Stage | None = None, iters: int | None = None,
@@ -956,9 +957,10 @@ class Tracker:
             # the last pose, and carried on: a velocity a few frames old, extrapolated as a turn about the camera,
             # often puts it farther off than where the object stopped (a box slowed under a board, 0.3 d against 0.1)
             cand.append(self.T)
-            dt = (frame.stamp_ns - self.prev_stamp) * 1e-9
-            if self._lost_velocity is not None and 0 < dt < 1.0:   # else it would be the last pose again
-                cand.append(_carried_on(self.T, self._lost_velocity, dt, cfg.velocity_damping))
+            carried = _carried_on(self.T, self._lost_velocity, (frame.stamp_ns - self.prev_stamp) * 1e-9,
+                                  cfg.velocity_damping)
+            if carried is not None:
+                cand.append(carried)
         tau = self.stage.sparse_cfg.tau(self.model.diameter)
         cand = [T for T in cand if self._in_image(T, obs.K, obs.depth.shape) >= cfg.min_visible_in_image
                 and depth_evidence(self.views, T, obs.depth, obs.K, tau) >= cfg.min_depth_evidence]

@@ -479,6 +479,61 @@ def test_a_colour_region_takes_its_depth_from_the_model_coloured_pixels():
     assert abs(z - 0.6) < 0.01
 
 
+def test_observed_colours_are_the_cameras_and_leave_out_a_hand_in_front():
+    """The colours the search's appearance is made of are the image's at the model's depth-confirmed surface: the
+    camera's tint of the albedo, never a nearer hand's, which the depth shows in front."""
+    import trimesh
+    from tracker.core.geometry import make_T
+    from tracker.stage.render import Renderer
+    from tracker.stage.sparse import SparseConfig, view_sphere
+    from tracker.track.recovery import observed_colours
+    K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
+    box = trimesh.creation.box((0.08, 0.08, 0.08)).subdivide().subdivide().subdivide()
+    red = np.floor(box.vertices[:, 0] / 0.02) % 2 == 0
+    box.visual = trimesh.visual.ColorVisuals(box, vertex_colors=np.where(red[:, None], [220, 40, 40, 255],
+                                                                           [40, 60, 220, 255]).astype(np.uint8))
+    model = ObjectModel("box", box)
+    renderer = Renderer(threads=1)
+    T = make_T(np.eye(3), [0.0, 0.0, 0.5])
+    r = renderer.render(model.mesh, T, K, size=(320, 240), image_size=(320, 240))
+    depth = np.where(r.depth[0] > 0, r.depth[0], 1.0).astype(np.float32)
+    rgb = np.clip(r.rgb[0].astype(float) * [0.7, 1.0, 1.3], 0, 255).astype(np.uint8)   # the camera's white balance
+    rgb[r.depth[0] <= 0] = (120, 120, 120)
+    hand = np.zeros(depth.shape, bool)
+    hand[:, :160] = True                                  # a hand 10 cm in front covers the left half
+    rgb[hand], depth[hand] = (200, 150, 110), 0.4
+    vs = view_sphere(model, SparseConfig(), renderer)
+    px = observed_colours(vs, T, rgb, depth, K, tau=0.01)
+    assert len(px) >= 20
+    assert not np.any(np.all(px == (200, 150, 110), axis=1))   # nothing of the hand
+    assert not np.any(np.all(px == (120, 120, 120), axis=1))   # ...nor of the background
+    assert np.all(px[:, 1] < 100)                              # red, blue and their blend at the stripes' edges
+    assert px[:, 2].max() == 255 and px[:, 0].max() < 200      # ...as the camera's tint shows them
+
+
+def test_the_search_looks_for_the_colours_the_camera_showed(tmp_path):
+    """After confidently tracked frames the tracker's appearance is made of the observed colours, and a colour
+    region from it lies on the object."""
+    from tracker.track.recovery import colour_regions
+    spec = SimSpec(object="shape:box:5", frames=24, width=320, height=240, fx=300.0, profile="smooth",
+                   occluders=0, seed=4, hand=0)
+    rec = generate(spec, tmp_path / "rec")
+    name, model = _model(rec)
+    cfg = TrackerConfig(use_refiner=USE_REFINER, appearance_every=2, appearance_min_points=100)
+    tr = Tracker(model, _refiner() if USE_REFINER else None, cfg)
+    rendered = tr._appearance
+    with open_source(f"replay:{rec}") as src:
+        for f in _after_gt_init(tr, src, name):
+            tr.step(f)
+            last = f
+    tr.close()
+    assert tr.state == TrackState.TRACKING and tr._appearance is not rendered
+    obj_px = model.diameter * 300.0 / last.gt[name][2, 3]
+    u, v, _, _ = colour_regions(last.rgb, last.depth, tr._appearance, obj_px)[0]
+    ys, xs = np.nonzero(last.mask)
+    assert xs.min() - 5 <= u <= xs.max() + 5 and ys.min() - 5 <= v <= ys.max() + 5
+
+
 def _gate_scene(R_true=None):
     """A fused model of a striped box whose +z side was never observed (one camera saw its -z face), and a
     frame of the real box turned to show that side (or by R_true), beside a cylinder (a distractor of about its

@@ -207,6 +207,17 @@ class Appearance:
         return cls(hist.astype(np.float32), sat > 40)
 
 
+def observed_colours(vs, T: np.ndarray, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, tau: float,
+                     points: int = 96) -> np.ndarray:
+    """n x 3 uint8: the image's colours at the closest view's surface points at pose T that meet the observed
+    depth within tau, so not an occluder's in front nor the background's behind: what the camera makes of the
+    model's colours (its exposure, white balance and noise), which the rendered albedo is not."""
+    p, _ = _view_points(vs, T[None], points)
+    z, d, inside, u, v = _observed_at(p, depth, K)
+    met = (inside & (d > 0) & (np.abs(d - z) < tau))[0]
+    return rgb[v[0][met], u[0][met]]
+
+
 def colour_regions(rgb: np.ndarray, depth: np.ndarray, app: Appearance, obj_px: float, keep: int = 2,
                    step: int = 4) -> list[tuple[float, float, float, float]]:
     """(u, v, strength, z) of image regions, object-sized, whose colours the model's histogram explains; z is

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -32,7 +33,7 @@ from tracker.stage.occlusion import mark_occluders
 from tracker.model.object_model import ObjectModel
 from tracker.track.recovery import (Appearance, Job, RecoveryWorker, Result, align_translation, chroma_agreement,
                                     colour_evidence, depth_evidence, depth_screen, depth_snap, hypothesis_centres,
-                                    in_image_share, rotations_at)
+                                    in_image_share, observed_colours, rotations_at)
 from tracker.stage.refiner import Refiner
 from tracker.stage.render import Renderer
 from tracker.stage.score import ScoreConfig, score_poses
@@ -172,6 +173,13 @@ class TrackerConfig:
     # below retry_conf and above soft_conf otherwise looks for another pose (0: off)
     doubt_frames: int = 8
     doubt_margin: float = 0.15
+    # the search's colour regions look for the colours the camera gave the model on confidently tracked frames (every
+    # appearance_every-th, the last appearance_frames of them) once appearance_min_points are in, rather than for its
+    # rendered albedo: exposure, white balance and sRGB move hue and saturation enough that a tomato can's rendered
+    # colours matched a box on the shelf behind it best, not the can's own third coming out from under a hand (0: off)
+    appearance_every: int = 10
+    appearance_frames: int = 24
+    appearance_min_points: int = 300
 
     @property
     def thresholds(self) -> tuple[float, ...]:
@@ -346,6 +354,8 @@ class Tracker:
         self._twin_last = -cfg.twin_min_gap     # frame of the last twin check
         self.twin_phase = 0   # frames the twin_every schedule is shifted by (a MultiTracker spreads its objects')
         self._appearance = Appearance.from_rgb(self.views.rgb)
+        self._seen_colours: deque[np.ndarray] = deque(maxlen=max(cfg.appearance_frames, 1))
+        self._confident_frames = 0
         self._worker: RecoveryWorker | None = None
         self._twins: RecoveryWorker | None = None   # the twin check's own worker (started on the first check)
         self._retries: RecoveryWorker | None = None  # ...and the refiner retry's
@@ -506,7 +516,21 @@ class Tracker:
             self._good_velocity = (self.velocity, frame.stamp_ns)
             self._confident = [(s, P) for s, P in self._confident if 0 <= frame.stamp_ns - s <= SPIN_HISTORY_NS]
             self._confident.append((frame.stamp_ns, T.copy()))
+            self._observe_colours(obs, T)
         return T, conf
+
+    def _observe_colours(self, obs: Observation, T: np.ndarray) -> None:
+        """On every appearance_every-th confident frame, the colours the camera shows at the model's confirmed
+        surface; the search's appearance is made from them once there are enough."""
+        cfg = self.cfg
+        self._confident_frames += 1
+        if not cfg.appearance_every or self._confident_frames % cfg.appearance_every:
+            return
+        tau = self.stage.sparse_cfg.tau(self.model.diameter)
+        self._seen_colours.append(observed_colours(self.views, T, obs.rgb, obs.depth, obs.K, tau))
+        px = np.concatenate(self._seen_colours)
+        if len(px) >= cfg.appearance_min_points:
+            self._appearance = Appearance.from_rgb(px)   # one assignment: the worker reads whichever is there
 
     def _scant(self, obs: Observation, T_pred: np.ndarray, evidence: float, tau: float,
                stages) -> tuple[np.ndarray, float] | None:
@@ -1276,7 +1300,8 @@ class Tracker:
             return
         model, (views, (twins, axis)) = ready
         self.stage = self.stage.with_model(model, views, axis)
-        self._appearance = Appearance.from_rgb(self.views.rgb)
+        if sum(len(c) for c in self._seen_colours) < self.cfg.appearance_min_points:
+            self._appearance = Appearance.from_rgb(self.views.rgb)
         self._twin_turns = twins
         self.stats.model_updates += 1
 

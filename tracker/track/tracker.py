@@ -1129,7 +1129,10 @@ class Tracker:
             # the truth). Only one that clears is kept: an uncleared twin scoring above seed_conf would seed the next
             # searches towards itself (a bottle's 127-degree turn, so seeded, was re-acquired at colours 0.37)
             P = np.concatenate([twins_of(x, self._twin_turns[0])[1:] for x in top])
-            P = stage.polish(obs, P, kind="sparse", colour=True, quick=True)
+            # all twins at once on few points, as the triage: one at a time took 70 ms for a box's 6 and 170 ms for a
+            # can's 21, more than half of every search that found nothing (both twins that cleared on the lag-5
+            # sequences, seeds 100-300, still clear)
+            P = stage.polish(obs, P, kind="sparse", colour=True, quick=True, points=100)
             P = P[np.argsort(-stage.score(obs, P, dense=False), kind="stable")[:cfg.recovery_refine_top]]
             sc2, ok2 = judge(P)
             if ok2.any():

@@ -521,10 +521,12 @@ class Tracker:
 
     def _observe_colours(self, obs: Observation, T: np.ndarray) -> None:
         """On every appearance_every-th confident frame, the colours the camera shows at the model's confirmed
-        surface; the search's appearance is made from them once there are enough."""
+        surface; the search's appearance is made from them once there are enough. Not for a fused model: its
+        colours are the camera's already (and the observed ones led a mustard bottle's search to its unseen side's
+        wrong turn, re-acquired 0.16 d off)."""
         cfg = self.cfg
         self._confident_frames += 1
-        if not cfg.appearance_every or self._confident_frames % cfg.appearance_every:
+        if not cfg.appearance_every or self._confident_frames % cfg.appearance_every or self.views.observed is not None:
             return
         tau = self.stage.sparse_cfg.tau(self.model.diameter)
         self._seen_colours.append(observed_colours(self.views, T, obs.rgb, obs.depth, obs.K, tau))
@@ -1303,8 +1305,7 @@ class Tracker:
             return
         model, (views, (twins, axis)) = ready
         self.stage = self.stage.with_model(model, views, axis)
-        if sum(len(c) for c in self._seen_colours) < self.cfg.appearance_min_points:
-            self._appearance = Appearance.from_rgb(self.views.rgb)
+        self._appearance = Appearance.from_rgb(self.views.rgb)
         self._twin_turns = twins
         self.stats.model_updates += 1
 

@@ -298,8 +298,8 @@ def run(args) -> int:
             easy = [resolve(spec_for(name, args.frames, seed=100 + i, extra=f"{args.sim},difficulty=easy"))
                     for i, name in enumerate(OBJECTS[: args.objects])]
         except SpecError:
-            easy = None
-        if easy is not None:
+            pass
+        else:
             e, _, _ = _case(easy, lambda m: Tracker(m, refiner, tcfg), None, "register", pace)
             results["accuracy_easy"] = e
     p, _, speed_p = _case(recs, IcpTracker, None, "gt", False)

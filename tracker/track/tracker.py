@@ -516,10 +516,10 @@ class Tracker:
             self._good_velocity = (self.velocity, frame.stamp_ns)
             self._confident = [(s, P) for s, P in self._confident if 0 <= frame.stamp_ns - s <= SPIN_HISTORY_NS]
             self._confident.append((frame.stamp_ns, T.copy()))
-            self._observe_colours(obs, T)
+            self._observe_colours(obs, T, tau)
         return T, conf
 
-    def _observe_colours(self, obs: Observation, T: np.ndarray) -> None:
+    def _observe_colours(self, obs: Observation, T: np.ndarray, tau: float) -> None:
         """On every appearance_every-th confident frame, the colours the camera shows at the model's confirmed
         surface; the search's appearance is made from them once there are enough. Not for a fused model: its
         colours are the camera's already (and the observed ones led a mustard bottle's search to its unseen side's
@@ -528,7 +528,6 @@ class Tracker:
         self._confident_frames += 1
         if not cfg.appearance_every or self._confident_frames % cfg.appearance_every or self.views.observed is not None:
             return
-        tau = self.stage.sparse_cfg.tau(self.model.diameter)
         self._seen_colours.append(observed_colours(self.views, T, obs.rgb, obs.depth, obs.K, tau))
         px = np.concatenate(self._seen_colours)
         if len(px) >= cfg.appearance_min_points:
